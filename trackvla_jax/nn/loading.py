@@ -1,0 +1,342 @@
+"""Loading Hugging Face safetensors folders into Flax NNX modules through a declarative key map.
+
+A backbone declares a list of `Rule`s, each naming one parameter of the NNX module (a path in its
+state), the HF key it comes from (``{i}`` stands for the layer index of a scanned/stacked parameter), and
+an optional reshape hook. `load_into` then
+
+  1. checks every rule against the file headers (missing keys, unexpected keys, shapes after the hook,
+     via ``jax.eval_shape`` so nothing is read) and raises one `KeyMismatchError` listing every problem;
+  2. reads one parameter at a time from memory-mapped files, casts it, and places it on the device, so the
+     peak host memory is one parameter, never a second copy of the model.
+
+The safetensors format is parsed here (an 8-byte header length, a JSON header, raw little-endian data),
+which lets truncated or corrupt files fail with a message naming the file instead of a crash later.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import re
+import struct
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import ml_dtypes
+import numpy as np
+from flax import nnx
+
+__all__ = [
+    "CheckpointError",
+    "KeyMismatchError",
+    "Rule",
+    "SafetensorsFolder",
+    "load_into",
+    "read_config",
+    "transpose",
+    "write_safetensors",
+]
+
+_DTYPES: dict[str, np.dtype] = {
+    "F64": np.dtype(np.float64),
+    "F32": np.dtype(np.float32),
+    "F16": np.dtype(np.float16),
+    "BF16": np.dtype(ml_dtypes.bfloat16),
+    "I64": np.dtype(np.int64),
+    "I32": np.dtype(np.int32),
+    "I16": np.dtype(np.int16),
+    "I8": np.dtype(np.int8),
+    "U8": np.dtype(np.uint8),
+    "BOOL": np.dtype(np.bool_),
+}
+_NAMES = {v: k for k, v in _DTYPES.items()}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint folder or file that cannot be read (absent, truncated, corrupt header)."""
+
+
+class KeyMismatchError(ValueError):
+    """The checkpoint's keys or shapes do not match the module; the message lists every problem."""
+
+    def __init__(self, missing: Sequence[str], unexpected: Sequence[str], misshaped: Sequence[str]):
+        self.missing, self.unexpected, self.misshaped = list(missing), list(unexpected), list(misshaped)
+        parts = []
+        for title, items in (("missing", missing), ("unexpected", unexpected), ("mis-shaped", misshaped)):
+            if items:
+                parts.append(f"{len(items)} {title} key(s):\n  " + "\n  ".join(items))
+        super().__init__("checkpoint does not match the module\n" + "\n".join(parts))
+
+
+@dataclasses.dataclass(frozen=True)
+class _TensorInfo:
+    file: Path
+    dtype: np.dtype
+    shape: tuple[int, ...]
+    start: int  # absolute byte offset in the file
+    end: int
+
+
+def _read_header(file: Path) -> dict[str, _TensorInfo]:
+    try:
+        size = file.stat().st_size
+        with open(file, "rb") as f:
+            raw = f.read(8)
+            if len(raw) < 8:
+                raise CheckpointError(f"{file}: truncated safetensors file ({size} bytes, no header)")
+            (n,) = struct.unpack("<Q", raw)
+            if n > size - 8 or n > 100_000_000:
+                raise CheckpointError(f"{file}: corrupt or truncated header (claims {n} bytes, file has {size})")
+            header = json.loads(f.read(n).decode("utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CheckpointError(f"{file}: corrupt safetensors header ({e})") from e
+    if not isinstance(header, dict):
+        raise CheckpointError(f"{file}: corrupt safetensors header (not a JSON object)")
+    base = 8 + n
+    out: dict[str, _TensorInfo] = {}
+    for key, meta in header.items():
+        if key == "__metadata__":
+            continue
+        try:
+            dtype = _DTYPES[meta["dtype"]]
+            shape = tuple(int(s) for s in meta["shape"])
+            start, end = (int(o) for o in meta["data_offsets"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{file}: corrupt entry for tensor {key!r}: {meta!r}") from e
+        if end - start != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize or start < 0:
+            raise CheckpointError(f"{file}: tensor {key!r} has byte range {start}..{end}, inconsistent with {shape}")
+        if base + end > size:
+            raise CheckpointError(
+                f"{file}: truncated: tensor {key!r} ends at byte {base + end}, the file has {size} bytes"
+            )
+        out[key] = _TensorInfo(file, dtype, shape, base + start, base + end)
+    return out
+
+
+class SafetensorsFolder:
+    """Memory-mapped read access to a HF folder's tensors (single file, or sharded with an index).
+
+    Args:
+      path: a folder with ``model.safetensors`` or ``model.safetensors.index.json`` (+ shards), or the
+        path of one ``.safetensors`` file.
+      strip_prefixes: key prefixes removed when present (e.g. ``("vision_model.",)``), so checkpoints saved
+        from a sub-module and from the full model load alike.
+    """
+
+    def __init__(self, path: str | os.PathLike, strip_prefixes: Sequence[str] = ()):
+        path = Path(path)
+        if not path.exists():
+            raise CheckpointError(f"path: {path} does not exist")
+        if path.is_file():
+            files = [path]
+        elif (path / "model.safetensors.index.json").exists():
+            index_file = path / "model.safetensors.index.json"
+            try:
+                weight_map = json.loads(index_file.read_text())["weight_map"]
+            except (json.JSONDecodeError, KeyError, TypeError) as e:
+                raise CheckpointError(f"{index_file}: corrupt index ({e})") from e
+            files = [path / f for f in sorted(set(weight_map.values()))]
+            absent = [str(f) for f in files if not f.exists()]
+            if absent:
+                raise CheckpointError(f"{index_file}: shard file(s) missing: {', '.join(absent)}")
+        elif (path / "model.safetensors").exists():
+            files = [path / "model.safetensors"]
+        else:
+            raise CheckpointError(f"path: {path} has neither model.safetensors nor model.safetensors.index.json")
+        self.path = path
+        self.tensors: dict[str, _TensorInfo] = {}
+        for f in files:
+            for key, info in _read_header(f).items():
+                for prefix in strip_prefixes:
+                    if key.startswith(prefix):
+                        key = key[len(prefix) :]
+                        break
+                if key in self.tensors:
+                    raise CheckpointError(f"{f}: tensor {key!r} appears twice in the folder")
+                self.tensors[key] = info
+        self._maps: dict[Path, np.memmap] = {}
+
+    def keys(self) -> set[str]:
+        return set(self.tensors)
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.tensors
+
+    def shape(self, key: str) -> tuple[int, ...]:
+        return self.tensors[key].shape
+
+    def dtype(self, key: str) -> np.dtype:
+        return self.tensors[key].dtype
+
+    def get(self, key: str) -> np.ndarray:
+        """A read-only memory-mapped view of one tensor (no copy until used)."""
+        info = self.tensors[key]
+        mm = self._maps.get(info.file)
+        if mm is None:
+            mm = self._maps[info.file] = np.memmap(info.file, dtype=np.uint8, mode="r")
+        return mm[info.start : info.end].view(info.dtype).reshape(info.shape)
+
+
+def read_config(path: str | os.PathLike) -> dict:
+    """The ``config.json`` of a HF folder, as a dict."""
+    file = Path(path) / "config.json"
+    if not file.exists():
+        raise CheckpointError(f"path: {path} has no config.json")
+    try:
+        return json.loads(file.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{file}: corrupt JSON ({e})") from e
+
+
+Hook = Callable[[jax.Array], jax.Array]
+
+
+@dataclasses.dataclass(frozen=True)
+class Rule:
+    """One entry of a declarative key map.
+
+    Attributes:
+      target: path of the parameter in the module's NNX state, dotted (``"layers.attn.q.kernel"``).
+      source: HF key; ``{i}`` marks a stacked parameter whose leading axis is the layer index.
+      hook: reshape/transpose applied to the HF tensor (written with array methods or ``jnp`` so that it
+        also runs under ``jax.eval_shape`` for the dry shape check).
+      optional: a missing source key is not an error (the target keeps its initial value).
+    """
+
+    target: str
+    source: str
+    hook: Hook | None = None
+    optional: bool = False
+
+    @property
+    def stacked(self) -> bool:
+        return "{i}" in self.source
+
+
+def transpose(x):
+    """Hook: torch Linear [out, in] -> Flax kernel [in, out]."""
+    return x.T
+
+
+def _path_str(path: tuple) -> str:
+    return ".".join(str(p) for p in path)
+
+
+def _flat_params(module: nnx.Module) -> dict[str, nnx.Variable]:
+    return {_path_str(path): var for path, var in nnx.to_flat_state(nnx.state(module, nnx.Param))}
+
+
+def load_into(
+    module: nnx.Module,
+    reader: SafetensorsFolder,
+    rules: Iterable[Rule],
+    dtype=jnp.float32,
+    ignore: Sequence[str] = (),
+) -> nnx.Module:
+    """Fill ``module``'s parameters from ``reader`` following ``rules``; returns the module.
+
+    Args:
+      module: the NNX module (concrete, or abstract from ``nnx.eval_shape``: then every parameter must be
+        covered by a non-optional rule or already concrete).
+      reader: the opened checkpoint.
+      rules: the key map.
+      dtype: parameter dtype after loading.
+      ignore: regular expressions of checkpoint keys that are expected and skipped (buffers such as
+        ``rotary_emb.inv_freq`` or ``position_ids``).
+    Raises:
+      KeyMismatchError listing all missing, unexpected and mis-shaped keys (nothing is loaded then).
+    """
+    rules = list(rules)
+    params = _flat_params(module)
+    missing, misshaped, plan = [], [], []
+    consumed: set[str] = set()
+    covered: set[str] = set()
+    for rule in rules:
+        if rule.target not in params:
+            raise ValueError(f"rules: target {rule.target!r} is not a parameter of {type(module).__name__}")
+        covered.add(rule.target)
+        want = tuple(params[rule.target].get_value().shape)
+        n_layers = want[0] if rule.stacked else 1
+        per_layer = want[1:] if rule.stacked else want
+        sources = [rule.source.format(i=i) for i in range(n_layers)] if rule.stacked else [rule.source]
+        absent = [s for s in sources if s not in reader]
+        if absent:
+            if not rule.optional:
+                missing.extend(absent)
+            if len(absent) == len(sources):
+                continue
+        for s in sources:
+            if s not in reader:
+                continue
+            spec = jax.ShapeDtypeStruct(reader.shape(s), reader.dtype(s))
+            got = tuple(jax.eval_shape(rule.hook, spec).shape) if rule.hook else spec.shape
+            if got != per_layer:
+                misshaped.append(f"{s}: {spec.shape} -> {got}, expected {per_layer} for {rule.target}")
+            consumed.add(s)
+        plan.append((rule, sources))
+    patterns = [re.compile(p) for p in ignore]
+    unexpected = sorted(
+        k for k in reader.keys() - consumed if not any(p.search(k) for p in patterns)
+    )
+    uncovered = [
+        f"(module parameter {t} has no rule)"
+        for t, v in params.items()
+        if t not in covered and isinstance(v.get_value(), jax.ShapeDtypeStruct)
+    ]
+    if missing or unexpected or misshaped or uncovered:
+        raise KeyMismatchError(sorted(missing) + uncovered, unexpected, misshaped)
+
+    np_dtype = np.dtype(jnp.dtype(dtype))
+    for rule, sources in plan:
+        var = params[rule.target]
+        shape = tuple(var.get_value().shape)
+        buf = np.empty(shape, np_dtype) if rule.stacked else None
+        for i, s in enumerate(sources):
+            if s not in reader:
+                continue
+            x = reader.get(s)
+            if rule.hook:
+                x = rule.hook(x)
+            x = np.asarray(x).astype(np_dtype, copy=False)
+            if rule.stacked:
+                buf[i] = x
+            else:
+                buf = x
+        if rule.stacked and any(s not in reader for s in sources):
+            # optional stacked rule partly present: keep the initial values of the absent layers
+            init = np.asarray(var.get_value()).astype(np_dtype)
+            for i, s in enumerate(sources):
+                if s not in reader:
+                    buf[i] = init[i]
+        var.set_value(jax.device_put(np.ascontiguousarray(buf)))
+        del buf
+    return module
+
+
+def write_safetensors(path: str | os.PathLike, tensors: Mapping[str, np.ndarray], metadata: dict | None = None):
+    """Write ``tensors`` as one safetensors file, atomically (temp file + rename). For tests and exports."""
+    path = Path(path)
+    header: dict = {"__metadata__": metadata or {"format": "np"}}
+    offset = 0
+    arrays = []
+    for key in sorted(tensors):
+        arr = np.ascontiguousarray(np.asarray(tensors[key]))
+        if arr.dtype not in _NAMES:
+            raise ValueError(f"tensors[{key!r}]: dtype {arr.dtype} has no safetensors name")
+        header[key] = {"dtype": _NAMES[arr.dtype], "shape": list(arr.shape), "data_offsets": [offset, offset + arr.nbytes]}
+        offset += arr.nbytes
+        arrays.append(arr)
+    blob = json.dumps(header, separators=(",", ":")).encode()
+    blob += b" " * (-len(blob) % 8)
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        f.write(struct.pack("<Q", len(blob)))
+        f.write(blob)
+        for arr in arrays:
+            f.write(arr.tobytes())
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
