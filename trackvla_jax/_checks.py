@@ -45,7 +45,9 @@ def check_finite(name: str, x) -> None:
         arr = np.asarray(x)
         if arr.dtype.kind in "fc" and not np.all(np.isfinite(arr)):
             bad = int(np.size(arr) - np.count_nonzero(np.isfinite(arr)))
-            raise ValueError(f"{name}: expected finite values, got {bad} non-finite entr{'y' if bad == 1 else 'ies'}")
+            raise ValueError(
+                f"{name}: expected finite values, got {bad} non-finite entr{'y' if bad == 1 else 'ies'}"
+            )
 
 
 def check_positive_int(name: str, value, *, minimum: int = 1) -> int:

@@ -41,7 +41,9 @@ class PolarCoTConfig:
         check_positive_int("num_angle_bins", self.num_angle_bins)
         check_positive_int("num_dist_bins", self.num_dist_bins)
         if not (math.isfinite(self.min_dist) and math.isfinite(self.max_dist)):
-            raise ValueError(f"min_dist/max_dist: expected finite metres, got {self.min_dist}, {self.max_dist}")
+            raise ValueError(
+                f"min_dist/max_dist: expected finite metres, got {self.min_dist}, {self.max_dist}"
+            )
         if not 0.0 <= self.min_dist < self.max_dist:
             raise ValueError(
                 f"min_dist/max_dist: expected 0 <= min_dist < max_dist, got {self.min_dist}, {self.max_dist}"

@@ -16,7 +16,7 @@ import numpy as np
 
 from trackvla_jax._checks import check_min_rank, check_positive_int
 
-__all__ = ["FINE", "COARSE", "adaptive_bins", "grid_pool", "tokens_to_grid"]
+__all__ = ["COARSE", "FINE", "adaptive_bins", "grid_pool", "tokens_to_grid"]
 
 FINE = 8
 COARSE = 2
@@ -50,13 +50,13 @@ def grid_pool(patch_grid: jax.Array, out: int | tuple[int, int]) -> jax.Array:
     check_positive_int("out", out_w)
     h, w = patch_grid.shape[-3], patch_grid.shape[-2]
     if h == 0 or w == 0:
-        raise ValueError(f"patch_grid: expected a non-empty Hp x Wp grid, got shape {tuple(patch_grid.shape)}")
+        raise ValueError(
+            f"patch_grid: expected a non-empty Hp x Wp grid, got shape {tuple(patch_grid.shape)}"
+        )
     ph = jnp.asarray(_pool_matrix(h, out_h))
     pw = jnp.asarray(_pool_matrix(w, out_w))
     x = jnp.asarray(patch_grid)
-    y = jnp.einsum(
-        "oh,...hwc,pw->...opc", ph, x.astype(jnp.float32), pw, precision=jax.lax.Precision.HIGHEST
-    )
+    y = jnp.einsum("oh,...hwc,pw->...opc", ph, x.astype(jnp.float32), pw, precision=jax.lax.Precision.HIGHEST)
     return y.astype(x.dtype)
 
 

@@ -25,7 +25,16 @@ from flax import struct
 from trackvla_jax._checks import check_axis, check_finite, check_positive_int, check_rank, is_concrete
 from trackvla_jax.polar_cot import wrap_angle
 
-__all__ = ["SUPPORTED_TOKENS", "TIMState", "candidate", "default_view_yaws", "init", "mean_confidence", "update"]
+__all__ = [
+    "SUPPORTED_TOKENS",
+    "TIMState",
+    "candidate",
+    "default_view_yaws",
+    "gate_weight",
+    "init",
+    "mean_confidence",
+    "update",
+]
 
 SUPPORTED_TOKENS = (4, 16)
 
@@ -79,6 +88,21 @@ def mean_confidence(state: TIMState) -> jax.Array:
     return jnp.where(state.count > 0, total / n, 0.0)
 
 
+def _clean_confidence(confidence) -> jax.Array:
+    c = jnp.asarray(confidence, jnp.float32)
+    return jnp.where(jnp.isfinite(c), jnp.clip(c, 0.0, 1.0), 0.0)
+
+
+def gate_weight(state: TIMState, confidence: jax.Array) -> jax.Array:
+    """float32 []: w_T = C_{T-1} / (mean(C_1..C_{T-2}) + C_{T-1}), 0 when both are 0 (paper Eq. 4).
+
+    This is the blend weight `update` applies once the memory is initialized.
+    """
+    c = _clean_confidence(confidence)
+    denom = mean_confidence(state) + c
+    return jnp.where(denom > 0, c / jnp.where(denom > 0, denom, 1.0), 0.0)
+
+
 def _neumaier_add(total: jax.Array, comp: jax.Array, x: jax.Array) -> tuple[jax.Array, jax.Array]:
     new = total + x
     lost = jnp.where(jnp.abs(total) >= jnp.abs(x), (total - new) + x, (x - new) + total)
@@ -113,11 +137,8 @@ def update(state: TIMState, candidate: jax.Array, confidence: jax.Array) -> TIMS
     if is_concrete(confidence) and not 0.0 <= float(confidence) <= 1.0:
         raise ValueError(f"confidence: expected a value in [0, 1], got {float(confidence)}")
 
-    c = jnp.asarray(confidence, jnp.float32)
-    c = jnp.where(jnp.isfinite(c), jnp.clip(c, 0.0, 1.0), 0.0)
-    mean_prev = mean_confidence(state)
-    denom = mean_prev + c
-    w = jnp.where(denom > 0, c / jnp.where(denom > 0, denom, 1.0), 0.0)
+    c = _clean_confidence(confidence)
+    w = gate_weight(state, c)
 
     mem = state.memory.astype(jnp.float32)
     cand = jnp.asarray(candidate).astype(jnp.float32)
@@ -169,7 +190,9 @@ def candidate(
     check_rank("fine", fine, 4, "[N_views, 8, 8, C]")
     n_views, rows, cols, _ = np.shape(fine)
     if (rows, cols) != (8, 8):
-        raise ValueError(f"fine: expected an 8x8 grid per view, [N_views, 8, 8, C], got shape {np.shape(fine)}")
+        raise ValueError(
+            f"fine: expected an 8x8 grid per view, [N_views, 8, 8, C], got shape {np.shape(fine)}"
+        )
     check_rank("angle", angle, 0, "a scalar bearing in radians; vmap for batches")
     check_finite("angle", angle)
     check_rank("hfov", hfov, 0, "a scalar field of view in radians")

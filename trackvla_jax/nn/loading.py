@@ -89,7 +89,9 @@ def _read_header(file: Path) -> dict[str, _TensorInfo]:
                 raise CheckpointError(f"{file}: truncated safetensors file ({size} bytes, no header)")
             (n,) = struct.unpack("<Q", raw)
             if n > size - 8 or n > 100_000_000:
-                raise CheckpointError(f"{file}: corrupt or truncated header (claims {n} bytes, file has {size})")
+                raise CheckpointError(
+                    f"{file}: corrupt or truncated header (claims {n} bytes, file has {size})"
+                )
             header = json.loads(f.read(n).decode("utf-8"))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise CheckpointError(f"{file}: corrupt safetensors header ({e})") from e
@@ -107,7 +109,9 @@ def _read_header(file: Path) -> dict[str, _TensorInfo]:
         except (KeyError, TypeError, ValueError) as e:
             raise CheckpointError(f"{file}: corrupt entry for tensor {key!r}: {meta!r}") from e
         if end - start != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize or start < 0:
-            raise CheckpointError(f"{file}: tensor {key!r} has byte range {start}..{end}, inconsistent with {shape}")
+            raise CheckpointError(
+                f"{file}: tensor {key!r} has byte range {start}..{end}, inconsistent with {shape}"
+            )
         if base + end > size:
             raise CheckpointError(
                 f"{file}: truncated: tensor {key!r} ends at byte {base + end}, the file has {size} bytes"
@@ -145,7 +149,9 @@ class SafetensorsFolder:
         elif (path / "model.safetensors").exists():
             files = [path / "model.safetensors"]
         else:
-            raise CheckpointError(f"path: {path} has neither model.safetensors nor model.safetensors.index.json")
+            raise CheckpointError(
+                f"path: {path} has neither model.safetensors nor model.safetensors.index.json"
+            )
         self.path = path
         self.tensors: dict[str, _TensorInfo] = {}
         for f in files:
@@ -264,7 +270,9 @@ def load_into(
         sources = [rule.source.format(i=i) for i in range(n_layers)] if rule.stacked else [rule.source]
         absent = [s for s in sources if s not in reader]
         if absent:
-            if not rule.optional:
+            abstract = isinstance(params[rule.target].get_value(), jax.ShapeDtypeStruct)
+            if not rule.optional or abstract:
+                # an abstract parameter has no initial value to fall back on
                 missing.extend(absent)
             if len(absent) == len(sources):
                 continue
@@ -278,9 +286,7 @@ def load_into(
             consumed.add(s)
         plan.append((rule, sources))
     patterns = [re.compile(p) for p in ignore]
-    unexpected = sorted(
-        k for k in reader.keys() - consumed if not any(p.search(k) for p in patterns)
-    )
+    unexpected = sorted(k for k in reader.keys() - consumed if not any(p.search(k) for p in patterns))
     uncovered = [
         f"(module parameter {t} has no rule)"
         for t, v in params.items()
@@ -316,7 +322,9 @@ def load_into(
     return module
 
 
-def write_safetensors(path: str | os.PathLike, tensors: Mapping[str, np.ndarray], metadata: dict | None = None):
+def write_safetensors(
+    path: str | os.PathLike, tensors: Mapping[str, np.ndarray], metadata: dict | None = None
+):
     """Write ``tensors`` as one safetensors file, atomically (temp file + rename). For tests and exports."""
     path = Path(path)
     header: dict = {"__metadata__": metadata or {"format": "np"}}
@@ -326,7 +334,11 @@ def write_safetensors(path: str | os.PathLike, tensors: Mapping[str, np.ndarray]
         arr = np.ascontiguousarray(np.asarray(tensors[key]))
         if arr.dtype not in _NAMES:
             raise ValueError(f"tensors[{key!r}]: dtype {arr.dtype} has no safetensors name")
-        header[key] = {"dtype": _NAMES[arr.dtype], "shape": list(arr.shape), "data_offsets": [offset, offset + arr.nbytes]}
+        header[key] = {
+            "dtype": _NAMES[arr.dtype],
+            "shape": list(arr.shape),
+            "data_offsets": [offset, offset + arr.nbytes],
+        }
         offset += arr.nbytes
         arrays.append(arr)
     blob = json.dumps(header, separators=(",", ":")).encode()

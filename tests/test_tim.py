@@ -1,0 +1,292 @@
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from trackvla_jax import tim
+
+
+def reference_tim(candidates, confidences):
+    """The paper's update, transcribed literally in float64 Python (M_1 = null; w_T = C / (mean + C))."""
+    memory, history, out = None, [], []
+    for f, c in zip(candidates, confidences):
+        mean_prev = sum(history) / len(history) if history else 0.0
+        if memory is None:
+            if c > 0:
+                memory = np.array(f, np.float64)
+        else:
+            denom = mean_prev + c
+            w = c / denom if denom > 0 else 0.0
+            memory = (1.0 - w) * memory + w * np.asarray(f, np.float64)
+        history.append(c)
+        out.append((np.zeros_like(f, np.float64) if memory is None else memory.copy(), memory is not None))
+    return out
+
+
+def run_scan(candidates, confidences):
+    state = tim.init(candidates.shape[1], candidates.shape[2])
+
+    def step(s, xs):
+        s = tim.update(s, *xs)
+        return s, (s.memory, s.initialized)
+
+    final, (mems, inits) = jax.lax.scan(step, state, (jnp.asarray(candidates), jnp.asarray(confidences)))
+    return final, np.asarray(mems), np.asarray(inits)
+
+
+def confidence_sequence(rng, length, leading_invalid=0, invalid_runs=()):
+    c = rng.uniform(0.05, 1.0, length)
+    c[rng.uniform(size=length) < 0.2] = 0.0
+    c[:leading_invalid] = 0.0
+    for start, n in invalid_runs:
+        c[start : start + n] = 0.0
+    return c.astype(np.float32)
+
+
+@given(
+    st.integers(0, 2**31 - 1),
+    st.integers(1, 60),
+    st.integers(0, 20),
+    st.sampled_from([4, 16]),
+)
+def test_matches_plain_transcription(seed, length, leading, n_tokens):
+    rng = np.random.default_rng(seed)
+    leading = min(leading, length)
+    runs = [(int(rng.integers(0, length)), int(rng.integers(1, 40)))]
+    conf = confidence_sequence(rng, length, leading, runs)
+    cands = rng.standard_normal((length, n_tokens, 3)).astype(np.float32)
+    _, mems, inits = run_scan(cands, conf)
+    ref = reference_tim(cands, conf.astype(np.float64))
+    for t, (m, init) in enumerate(ref):
+        assert bool(inits[t]) == init
+        np.testing.assert_allclose(mems[t], m, atol=2e-5, rtol=1e-5)
+
+
+def test_null_until_first_confident_step_then_adopts_it():
+    n, c = 4, 2
+    s = tim.init(n, c)
+    f0, f1, f2 = (np.full((n, c), v, np.float32) for v in (1.0, 2.0, 3.0))
+    s = tim.update(s, f0, 0.0)
+    s = tim.update(s, f0, 0.0)
+    assert not bool(s.initialized) and np.all(np.asarray(s.memory) == 0)
+    s = tim.update(s, f1, 0.5)  # first valid candidate is adopted verbatim
+    assert bool(s.initialized)
+    np.testing.assert_array_equal(s.memory, f1)
+    # mean of earlier confidences = (0 + 0 + 0.5) / 3; w = 0.25 / (1/6 + 0.25) = 0.6
+    s = tim.update(s, f2, 0.25)
+    np.testing.assert_allclose(s.memory, 0.4 * f1 + 0.6 * f2, rtol=1e-6)
+    assert float(tim.mean_confidence(s)) == pytest.approx(0.75 / 4)
+
+
+def test_invalid_run_freezes_and_redetection_updates():
+    s = tim.init(4, 3)
+    rng = np.random.default_rng(1)
+    s = tim.update(s, rng.standard_normal((4, 3)).astype(np.float32), 0.9)
+    frozen = np.asarray(s.memory)
+    for _ in range(100):  # a long occlusion: <invalid> every step
+        s = tim.update(s, rng.standard_normal((4, 3)).astype(np.float32), 0.0)
+    np.testing.assert_array_equal(s.memory, frozen)
+    new = rng.standard_normal((4, 3)).astype(np.float32)
+    s = tim.update(s, new, 0.9)
+    # the mean has decayed to 0.9/101, so a confident re-detection dominates the blend
+    w = 0.9 / (0.9 / 101 + 0.9)
+    np.testing.assert_allclose(s.memory, (1 - w) * frozen + w * new, rtol=1e-5, atol=1e-6)
+
+
+def test_million_updates_stable_and_match_float64():
+    steps, n, c = 1_000_000, 4, 2
+    rng = np.random.default_rng(7)
+    conf = confidence_sequence(rng, steps, leading_invalid=50, invalid_runs=[(1000, 5000), (400_000, 20_000)])
+    cands = (rng.standard_normal((steps, n, c)) * 3).astype(np.float32)
+
+    @jax.jit
+    def run(cands, conf):
+        def step(s, xs):
+            return tim.update(s, *xs), None
+
+        return jax.lax.scan(step, tim.init(n, c), (cands, conf))[0]
+
+    final = run(jnp.asarray(cands), jnp.asarray(conf))
+    # float64 numpy transcription of the same recurrence (vectorised running mean, looped blend)
+    c64 = conf.astype(np.float64)
+    prev_mean = np.concatenate([[0.0], np.cumsum(c64)[:-1] / np.arange(1, steps)])
+    denom = prev_mean + c64
+    w = np.divide(c64, denom, out=np.zeros_like(c64), where=denom > 0)
+    first = int(np.argmax(c64 > 0))
+    mem = cands[first].astype(np.float64).ravel()
+    flat = cands.reshape(steps, -1)
+    for t in range(first + 1, steps):
+        wt = w[t]
+        if wt:
+            mem = mem + wt * (flat[t] - mem)
+    assert bool(jnp.all(jnp.isfinite(final.memory)))
+    assert int(final.count) == steps
+    assert float(tim.mean_confidence(final)) == pytest.approx(c64.mean(), abs=1e-6)
+    np.testing.assert_allclose(np.asarray(final.memory).ravel(), mem, atol=1e-4)
+
+
+def test_vmap_over_robots_and_jit():
+    b, n, c = 5, 16, 8
+    rng = np.random.default_rng(3)
+    states = jax.vmap(lambda _: tim.init(n, c))(jnp.arange(b))
+    cands = jnp.asarray(rng.standard_normal((b, n, c)), jnp.float32)
+    conf = jnp.asarray([0.0, 0.3, 0.9, 0.0, 1.0], jnp.float32)
+    out = jax.jit(jax.vmap(tim.update))(states, cands, conf)
+    assert out.memory.shape == (b, n, c)
+    assert out.initialized.tolist() == [False, True, True, False, True]
+    for i in range(b):
+        single = tim.update(tim.init(n, c), cands[i], conf[i])
+        np.testing.assert_allclose(out.memory[i], single.memory)
+
+
+def test_bfloat16_memory_keeps_dtype():
+    s = tim.init(4, 8, jnp.bfloat16)
+    s = tim.update(s, jnp.ones((4, 8), jnp.bfloat16), 0.7)
+    assert s.memory.dtype == jnp.bfloat16 and s.conf_sum.dtype == jnp.float32
+
+
+def test_update_bad_input():
+    s = tim.init(4, 3)
+    with pytest.raises(ValueError, match="candidate"):
+        tim.update(s, jnp.zeros((16, 3)), 0.5)
+    with pytest.raises(ValueError, match="candidate"):
+        tim.update(s, jnp.zeros((4,)), 0.5)
+    with pytest.raises(ValueError, match="confidence"):
+        tim.update(s, jnp.zeros((4, 3)), 1.5)
+    with pytest.raises(ValueError, match="confidence"):
+        tim.update(s, jnp.zeros((4, 3)), float("nan"))
+    with pytest.raises(ValueError, match="confidence"):
+        tim.update(s, jnp.zeros((4, 3)), jnp.zeros(2))
+    with pytest.raises(ValueError, match="n_tokens"):
+        tim.init(8, 3)
+    # under jit a bad confidence cannot poison the memory
+    out = jax.jit(tim.update)(s, jnp.ones((4, 3)), jnp.float32(jnp.nan))
+    assert not bool(out.initialized) and bool(jnp.all(jnp.isfinite(out.memory)))
+
+
+# ---- candidate ---------------------------------------------------------------------------------
+
+
+def labelled_fine(n_views, channels=3):
+    """fine[v, r, c] = (v, r, c): every cell says where it came from."""
+    v, r, c = np.meshgrid(np.arange(n_views), np.arange(8), np.arange(8), indexing="ij")
+    return jnp.asarray(np.stack([v, r, c], -1)[..., :channels], jnp.float32)
+
+
+def strip_of(out16):
+    """(view, first column) of a 16-token candidate, asserting it is one two-column strip."""
+    out = np.asarray(out16)
+    views, rows, cols = out[:, 0], out[:, 1], out[:, 2]
+    assert np.all(views == views[0])
+    np.testing.assert_array_equal(rows, np.repeat(np.arange(8), 2))
+    c0 = int(cols[0])
+    np.testing.assert_array_equal(cols, np.tile([c0, c0 + 1], 8))
+    return int(views[0]), c0
+
+
+def expected_c0(rel):
+    u = np.clip(math.tan(rel), -1, 1)
+    return int(np.clip(math.floor((1 - u) / 2 * 8 - 0.5), 0, 6))
+
+
+@pytest.mark.parametrize(
+    "bearing_deg, view, c0",
+    [
+        (0.0, 0, 3),
+        (30.0, 0, expected_c0(math.radians(30))),
+        (-30.0, 0, expected_c0(math.radians(-30))),
+        (44.0, 0, 0),
+        (46.0, 1, 6),
+        (90.0, 1, 3),
+        (120.0, 1, expected_c0(math.radians(30))),
+        (180.0, 2, 3),
+        (-179.0, 2, expected_c0(math.radians(1))),
+        (-90.0, 3, 3),
+        (-100.0, 3, expected_c0(math.radians(-10))),
+        (-134.0, 3, 6),
+        (-136.0, 2, 0),
+    ],
+)
+def test_candidate_four_views(bearing_deg, view, c0):
+    out = tim.candidate(labelled_fine(4), jnp.float32(math.radians(bearing_deg)), 16)
+    assert strip_of(out) == (view, c0)
+
+
+def test_candidate_view_boundaries_pick_an_adjacent_edge_strip():
+    fine = labelled_fine(4)
+    for boundary, views in ((45.0, (0, 1)), (135.0, (1, 2)), (-135.0, (2, 3)), (-45.0, (3, 0))):
+        view, c0 = strip_of(tim.candidate(fine, jnp.float32(math.radians(boundary)), 16))
+        assert view in views
+        # the bearing sits exactly on the edge of whichever view was chosen
+        assert c0 in (0, 6)
+    # exact ties go to the lower view index
+    assert strip_of(tim.candidate(fine, jnp.float32(math.pi / 4), 16))[0] == 0
+
+
+@pytest.mark.parametrize(
+    "bearing_deg, c0",
+    [
+        (0.0, 3),
+        (20.0, expected_c0(math.radians(20))),
+        (45.0, 0),
+        (-45.0, 6),
+        (100.0, 0),
+        (170.0, 0),
+        (-170.0, 6),
+        (-95.0, 6),
+    ],
+)
+def test_candidate_single_view_including_behind(bearing_deg, c0):
+    out = tim.candidate(labelled_fine(1), jnp.float32(math.radians(bearing_deg)), 16)
+    assert strip_of(out) == (0, c0)
+
+
+def test_candidate_four_tokens_average_row_pairs():
+    rng = np.random.default_rng(0)
+    fine = jnp.asarray(rng.standard_normal((4, 8, 8, 5)), jnp.float32)
+    out = tim.candidate(fine, jnp.float32(math.radians(90.0)), 4)  # view 1, columns 3-4
+    want = np.asarray(fine)[1][:, 3:5].reshape(4, 2, 2, 5).mean(axis=(1, 2))
+    np.testing.assert_allclose(out, want, rtol=1e-6)
+    out16 = tim.candidate(fine, jnp.float32(math.radians(90.0)), 16)
+    np.testing.assert_allclose(out16, np.asarray(fine)[1][:, 3:5].reshape(16, 5))
+
+
+def test_candidate_custom_yaws_and_hfov_vmap_jit():
+    fine = labelled_fine(2)
+    yaws = jnp.asarray([0.0, math.pi])
+    # narrower field of view pushes the same bearing further out
+    wide = strip_of(tim.candidate(fine, jnp.float32(0.3), 16, yaws, math.radians(120)))
+    narrow = strip_of(tim.candidate(fine, jnp.float32(0.3), 16, yaws, math.radians(40)))
+    assert wide[0] == narrow[0] == 0 and narrow[1] < wide[1]
+    angles = jnp.asarray([0.0, 3.0, -3.0])
+    batched = jax.jit(jax.vmap(lambda a: tim.candidate(fine, a, 16, yaws)))(angles)
+    assert batched.shape == (3, 16, 3)
+    assert [int(b[0, 0]) for b in batched] == [0, 1, 1]
+    traced_hfov = jax.jit(lambda h: tim.candidate(fine, jnp.float32(0.3), 16, yaws, h))(
+        jnp.float32(math.radians(40))
+    )
+    np.testing.assert_array_equal(
+        traced_hfov, tim.candidate(fine, jnp.float32(0.3), 16, yaws, math.radians(40))
+    )
+
+
+def test_candidate_bad_input():
+    fine = labelled_fine(4)
+    with pytest.raises(ValueError, match="n_tokens"):
+        tim.candidate(fine, 0.0, 8)
+    with pytest.raises(ValueError, match="fine"):
+        tim.candidate(fine[0], 0.0, 16)
+    with pytest.raises(ValueError, match="fine"):
+        tim.candidate(fine[:, :7], 0.0, 16)
+    with pytest.raises(ValueError, match="angle"):
+        tim.candidate(fine, float("nan"), 16)
+    with pytest.raises(ValueError, match="angle"):
+        tim.candidate(fine, jnp.zeros(3), 16)
+    with pytest.raises(ValueError, match="view_yaws"):
+        tim.candidate(fine, 0.0, 16, jnp.zeros(3))
+    with pytest.raises(ValueError, match="hfov"):
+        tim.candidate(fine, 0.0, 16, None, 4.0)
