@@ -1,0 +1,161 @@
+"""MJX-EVT throughput: world-steps/s and camera frames/s over worlds x views x resolution.
+
+Each configuration times, on whatever device JAX has:
+  * `step`    the whole environment step (MJX physics with contacts, walking humans, all cameras, labels and
+              metrics) under random commands, as a jitted ``lax.scan`` of 20 steps vmapped over worlds;
+  * `render`  the column ray caster alone on the same worlds (frames/s);
+  * `physics` MJX alone (5 substeps of `mjx.step` per control step);
+and, as the baseline in the same run, the brute-force per-pixel reference renderer on a smaller batch.
+
+    python experiments/bench_sim.py --out results [--quick]
+
+Writes ``sim_<device>.json`` and ``sim_<device>.md`` into ``--out``; prints the table last.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from trackvla_jax.sim import camera, humans, physics
+from trackvla_jax.sim.env import EnvConfig, make_env
+
+STEPS = 20
+
+
+def _timed(fn, *args, repeats=3):
+    out = jax.block_until_ready(fn(*args))  # compile + warm-up
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def bench_config(worlds: int, views: int, size: int, split: str = "DT", reference_worlds: int = 0) -> dict:
+    env = make_env(EnvConfig(split=split, num_views=views, image_size=size))
+    t0 = time.perf_counter()
+    states = jax.block_until_ready(
+        jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
+    )
+    reset_first_s = time.perf_counter() - t0
+    lim = jnp.asarray(env.cfg.robot.limits)
+
+    @jax.jit
+    def rollout(s, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (worlds, 3), minval=-lim, maxval=lim)
+            return jax.vmap(env.step)(s, a), None
+
+        return jax.lax.scan(body, s, jax.random.split(key, STEPS))[0]
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(rollout(states, jax.random.PRNGKey(1)))
+    compile_s = time.perf_counter() - t0
+    step_s, _ = _timed(rollout, states, jax.random.PRNGKey(2))
+
+    cam = env.cfg.camera
+    parts = jax.vmap(humans.human_prisms)(states.sim.humans)
+    poses = states.info["robot_pose"]
+    render = jax.jit(jax.vmap(lambda sc, p, q: camera.render(sc, p, q, cam)))
+    render_s, _ = _timed(render, states.sim.scene, parts, poses)
+
+    def phys(s):
+        m = jax.vmap(lambda p: physics.world_model(env.world, p))(s.sim.scene.prisms)
+        d = jax.vmap(lambda mm, dd: physics.step_robot(env.world, mm, dd, jnp.array([0.5, 0.1, 0.3])))(
+            m, s.sim.data
+        )
+        return d.qpos
+
+    phys_s, _ = _timed(jax.jit(phys), states)
+
+    row = {
+        "worlds": worlds, "views": views, "size": size, "split": split,
+        "reset_first_s": reset_first_s, "step_compile_s": compile_s,
+        "world_steps_per_s": worlds * STEPS / step_s,
+        "frames_per_s": worlds * STEPS * views / step_s,
+        "render_frames_per_s": worlds * views / render_s,
+        "physics_world_steps_per_s": worlds / phys_s,
+        "step_ms": 1e3 * step_s / STEPS, "render_ms": 1e3 * render_s, "physics_ms": 1e3 * phys_s,
+    }  # fmt: skip
+    if reference_worlds:
+        r = reference_worlds
+        ref = jax.jit(jax.vmap(lambda sc, p, q: camera.render_reference(sc, p, q, cam)))
+        sl = lambda x: x[:r]
+        ref_s, _ = _timed(
+            ref, jax.tree.map(sl, states.sim.scene), jax.tree.map(sl, parts), poses[:r], repeats=2
+        )
+        fast_s, _ = _timed(render, jax.tree.map(sl, states.sim.scene), jax.tree.map(sl, parts), poses[:r])
+        row["reference_worlds"] = r
+        row["reference_frames_per_s"] = r * views / ref_s
+        row["fast_frames_per_s_same_batch"] = r * views / fast_s
+    return row
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="results")
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--configs", default=None, help="worlds:views:size,... (default depends on the device)")
+    args = ap.parse_args(argv)
+    dev = jax.devices()[0]
+    kind = getattr(dev, "device_kind", dev.platform)
+    gpu = dev.platform == "gpu"
+    if args.configs:
+        configs = [tuple(int(v) for v in c.split(":")) for c in args.configs.split(",")]
+    elif gpu:
+        configs = [(1024, 4, 64), (4096, 4, 64), (2048, 1, 64), (1024, 4, 128)]
+    else:
+        configs = [(16, 1, 64), (64, 4, 64)] if not args.quick else [(8, 1, 32)]
+    print(f"device: {kind} ({dev.platform}); configs {configs}", flush=True)
+    rows = []
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tag = "".join(ch if ch.isalnum() else "_" for ch in kind).strip("_").lower()
+    for i, (w, v, s) in enumerate(configs):
+        ref = (64 if gpu else 4) if i == 0 else 0
+        row = bench_config(w, v, s, reference_worlds=ref)
+        print(json.dumps(row), flush=True)
+        rows.append(row)
+        (out / f"sim_{tag}.json").write_text(
+            json.dumps({"device": kind, "jax": jax.__version__, "rows": rows}, indent=1)
+        )
+    lines = [
+        f"## {kind} ({dev.platform}), jax {jax.__version__}",
+        "",
+        "| worlds | views | px | world-steps/s | camera frames/s (full step) | render-only frames/s | "
+        "physics-only world-steps/s | step ms | render ms | physics ms | compile s |",
+        "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['worlds']} | {r['views']} | {r['size']} | {r['world_steps_per_s']:,.0f} | "
+            f"{r['frames_per_s']:,.0f} | "
+            f"{r['render_frames_per_s']:,.0f} | {r['physics_world_steps_per_s']:,.0f} | {r['step_ms']:.1f} | "
+            f"{r['render_ms']:.1f} | {r['physics_ms']:.1f} | {r['step_compile_s']:.0f} |"
+        )
+    r0 = rows[0]
+    if "reference_frames_per_s" in r0:
+        lines += [
+            "",
+            f"Baseline (same run, {r0['reference_worlds']} worlds, {r0['views']} views, {r0['size']} px): "
+            f"brute-force per-pixel reference renderer {r0['reference_frames_per_s']:,.0f} frames/s vs "
+            f"column caster {r0['fast_frames_per_s_same_batch']:,.0f} frames/s "
+            f"({r0['fast_frames_per_s_same_batch'] / r0['reference_frames_per_s']:.1f}x).",
+        ]
+    (out / f"sim_{tag}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,222 @@
+"""MJX-EVT environment: pure ``reset(key) -> State`` and ``step(State, action) -> State``.
+
+    env = make_env(EnvConfig(split="DT", num_views=4, image_size=64))
+    state = jax.jit(env.reset)(key)
+    state = jax.jit(env.step)(state, action)        # action: body-frame (vx, vy, wz), clipped
+    jax.vmap(env.step)(states, actions)             # many worlds
+
+A world is a procedural apartment (`scene`), walking humans (`humans`, the target in slot 0), and the
+robot in MJX (`physics`). Each step: the command is clipped (`robot.clip_command`), the robot moves for 0.1 s
+under MJX contacts, the humans walk, the cameras render (`camera.render`), and the Polar-CoT label and the
+EVT-Bench metrics are updated.
+
+`State` fields:
+  obs          uint8 [N, H, W, 3] the camera views (what a policy may look at, with `instruction`).
+  instruction  int32 [16] word ids of the instruction (`trackvla_jax.tokenizer.WordTokenizer`).
+  done         bool [] the episode is over (collision, lost, route finished or time limit).
+  metrics      `metrics.Tracker`: running episode statistics; `metrics.record` gives SR/TR/CR.
+  info         dict of PRIVILEGED data that policies must not read (the expert and the data generator do):
+               robot_pose [3], target_pose [3] (world), target_rel [2] (bearing rad, distance m, robot
+               frame), target_pixels int32 [N] per view, front_frac [], label int32 [] (Polar-CoT token),
+               label_valid bool [], contact bool [] (robot touching static geometry), seg int32 [N, H, W].
+  sim          the simulator's own state (scene, humans, MJX data, episode facts).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from mujoco import mjx
+
+from trackvla_jax.polar_cot import PolarCoTConfig, encode, wrap_angle
+from trackvla_jax.sim import camera, metrics, physics, tasks
+from trackvla_jax.sim import humans as hu
+from trackvla_jax.sim.robot import RobotConfig, clip_command
+from trackvla_jax.sim.scene import Scene, SceneConfig, generate_scene
+
+__all__ = ["LABEL_PIXEL_FRAC", "Env", "EnvConfig", "SimState", "State", "make_env"]
+
+# Paper: a target with fewer than 2,500 mask pixels over all views at 640x480 is <invalid>.
+LABEL_PIXEL_FRAC = 2500.0 / (640 * 480)
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvConfig:
+    """Everything static about a batch of worlds (hashable)."""
+
+    split: str = "STT"
+    num_views: int = 1
+    image_size: int = 64
+    hfov: float = math.pi / 2
+    camera_height: float = 0.7
+    protocol: str = "evt-bench"  # or "unrealcv"
+    max_humans: int = 8
+    min_others: int = 1
+    k_nearest: int = 8
+    label_pixel_frac: float = LABEL_PIXEL_FRAC
+    scene: SceneConfig = SceneConfig()
+    robot: RobotConfig = RobotConfig()
+    polar: PolarCoTConfig = PolarCoTConfig()
+
+    def __post_init__(self):
+        if self.split not in tasks.SPLITS:
+            raise ValueError(f"split: expected one of {tasks.SPLITS}, got {self.split!r}")
+        if self.protocol not in ("evt-bench", "unrealcv"):
+            raise ValueError(f"protocol: expected 'evt-bench' or 'unrealcv', got {self.protocol!r}")
+        self.camera  # validates num_views / image_size / hfov / height  # noqa: B018
+
+    @property
+    def eval_protocol(self) -> metrics.Protocol:
+        return metrics.EVT_BENCH if self.protocol == "evt-bench" else metrics.UNREALCV
+
+    @property
+    def camera(self) -> camera.CameraConfig:
+        return camera.CameraConfig(
+            num_views=self.num_views,
+            image_size=self.image_size,
+            hfov=self.hfov,
+            height=self.camera_height,
+            k_nearest=self.k_nearest,
+        )
+
+    @property
+    def task(self) -> tasks.TaskConfig:
+        return tasks.TaskConfig(
+            split=self.split,
+            max_humans=self.max_humans,
+            min_others=self.min_others,
+            max_steps=self.eval_protocol.max_steps,
+            dt=self.robot.control_dt,
+        )
+
+    @property
+    def physics(self) -> physics.PhysicsConfig:
+        return physics.PhysicsConfig(
+            num_static=self.scene.num_prisms, max_humans=self.max_humans, control_dt=self.robot.control_dt
+        )
+
+
+@struct.dataclass
+class SimState:
+    scene: Scene
+    humans: hu.Humans
+    data: mjx.Data
+    reference_len: jax.Array
+    lookalikes: jax.Array
+    tailgater: jax.Array
+    t: jax.Array
+
+
+@struct.dataclass
+class State:
+    obs: jax.Array
+    instruction: jax.Array
+    done: jax.Array
+    metrics: metrics.Tracker
+    info: dict
+    sim: SimState
+
+
+class Env:
+    """A pure environment over one static `EnvConfig` (build with `make_env`)."""
+
+    def __init__(self, cfg: EnvConfig):
+        self.cfg = cfg
+        self.world = physics.build_template(cfg.physics)
+        self._cam = cfg.camera
+        self._task = cfg.task
+        self._protocol = cfg.eval_protocol
+
+    # -- observation --------------------------------------------------------------------------------
+    def observe(self, sim: SimState):
+        """(rgb [N, H, W, 3], info) of a simulator state: render the cameras and compute the labels."""
+        cfg = self.cfg
+        pose = physics.robot_pose(sim.data)
+        parts = hu.human_prisms(sim.humans)
+        rgb, seg, _ = camera.render(sim.scene, parts, pose, self._cam)
+        n_px = cfg.image_size * cfg.image_size
+        target_px = jnp.sum(seg == 1, axis=(1, 2)).astype(jnp.int32)
+        txy = sim.humans.xy[0]
+        d = txy - pose[:2]
+        dist = jnp.linalg.norm(d)
+        bearing = wrap_angle(jnp.arctan2(d[1], d[0]) - pose[2])
+        visible = jnp.sum(target_px) >= cfg.label_pixel_frac * n_px
+        valid = visible & (dist <= cfg.polar.max_dist)
+        contact = jnp.any(sim.data._impl.contact.dist < 0)
+        info = {
+            "robot_pose": pose,
+            "target_pose": jnp.stack([txy[0], txy[1], sim.humans.yaw[0]]),
+            "target_rel": jnp.stack([bearing, dist]),
+            "target_pixels": target_px,
+            "front_frac": target_px[0].astype(jnp.float32) / n_px,
+            "label": encode(cfg.polar, bearing, dist, valid),
+            "label_valid": valid,
+            "contact": contact,
+            "seg": seg,
+        }
+        return rgb, info
+
+    # -- API ----------------------------------------------------------------------------------------
+    def reset(self, key) -> State:
+        """A new episode: scene, humans, robot pose and instruction drawn from ``key`` (deterministic)."""
+        k_scene, k_task = jax.random.split(key)
+        scene = generate_scene(k_scene, self.cfg.scene)
+        ep = tasks.sample_episode(k_task, scene, self._task)
+        model = physics.world_model(self.world, scene.prisms)
+        data = physics.init_data(self.world, model, ep.robot_pose)
+        sim = SimState(
+            scene=scene,
+            humans=ep.humans,
+            data=data,
+            reference_len=ep.reference_len,
+            lookalikes=ep.lookalikes,
+            tailgater=ep.tailgater,
+            t=jnp.zeros((), jnp.int32),
+        )
+        obs, info = self.observe(sim)
+        return State(
+            obs=obs,
+            instruction=ep.instruction,
+            done=jnp.zeros((), bool),
+            metrics=metrics.init(ep.reference_len),
+            info=info,
+            sim=sim,
+        )
+
+    def step(self, state: State, action) -> State:
+        """Advance one 0.1 s control step with body-frame ``action`` (vx, vy, wz) [3].
+
+        Out-of-range commands are clipped (`robot.clip_command`); a finished episode stays as it is.
+        """
+        if tuple(jnp.shape(action)) != (3,):
+            raise ValueError(
+                f"action: expected shape (3,) = (vx, vy, wz) for one world (vmap for batches), "
+                f"got {tuple(jnp.shape(action))}"
+            )
+        command = clip_command(self.cfg.robot, action)
+        sim = state.sim
+        model = physics.world_model(self.world, sim.scene.prisms)
+        parts = hu.human_prisms(sim.humans)
+        model, data = physics.set_humans(self.world, model, sim.data, sim.humans, parts)
+        data = physics.step_robot(self.world, model, data, command)
+        humans = hu.step_humans(sim.humans, self.cfg.robot.control_dt)
+        new_sim = sim.replace(humans=humans, data=data, t=sim.t + 1)
+        obs, info = self.observe(new_sim)
+        tracker = metrics.update(self._protocol, state.metrics, info["target_rel"][1], info["front_frac"])
+        new = State(
+            obs=obs, instruction=state.instruction, done=tracker.done, metrics=tracker, info=info, sim=new_sim
+        )
+        # a finished episode is frozen
+        return jax.tree.map(lambda old, n: jnp.where(state.done, old, n), state, new)
+
+
+def make_env(cfg: EnvConfig | None = None) -> Env:
+    """Build the environment for ``cfg`` (compiles the MJX template once)."""
+    cfg = EnvConfig() if cfg is None else cfg
+    if not isinstance(cfg, EnvConfig):
+        raise ValueError(f"cfg: expected an EnvConfig, got {type(cfg).__name__}")
+    return Env(cfg)

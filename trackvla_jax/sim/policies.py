@@ -1,0 +1,218 @@
+"""Reference policies of MJX-EVT: the privileged expert, an image-only baseline, random and stationary.
+
+A policy is a pair of pure functions over one world (vmap them for batches):
+
+    carry = policy.init(state)                      # at the start of every episode
+    carry, action = policy.act(carry, state, key)   # action: body-frame (vx, vy, wz)
+
+Only `expert` reads privileged data (`state.sim`, `state.info`); `color_servo` sees what a learned policy
+sees: `state.obs` and `state.instruction`.
+
+* `expert`: follows the target's own (collision-free) route and keeps `gap` metres of it behind the target,
+  facing the target, sidestepping other humans. It is the upper-bound row and the data generator.
+* `color_servo`: the analogue of the paper's IBVS row. It masks front-camera pixels whose chromaticity matches
+  the instruction's shirt colour (pants colour when the shirt is white, black or gray), servos the mask
+  centroid's bearing to 0 and its apparent height to the height of a person at 2 m, and turns towards the
+  side it last saw the target when the mask is empty.
+* `random`: uniform commands within the limits. `stationary`: zeros.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from trackvla_jax.polar_cot import wrap_angle
+from trackvla_jax.sim import humans as hu
+from trackvla_jax.sim.robot import RobotConfig
+from trackvla_jax.tokenizer import COLOR_NAMES, WordTokenizer
+
+__all__ = ["POLICIES", "Policy", "color_servo", "expert", "random_policy", "stationary"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Policy:
+    name: str
+    init: Callable
+    act: Callable
+    privileged: bool = False
+
+
+def _world_to_body(yaw, v):
+    c, s = jnp.cos(yaw), jnp.sin(yaw)
+    return jnp.stack([c * v[0] + s * v[1], -s * v[0] + c * v[1]])
+
+
+def expert(
+    robot: RobotConfig | None = None,
+    gap: float = 2.0,
+    lookahead: float = 0.45,
+    k_pos: float = 1.6,
+    k_yaw: float = 2.5,
+    avoid_radius: float = 0.9,
+) -> Policy:
+    """The privileged route-following expert (carry: the robot's progress along the target's route, m)."""
+    robot = robot or RobotConfig()
+
+    def init(state):
+        return jnp.zeros((), jnp.float32)
+
+    def act(progress, state, key):
+        del key
+        h = state.sim.humans
+        route, cum = h.route[0], h.cum[0]
+        pose = state.info["robot_pose"]
+        xy, yaw = pose[:2], pose[2]
+        s_t = h.s[0]
+        to_t = h.xy[0] - xy
+        dist_t = jnp.linalg.norm(to_t)
+        walking = s_t < cum[-1]
+        seen = state.info["target_pixels"][0] > 0
+        # keep `gap` of route behind a walking target; close in to 1.5 m when it stops or hides round a corner
+        want_gap = jnp.where(walking & seen, gap, 1.5)
+        s_goal = jnp.maximum(s_t - want_gap, 0.0)
+        # the robot's progress: nearest route vertex not behind the last progress and not past the target
+        d2 = jnp.sum(jnp.square(route - xy), -1)
+        ok = (cum >= progress - 0.5) & (cum <= s_t)
+        nearest = jnp.argmin(jnp.where(ok, d2, jnp.inf))
+        progress = jnp.maximum(progress, jnp.minimum(cum[nearest], s_goal))
+        # the farthest of a few lookaheads that the robot can drive to in a straight line (no corner cutting)
+        grid = hu.plan_grid(state.sim.scene)
+        # (first: straight to the goal point itself when nothing is in between: shortcuts after sidesteps)
+        looks = jnp.array([jnp.inf, lookahead, 0.6 * lookahead, 0.3 * lookahead])
+        cands = jnp.minimum(progress + looks, s_goal)
+        pts = jax.vmap(lambda c: hu.route_position(route, cum, c))(cands)
+        clear = jax.vmap(lambda p: hu.segment_clear(grid, xy, p, skip=0.3))(pts)
+        pick = jnp.argmax(clear)  # the first clear one; else creep along the route with the shortest
+        carrot_s = jnp.where(jnp.any(clear), cands[pick], cands[-1])
+        carrot = hu.route_position(route, cum, carrot_s)
+        ahead = hu.route_position(route, cum, carrot_s + 0.3) - carrot
+        speed_ff = h.speed[0, jnp.minimum(h.t, h.speed.shape[1] - 1)]
+        ff = jnp.where(walking & (s_t > want_gap), speed_ff, 0.0) * ahead / (jnp.linalg.norm(ahead) + 1e-6)
+        # advance only while farther than the wanted distance (the robot may start off the route, near it)
+        advance = jnp.clip((dist_t - (want_gap - 0.4)) / 0.4, 0.0, 1.0)
+        v = advance * (k_pos * (carrot - xy) + ff)
+        # the target walks towards the robot: step off its path, sideways, and back off
+        t_vel = hu.route_position(route, cum, s_t + 0.4) - h.xy[0]
+        t_dir = t_vel / (jnp.linalg.norm(t_vel) + 1e-6)
+        coming = (jnp.dot(-to_t, t_dir) > 0) & walking & (dist_t < 2.0)
+        lateral = -to_t - jnp.dot(-to_t, t_dir) * t_dir
+        side = jnp.where(
+            jnp.linalg.norm(lateral) > 1e-3,
+            lateral / (jnp.linalg.norm(lateral) + 1e-6),
+            jnp.stack([-t_dir[1], t_dir[0]]),
+        )
+        v = v + jnp.where(coming, 1.0, 0.0) * side
+        v = v - jnp.where(dist_t < 1.3, (1.3 - dist_t) * 2.5, 0.0) * to_t / (dist_t + 1e-6)
+        # sidestep other humans
+        rel = xy[None] - h.xy[1:]
+        dist = jnp.linalg.norm(rel, axis=-1)
+        push = jnp.where(h.active[1:] & (dist < avoid_radius), (avoid_radius - dist) / (dist + 1e-6), 0.0)
+        push = 1.5 * jnp.sum(push[:, None] * rel, 0)
+        # mostly sideways to the way the robot wants to go, so it slips past instead of stopping
+        heading = v / (jnp.linalg.norm(v) + 1e-6)
+        v = v + push - 0.7 * jnp.minimum(jnp.dot(push, heading), 0.0) * heading
+        bearing = wrap_angle(jnp.arctan2(to_t[1], to_t[0]) - yaw)
+        # a target almost straight behind: always turn counter-clockwise (no flip-flop across +-pi)
+        wz = jnp.where(jnp.abs(bearing) > 2.6, robot.max_wz, k_yaw * bearing)
+        cmd = jnp.concatenate([_world_to_body(yaw, v), wz[None]])
+        return progress, cmd
+
+    return Policy("expert", init, act, privileged=True)
+
+
+_TOK = WordTokenizer()
+_COLOR_WORD_IDS = np.array([_TOK.id(c) for c in COLOR_NAMES], np.int32)
+_ACHROMATIC = np.array([c in ("white", "black", "gray") for c in COLOR_NAMES])
+
+
+def color_servo(
+    robot: RobotConfig | None = None,
+    hfov: float = math.pi / 2,
+    height_2m_frac: float = 0.42,
+    k_yaw: float = 2.0,
+    k_dist: float = 1.2,
+    tol: float = 0.06,
+) -> Policy:
+    """Image-only colour-mask servoing (carry: (last seen bearing, frames since seen))."""
+    robot = robot or RobotConfig()
+    palette = jnp.asarray(hu.COLORS_RGB)
+    chroma = palette / jnp.sum(palette, -1, keepdims=True)
+
+    def init(state):
+        return (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+
+    def act(carry, state, key):
+        del key
+        last_bearing, unseen = carry
+        ins = state.instruction
+        # colour words in order of appearance: shirt first, then pants
+        is_color = jnp.any(ins[:, None] == jnp.asarray(_COLOR_WORD_IDS)[None], -1)
+        color_idx = jnp.argmax(ins[:, None] == jnp.asarray(_COLOR_WORD_IDS)[None], -1)
+        order = jnp.cumsum(is_color) * is_color
+        shirt = jnp.sum(jnp.where(order == 1, color_idx, 0))
+        pants = jnp.sum(jnp.where(order == 2, color_idx, 0))
+        has_colors = jnp.sum(is_color) >= 2
+        pick = jnp.where(jnp.asarray(_ACHROMATIC)[shirt] & ~jnp.asarray(_ACHROMATIC)[pants], pants, shirt)
+        img = state.obs[0].astype(jnp.float32) / 255.0  # front view [H, W, 3]
+        bright = jnp.sum(img, -1, keepdims=True)
+        c = img / jnp.maximum(bright, 1e-3)
+        want = chroma[pick]
+        lum = jnp.sum(palette[pick])
+        achrom = jnp.asarray(_ACHROMATIC)[pick]
+        # chromatic colours: match chromaticity; achromatic ones: match brightness of a grey-ish pixel
+        match_c = jnp.linalg.norm(c - want, axis=-1) < tol
+        greyish = jnp.linalg.norm(c - 1.0 / 3.0, axis=-1) < 0.03
+        match_a = greyish & (jnp.abs(bright[..., 0] - lum) < 0.25)
+        mask = jnp.where(achrom, match_a, match_c) & has_colors
+        n = jnp.sum(mask)
+        hgt, wid = mask.shape
+        cols = jnp.arange(wid, dtype=jnp.float32)
+        cx = jnp.sum(mask * cols[None]) / jnp.maximum(n, 1)
+        u = 1.0 - (cx + 0.5) * 2.0 / wid
+        bearing = jnp.arctan(u * math.tan(hfov / 2))
+        row_any = jnp.any(mask, axis=1)
+        top = jnp.argmax(row_any)
+        bottom = hgt - 1 - jnp.argmax(row_any[::-1])
+        span = (bottom - top + 1).astype(jnp.float32) / hgt
+        # the mask covers the shirt (~35% of a person) or the pants (~47%): scale to the person's height
+        person = span / jnp.where(pick == pants, 0.47, 0.35) * 0.9
+        seen = n >= 4
+        dist_err = jnp.clip(height_2m_frac / jnp.maximum(person, 1e-3) - 1.0, -1.0, 1.0)
+        vx = jnp.where(seen, k_dist * dist_err * 2.0, 0.0)
+        wz = jnp.where(seen, k_yaw * bearing, jnp.where(last_bearing >= 0, 1.0, -1.0) * 0.9)
+        new_carry = (jnp.where(seen, bearing, last_bearing), jnp.where(seen, 0, unseen + 1))
+        return new_carry, jnp.stack([vx, jnp.zeros(()), wz])
+
+    return Policy("color_servo", init, act)
+
+
+def random_policy(robot: RobotConfig | None = None) -> Policy:
+    robot = robot or RobotConfig()
+    lim = jnp.asarray(robot.limits)
+
+    def init(state):
+        return jnp.zeros(())
+
+    def act(carry, state, key):
+        return carry, jax.random.uniform(key, (3,), minval=-lim, maxval=lim)
+
+    return Policy("random", init, act)
+
+
+def stationary() -> Policy:
+    def init(state):
+        return jnp.zeros(())
+
+    def act(carry, state, key):
+        return carry, jnp.zeros((3,))
+
+    return Policy("stationary", init, act)
+
+
+POLICIES = {"expert": expert, "color_servo": color_servo, "random": random_policy, "stationary": stationary}

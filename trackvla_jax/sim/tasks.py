@@ -1,0 +1,341 @@
+"""Episode sampling for the three splits of MJX-EVT (DESIGN.md §6; EVT-Bench's STT / DT / AT).
+
+* ``STT`` (single-target tracking): 1-7 other humans whose shirt AND pants both differ from the target's.
+* ``DT`` (distracted tracking): 1-2 look-alikes that differ from the target in exactly one attribute
+  (shirt, pants, hat or height), the rest random. Look-alikes are timed to be where the memory matters:
+  a *crosser* waits beside the target's route and walks across it just ahead of the target, and a
+  *tailgater* steps onto the route right behind the target and walks it for several metres, between the
+  robot and the target, hiding the target for many steps (longer than the 32-frame history window)
+  before it turns off to its own goal.
+* ``AT`` (ambiguity tracking): the same crowd as DT, but the instruction only says "follow the person in
+  front of you": the target is the one in front of the robot at the start, nobody else starts there.
+
+The instruction is generated from the target's attributes with the word-level tokenizer
+(`trackvla_jax.tokenizer`), as static-length ids, inside jit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from trackvla_jax.sim import humans as hu
+from trackvla_jax.sim.scene import Scene
+from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, WordTokenizer
+
+__all__ = [
+    "INSTRUCTION_LEN",
+    "SPLITS",
+    "Episode",
+    "TaskConfig",
+    "instruction_ids",
+    "instruction_text",
+    "sample_episode",
+]
+
+SPLITS = ("STT", "DT", "AT")
+INSTRUCTION_LEN = 16
+_TOK = WordTokenizer()
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """Static parameters of episode sampling (metres, seconds, steps)."""
+
+    split: str = "STT"
+    max_humans: int = 8  # target + up to 7 others
+    min_others: int = 1
+    max_goals: int = 3
+    human_speed: float = 0.7  # v: per-step speed drawn in [v/3, 1.2 v]
+    wait_steps: tuple[int, int] = (5, 15)
+    start_dist: tuple[float, float] = (1.5, 3.0)
+    max_steps: int = 300
+    dt: float = 0.1
+    points_per_leg: int = 96
+    tailgate_prob: float = 0.7  # DT/AT: chance of a tailgating look-alike
+    tailgate_len: float = 6.0  # metres walked right behind the target
+
+    def __post_init__(self):
+        if self.split not in SPLITS:
+            raise ValueError(f"split: expected one of {SPLITS}, got {self.split!r}")
+        if not 2 <= self.max_humans <= 8:
+            raise ValueError(f"max_humans: expected 2..8 (target + 1-7 others), got {self.max_humans}")
+        if not 1 <= self.min_others <= self.max_humans - 1:
+            raise ValueError(f"min_others: expected 1..{self.max_humans - 1}, got {self.min_others}")
+        if not 1 <= self.max_goals <= 3:
+            raise ValueError(f"max_goals: expected 1..3, got {self.max_goals}")
+        lo, hi = self.start_dist
+        if not 0.6 < lo <= hi:
+            raise ValueError(f"start_dist: expected 0.6 < low <= high metres, got {self.start_dist}")
+
+
+@struct.dataclass
+class Episode:
+    """What `sample_episode` draws for one world."""
+
+    humans: hu.Humans
+    robot_pose: jax.Array  # float32 [3] (x, y, yaw): behind the target, facing it
+    instruction: jax.Array  # int32 [INSTRUCTION_LEN] word ids, right-padded with <pad>
+    reference_len: jax.Array  # int32 []: steps of the target's route (walk + wait), capped at max_steps
+    lookalikes: jax.Array  # int32 []: humans differing from the target in one attribute
+    tailgater: jax.Array  # bool []: a look-alike walks right behind the target for a while
+
+
+# ----------------------------------------------------------------------------------------------------
+# Instructions
+
+
+def _w(word: str) -> int:
+    return _TOK.id(word)
+
+
+_COLOR_IDS = np.array([_w(c) for c in COLOR_NAMES], np.int32)
+_AMBIGUOUS = _TOK.encode("follow the person in front of you", INSTRUCTION_LEN)[0]
+
+
+def instruction_ids(app: hu.Appearance, index: int = 0, ambiguous=False) -> jax.Array:
+    """int32 [INSTRUCTION_LEN]: "follow the {tall|short} person in the {c} shirt and {c} pants
+    {with a {c} hat | without a hat}" for human ``index``, or the ambiguous AT sentence."""
+    colors = jnp.asarray(_COLOR_IDS)
+    height = jnp.where(app.tall[index], _w("tall"), _w("short"))
+    has_hat = app.hat[index] >= 0
+    words = [
+        _w("follow"), _w("the"), height, _w("person"), _w("in"), _w("the"), colors[app.shirt[index]],
+        _w("shirt"), _w("and"), colors[app.pants[index]], _w("pants"),
+        jnp.where(has_hat, _w("with"), _w("without")), _w("a"),
+        jnp.where(has_hat, colors[jnp.maximum(app.hat[index], 0)], _w("hat")),
+        jnp.where(has_hat, _w("hat"), PAD_ID), PAD_ID,
+    ]  # fmt: skip
+    ids = jnp.stack([jnp.asarray(x, jnp.int32) for x in words])
+    return jnp.where(jnp.asarray(ambiguous), jnp.asarray(_AMBIGUOUS), ids)
+
+
+def instruction_text(ids) -> str:
+    return _TOK.decode(ids)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Appearance
+
+
+def _random_appearance(key, n: int) -> hu.Appearance:
+    ks = jax.random.split(key, 6)
+    shirt = jax.random.choice(ks[0], jnp.asarray(hu.SHIRT_COLORS), (n,))
+    pants = jax.random.choice(ks[1], jnp.asarray(hu.PANTS_COLORS), (n,))
+    hat_color = jax.random.choice(ks[2], jnp.asarray(hu.HAT_COLORS), (n,))
+    hat = jnp.where(jax.random.uniform(ks[3], (n,)) < 0.35, hat_color, -1)
+    tall = jax.random.uniform(ks[4], (n,)) < 0.5
+    u = jax.random.uniform(ks[5], (n, 2))
+    height = jnp.where(
+        tall,
+        hu.TALL_HEIGHT[0] + u[:, 0] * (hu.TALL_HEIGHT[1] - hu.TALL_HEIGHT[0]),
+        hu.SHORT_HEIGHT[0] + u[:, 0] * (hu.SHORT_HEIGHT[1] - hu.SHORT_HEIGHT[0]),
+    )
+    tone = u[:, 1:2]
+    skin = (1 - tone) * jnp.array([0.93, 0.76, 0.62]) + tone * jnp.array([0.42, 0.28, 0.18])
+    return hu.Appearance(shirt=shirt, pants=pants, hat=hat, tall=tall, height=height, skin=skin)
+
+
+def _resample_until(key, value, bad, choices):
+    """Replace entries of ``value`` where ``bad(value)`` by draws from ``choices`` (8 vectorised tries)."""
+    for k in jax.random.split(key, 8):
+        draw = jax.random.choice(k, jnp.asarray(choices), value.shape)
+        value = jnp.where(bad(value), draw, value)
+    return value
+
+
+def _split_appearance(key, cfg: TaskConfig, lookalike: jax.Array) -> hu.Appearance:
+    """Target in slot 0; ``lookalike`` bool [H] marks humans that differ in exactly one attribute."""
+    n = cfg.max_humans
+    k_base, k_attr, k_fix, k_fix2, k_one = jax.random.split(key, 5)
+    app = _random_appearance(k_base, n)
+    t_shirt, t_pants, t_hat, t_tall = app.shirt[0], app.pants[0], app.hat[0], app.tall[0]
+    others = jnp.arange(n) > 0
+    # everybody who is not a look-alike differs clearly: both shirt and pants differ from the target's
+    clear = others & ~lookalike
+    shirt = _resample_until(k_fix, app.shirt, lambda s: clear & (s == t_shirt), hu.SHIRT_COLORS)
+    pants = _resample_until(k_fix2, app.pants, lambda p: clear & (p == t_pants), hu.PANTS_COLORS)
+    # look-alikes copy the target and change one attribute
+    which = jax.random.randint(k_attr, (n,), 0, 4)
+    alt_shirt = _resample_until(k_one, jnp.full((n,), t_shirt), lambda s: s == t_shirt, hu.SHIRT_COLORS)
+    alt_pants = _resample_until(k_one, jnp.full((n,), t_pants), lambda p: p == t_pants, hu.PANTS_COLORS)
+    alt_hat = jnp.where(t_hat >= 0, -1, jnp.asarray(hu.HAT_COLORS)[jnp.arange(n) % len(hu.HAT_COLORS)])
+    la = lookalike & others
+    shirt = jnp.where(la, jnp.where(which == 0, alt_shirt, t_shirt), shirt)
+    pants = jnp.where(la, jnp.where(which == 1, alt_pants, t_pants), pants)
+    hat = jnp.where(la, jnp.where(which == 2, alt_hat, t_hat), app.hat)
+    tall = jnp.where(la, jnp.where(which == 3, ~t_tall, t_tall), app.tall)
+    u = jax.random.uniform(k_one, (n,))
+    height = jnp.where(
+        la & (which == 3),
+        jnp.where(tall, hu.TALL_HEIGHT[0] + u * 0.14, hu.SHORT_HEIGHT[0] + u * 0.12),
+        jnp.where(la, app.height[0] + 0.02 * (u - 0.5), app.height),
+    )
+    return app.replace(shirt=shirt, pants=pants, hat=hat, tall=tall, height=height)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Placement
+
+
+def _nearest_spawn(grid: hu.PlanGrid, xy, avoid=None):
+    """World centre of the spawn cell nearest to ``xy`` [2] (optionally excluding cells where avoid)."""
+    h, w = grid.spawn.shape
+    rc = jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1)
+    centres = grid.to_world(rc)
+    d = jnp.sum(jnp.square(centres - xy), -1)
+    ok = grid.spawn if avoid is None else grid.spawn & ~avoid
+    flat = jnp.argmin(jnp.where(ok, d, jnp.inf))
+    return centres.reshape(-1, 2)[flat]
+
+
+def _robot_start(key, grid: hu.PlanGrid, route, cum, heading, cfg: TaskConfig):
+    """The robot's start pose: a spawn cell 1.5-3 m from the target with a clear line of sight, preferably
+    within 60 deg of straight behind it, facing the target. Every spawn cell is scored, so a pose on the
+    walkable grid is always found (the nearest spawn cell with a line of sight if none is in range)."""
+    target_xy = route[0]
+    h, w = grid.spawn.shape
+    centres = grid.to_world(jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1))
+    rel = centres - target_xy
+    dist = jnp.linalg.norm(rel, axis=-1)
+    off = jnp.mod(jnp.arctan2(rel[..., 1], rel[..., 0]) - heading - math.pi + math.pi, 2 * math.pi) - math.pi
+    in_ring = (dist >= cfg.start_dist[0]) & (dist <= cfg.start_dist[1])
+    behind = jnp.abs(off) <= math.pi / 3
+    clear = jax.vmap(jax.vmap(lambda c: hu.segment_clear(grid, c, target_xy)))(centres)
+    u = jax.random.uniform(key, (h, w))
+    # not in the target's way: away from where its route runs in the first metres
+    way = jax.vmap(lambda sv: hu.route_position(route, cum, sv))(jnp.linspace(0.6, 5.0, 12))
+    in_way = jnp.min(jnp.linalg.norm(centres[:, :, None] - way[None, None], axis=-1), axis=-1) < 0.9
+    score = 8.0 * in_ring + 4.0 * clear + 3.0 * ~in_way + 2.0 * behind + u - 0.05 * jnp.abs(dist - 2.0)
+    score = jnp.where(grid.spawn & (dist >= 0.8), score, -jnp.inf)
+    flat = jnp.argmax(score)
+    xy = centres.reshape(-1, 2)[flat]
+    d = target_xy - xy
+    return jnp.stack([xy[0], xy[1], jnp.arctan2(d[1], d[0])])
+
+
+def _route_heading(route, cum):
+    p = hu.route_position(route, cum, 0.6)
+    d = p - route[0]
+    return jnp.arctan2(d[1], d[0])
+
+
+def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
+    """Draw one episode of split ``cfg.split`` in ``scene`` (pure; vmap over worlds with their scenes)."""
+    grid = hu.plan_grid(scene)
+    n, g = cfg.max_humans, cfg.max_goals
+    keys = iter(jax.random.split(key, 32))
+    split = cfg.split
+    distracted = split in ("DT", "AT")
+
+    # --- target route -------------------------------------------------------------------------------
+    start = grid.to_world(hu.sample_free_cell(next(keys), grid.spawn))
+    n_goals = jax.random.randint(next(keys), (), 1, g + 1)
+    # goals at least 3 m from the previous point, where possible
+    h, w = grid.spawn.shape
+    centres = grid.to_world(jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1))
+    goal_list, prev = [], start
+    for _ in range(g):
+        far = jnp.linalg.norm(centres - prev, axis=-1) > 3.0
+        mask = jnp.where(jnp.any(grid.spawn & far), grid.spawn & far, grid.spawn)
+        prev = grid.to_world(hu.sample_free_cell(next(keys), mask))
+        goal_list.append(prev)
+    route0, cum0 = hu.plan_route(grid, start, jnp.stack(goal_list), n_goals, cfg.points_per_leg)
+    heading0 = _route_heading(route0, cum0)
+    robot = _robot_start(next(keys), grid, route0, cum0, heading0, cfg)
+
+    # --- who is who ----------------------------------------------------------------------------------
+    n_others = jax.random.randint(next(keys), (), cfg.min_others, n)
+    active = jnp.arange(n) <= n_others
+    n_look = jnp.where(distracted, jax.random.randint(next(keys), (), 1, 3), 0)
+    lookalike = (jnp.arange(n) >= 1) & (jnp.arange(n) <= n_look) & active
+    tailgater = distracted & (n_others >= 2) & (jax.random.uniform(next(keys)) < cfg.tailgate_prob)
+    # slot 1 crosses the target's path, slot 2 (when tailgating) walks right behind it
+    lookalike = lookalike | ((jnp.arange(n) == 2) & tailgater)
+    app = _split_appearance(next(keys), cfg, lookalike)
+
+    # --- other humans' routes -------------------------------------------------------------------------
+    length0 = cum0[-1]
+    robot_xy = robot[:2]
+    rel = centres - robot_xy
+    bearing = jnp.arctan2(rel[..., 1], rel[..., 0]) - robot[2]
+    bearing = jnp.mod(bearing + math.pi, 2 * math.pi) - math.pi
+    dist_r = jnp.linalg.norm(rel, axis=-1)
+    near_target = jnp.linalg.norm(centres - start, axis=-1) < 1.2
+    in_front = (jnp.abs(bearing) < math.radians(60)) & (dist_r < 6.0)
+    # nobody else starts on top of the target or (in AT) in front of the robot
+    avoid = near_target | (in_front if split == "AT" else jnp.zeros_like(near_target))
+    other_spawn = jnp.where(jnp.any(grid.spawn & ~avoid), grid.spawn & ~avoid, grid.spawn)
+
+    def other_plan(k, slot):
+        """(start [2], goals [g, 2], num_goals, trigger) of the human in ``slot``."""
+        k1, k2, k3, k4 = jax.random.split(k, 4)
+        o_start = grid.to_world(hu.sample_free_cell(k1, other_spawn))
+        o_goals = jax.vmap(lambda kk: grid.to_world(hu.sample_free_cell(kk, grid.spawn)))(
+            jax.random.split(k2, g)
+        )
+        o_n = jax.random.randint(k3, (), 1, g + 1)
+        trigger = jnp.float32(0.0)
+        if not distracted:
+            return o_start, o_goals, o_n, trigger
+        # slot 1: crosser -- waits 2.5 m to the side of a point 35-75% along the target's route and walks
+        # across to the other side once the target is 2 m before that point
+        frac = jax.random.uniform(k4, (), minval=0.35, maxval=0.75)
+        sk = frac * length0
+        p = hu.route_position(route0, cum0, sk)
+        d = hu.route_position(route0, cum0, sk + 0.5) - p
+        nrm = jnp.stack([-d[1], d[0]]) / (jnp.linalg.norm(d) + 1e-6)
+        c_start = _nearest_spawn(grid, p + 2.5 * nrm, avoid)
+        c_goals = jnp.broadcast_to(_nearest_spawn(grid, p - 2.5 * nrm), (g, 2))
+        # slot 2: tailgater -- steps onto the route at 25% of it, ~1 m behind the target (it starts when
+        # the target is 0.5 m before that point, 1.5 m away, at the target's own speeds), walks 6 m of it
+        s0 = 0.25 * length0
+        q0 = hu.route_position(route0, cum0, s0)
+        q1 = hu.route_position(route0, cum0, s0 + cfg.tailgate_len)
+        t_start = _nearest_spawn(grid, q0 + 1.5 * nrm, avoid)
+        t_goals = jnp.stack([q1] if g == 1 else [q0, q1, o_goals[0]][:g])
+        cross, tail = slot == 1, (slot == 2) & tailgater
+        pick = lambda a, b, c: jnp.where(cross, a, jnp.where(tail, b, c))
+        return (
+            pick(c_start, t_start, o_start),
+            pick(c_goals, t_goals, o_goals),
+            pick(1, g, o_n),
+            pick(jnp.maximum(sk - 2.0, 0.0), jnp.maximum(s0 - 0.5, 0.0), trigger),
+        )
+
+    o_start, o_goals, o_n, o_trig = jax.vmap(other_plan)(
+        jax.random.split(next(keys), n - 1), jnp.arange(1, n)
+    )
+    o_route, o_cum = jax.vmap(lambda a, b, c: hu.plan_route(grid, a, b, c, cfg.points_per_leg))(
+        o_start, o_goals, o_n
+    )
+    route = jnp.concatenate([route0[None], o_route])
+    cum = jnp.concatenate([cum0[None], o_cum])
+    trigger = jnp.concatenate([jnp.zeros((1,)), o_trig])
+
+    v = cfg.human_speed
+    speed = jax.random.uniform(next(keys), (n, cfg.max_steps), minval=v / 3, maxval=1.2 * v)
+    if distracted:  # the tailgater keeps the target's pace, so it stays right behind it
+        speed = speed.at[2].set(jnp.where(tailgater, speed[0], speed[2]))
+    wait = jax.random.randint(next(keys), (n,), cfg.wait_steps[0], cfg.wait_steps[1] + 1)
+    xy = route[:, 0]
+    heading = jax.vmap(_route_heading)(route, cum)
+    humans = hu.Humans(
+        appearance=app, active=active, route=route, cum=cum, speed=speed, wait=wait, trigger=trigger,
+        s=jnp.zeros((n,)), waited=jnp.zeros((n,), jnp.int32), xy=xy, yaw=heading,
+        phase=jax.random.uniform(next(keys), (n,), maxval=2 * math.pi), t=jnp.zeros((), jnp.int32),
+    )  # fmt: skip
+    ref = jnp.minimum(hu.reference_steps(cum0, speed[0], wait[0], cfg.dt), cfg.max_steps)
+    return Episode(
+        humans=humans,
+        robot_pose=robot,
+        instruction=instruction_ids(app, 0, ambiguous=split == "AT"),
+        reference_len=ref.astype(jnp.int32),
+        lookalikes=jnp.sum(lookalike).astype(jnp.int32),
+        tailgater=jnp.asarray(tailgater),
+    )
