@@ -62,11 +62,11 @@ def _template_xml(cfg: PhysicsConfig) -> str:
     for g in range(cfg.num_static):
         statics.append(
             f'<geom name="box_{g}" type="box" pos="0 0 {PARK_Z}" size="0.1 0.1 0.1" '
-            f'contype="1" conaffinity="1" material="m"/>'
+            f'contype="1" conaffinity="1" condim="1" material="m"/>'
         )
         statics.append(
             f'<geom name="cyl_{g}" type="cylinder" pos="0 0 {PARK_Z}" size="0.1 0.1" '
-            f'contype="1" conaffinity="1" material="m"/>'
+            f'contype="1" conaffinity="1" condim="1" material="m"/>'
         )
     humans = []
     for k in range(cfg.max_humans):

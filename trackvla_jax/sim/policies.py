@@ -73,8 +73,10 @@ def expert(
         dist_t = jnp.linalg.norm(to_t)
         walking = s_t < cum[-1]
         seen = state.info["target_pixels"][0] > 0
-        # keep `gap` of route behind a walking target; close in to 1.5 m when it stops or hides round a corner
-        want_gap = jnp.where(walking & seen, gap, 1.5)
+        well_seen = state.info["front_frac"] > 0.015
+        # keep `gap` of route behind a walking target; close in to 1.5 m when it stops or hides round a corner,
+        # and to 1.15 m when it has stopped where the robot cannot see it well (an occluder in between)
+        want_gap = jnp.where(walking & seen, gap, jnp.where(walking | well_seen, 1.5, 1.15))
         s_goal = jnp.maximum(s_t - want_gap, 0.0)
         # the robot's progress: nearest route vertex not behind the last progress and not past the target
         d2 = jnp.sum(jnp.square(route - xy), -1)
@@ -108,7 +110,11 @@ def expert(
             jnp.stack([-t_dir[1], t_dir[0]]),
         )
         v = v + jnp.where(coming, 1.0, 0.0) * side
-        v = v - jnp.where(dist_t < 1.3, (1.3 - dist_t) * 2.5, 0.0) * to_t / (dist_t + 1e-6)
+        too_close = jnp.where(walking | well_seen, 1.3, 1.05)
+        v = v - jnp.where(dist_t < too_close, (too_close - dist_t) * 2.5, 0.0) * to_t / (dist_t + 1e-6)
+        # stopped target still hidden from up close: look round the occluder by circling it slowly
+        circle = ~walking & ~well_seen & (dist_t < 1.6)
+        v = v + jnp.where(circle, 0.35, 0.0) * jnp.stack([-to_t[1], to_t[0]]) / (dist_t + 1e-6)
         # sidestep other humans
         rel = xy[None] - h.xy[1:]
         dist = jnp.linalg.norm(rel, axis=-1)
