@@ -5,7 +5,7 @@ sector is one token of a K-sized reasoning vocabulary, plus one ``<invalid>`` to
 or out of view". The model predicts one such token per step; its normalized entropy is the confidence
 that gates the Target Identification Memory (paper Eq. for C_{T-1}).
 
-Conventions (DESIGN.md §2):
+Conventions:
   * angle: bearing of the target in the robot frame, radians, 0 = straight ahead (+x), counter-clockwise
     (+y, to the left) positive, wrapped to [-pi, pi). Bin a covers [-pi + a*w, -pi + (a+1)*w), w = 2pi/A.
   * distance: metres, A linear bins over [min_dist, max_dist]; values outside are clamped to the end bins.

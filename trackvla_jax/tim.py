@@ -168,7 +168,7 @@ def candidate(
     view_yaws: jax.Array | None = None,
     hfov: float = math.pi / 2,
 ) -> jax.Array:
-    """The candidate feature f: the fine-grid strip at the predicted bearing (DESIGN.md §3).
+    """The candidate feature f: the fine-grid strip at the predicted bearing.
 
     Args:
       fine: [N_views, 8, 8, C] fine (8x8 pooled) features of the frame the reasoning token describes.

@@ -1,4 +1,4 @@
-"""Episode metrics of the tracking benchmark (DESIGN.md §6), as pure per-step updates.
+"""Episode metrics of the tracking benchmark MJX-EVT, as pure per-step updates.
 
 EVT-Bench protocol (mirrored from its public release; paper Table "Performance on EVT-Bench"):
   * following at a step: distance to the target <= 3 m and the target visible in the front camera, i.e.

@@ -1,4 +1,4 @@
-"""Procedural indoor scenes for MJX-EVT, built from vertical prisms (DESIGN.md §6).
+"""Procedural indoor scenes for MJX-EVT, built from vertical prisms.
 
 Every object of the world is a *vertical prism*: a 2-D footprint (a rectangle rotated about z, or a
 disc) extruded between two heights ``z0 < z1``. Walls and most furniture are boxes, round furniture

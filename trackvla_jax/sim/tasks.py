@@ -1,4 +1,4 @@
-"""Episode sampling for the three splits of MJX-EVT (DESIGN.md §6; EVT-Bench's STT / DT / AT).
+"""Episode sampling for the three splits of MJX-EVT (EVT-Bench's STT / DT / AT).
 
 * ``STT`` (single-target tracking): 1-7 other humans whose shirt AND pants both differ from the target's.
 * ``DT`` (distracted tracking): 1-2 look-alikes that differ from the target in exactly one attribute
