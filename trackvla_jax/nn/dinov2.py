@@ -32,7 +32,7 @@ __all__ = ["CONFIGS", "Dinov2", "Dinov2Config", "count_params", "from_pretrained
 
 
 @dataclasses.dataclass(frozen=True)
-class Dinov2Config:
+class Dinov2Config(vit.PatchGridConfig):
     """Sizes of a DINOv2 backbone. Defaults are those of transformers' ``Dinov2Config``.
 
     ``num_register_tokens`` > 0 and ``interpolate_antialias`` describe the with-registers variant;
@@ -58,25 +58,9 @@ class Dinov2Config:
     attn_impl: str = "xla"
 
     def __post_init__(self):
-        if self.hidden_size % self.num_attention_heads:
-            heads, dim = self.num_attention_heads, self.hidden_size
-            raise ValueError(f"num_attention_heads: {heads} does not divide hidden_size {dim}")
-        if self.image_size < self.patch_size:
-            raise ValueError(f"image_size: {self.image_size} is smaller than patch_size {self.patch_size}")
+        self._check_vit()
         if self.num_register_tokens < 0:
             raise ValueError(f"num_register_tokens: expected >= 0, got {self.num_register_tokens}")
-        vit.activation(self.hidden_act)
-        if self.attn_impl not in vit.ATTENTION_IMPLS:
-            raise ValueError(f"attn_impl: expected one of {vit.ATTENTION_IMPLS}, got {self.attn_impl!r}")
-
-    @property
-    def grid(self) -> int:
-        """Side of the native (square) patch grid."""
-        return self.image_size // self.patch_size
-
-    @property
-    def num_patches(self) -> int:
-        return self.grid * self.grid
 
     @property
     def ffn_hidden(self) -> int:

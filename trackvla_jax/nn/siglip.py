@@ -31,7 +31,7 @@ __all__ = ["CONFIGS", "SiglipOutput", "SiglipVision", "SiglipVisionConfig", "cou
 
 
 @dataclasses.dataclass(frozen=True)
-class SiglipVisionConfig:
+class SiglipVisionConfig(vit.PatchGridConfig):
     """Sizes of a SigLIP vision tower. Defaults are those of transformers' ``SiglipVisionConfig``.
 
     ``use_head`` is HF's ``vision_use_head`` (the attention-pooling head). ``attn_impl`` picks the attention
@@ -51,23 +51,7 @@ class SiglipVisionConfig:
     attn_impl: str = "xla"
 
     def __post_init__(self):
-        if self.hidden_size % self.num_attention_heads:
-            heads, dim = self.num_attention_heads, self.hidden_size
-            raise ValueError(f"num_attention_heads: {heads} does not divide hidden_size {dim}")
-        if self.image_size < self.patch_size:
-            raise ValueError(f"image_size: {self.image_size} is smaller than patch_size {self.patch_size}")
-        vit.activation(self.hidden_act)
-        if self.attn_impl not in vit.ATTENTION_IMPLS:
-            raise ValueError(f"attn_impl: expected one of {vit.ATTENTION_IMPLS}, got {self.attn_impl!r}")
-
-    @property
-    def grid(self) -> int:
-        """Side of the native (square) patch grid."""
-        return self.image_size // self.patch_size
-
-    @property
-    def num_patches(self) -> int:
-        return self.grid * self.grid
+        self._check_vit()
 
     @classmethod
     def from_hf_dict(cls, d: dict, **overrides) -> SiglipVisionConfig:

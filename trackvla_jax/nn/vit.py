@@ -424,3 +424,26 @@ def count_module_params(factory: Callable[[], nnx.Module]) -> int:
     module = nnx.eval_shape(factory)
     leaves = jax.tree_util.tree_leaves(nnx.state(module, nnx.Param))
     return int(sum(math.prod(leaf.shape) for leaf in leaves))
+
+
+class PatchGridConfig:
+    """Checks and derived sizes shared by the ViT configs (mixed into their frozen dataclasses)."""
+
+    def _check_vit(self) -> None:
+        if self.hidden_size % self.num_attention_heads:
+            heads, dim = self.num_attention_heads, self.hidden_size
+            raise ValueError(f"num_attention_heads: {heads} does not divide hidden_size {dim}")
+        if self.image_size < self.patch_size:
+            raise ValueError(f"image_size: {self.image_size} is smaller than patch_size {self.patch_size}")
+        activation(self.hidden_act)
+        if self.attn_impl not in ATTENTION_IMPLS:
+            raise ValueError(f"attn_impl: expected one of {ATTENTION_IMPLS}, got {self.attn_impl!r}")
+
+    @property
+    def grid(self) -> int:
+        """Side of the native (square) patch grid."""
+        return self.image_size // self.patch_size
+
+    @property
+    def num_patches(self) -> int:
+        return self.grid * self.grid
