@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -109,8 +110,8 @@ def main(argv=None):
     ap.add_argument("--configs", default=None, help="worlds:views:size,... (default depends on the device)")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
-    kind = getattr(dev, "device_kind", dev.platform)
     gpu = dev.platform == "gpu"
+    kind = getattr(dev, "device_kind", dev.platform) if gpu else f"cpu, {os.cpu_count()} cores"
     if args.configs:
         configs = [tuple(int(v) for v in c.split(":")) for c in args.configs.split(",")]
     elif gpu:
@@ -121,7 +122,7 @@ def main(argv=None):
     rows = []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = "".join(ch if ch.isalnum() else "_" for ch in kind).strip("_").lower()
+    tag = "".join(ch if ch.isalnum() else "_" for ch in kind.split(",")[0]).strip("_").lower()
     for i, (w, v, s) in enumerate(configs):
         ref = (64 if gpu else 4) if i == 0 else 0
         row = bench_config(w, v, s, reference_worlds=ref)
