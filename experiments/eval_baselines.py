@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -69,7 +70,7 @@ def main(argv=None):
     ap.add_argument("--out", default="results")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
-    kind = getattr(dev, "device_kind", dev.platform)
+    kind = getattr(dev, "device_kind", dev.platform) if dev.platform == "gpu" else f"cpu ({os.cpu_count()} cores)"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table, content = {}, {}
