@@ -70,7 +70,8 @@ def main(argv=None):
     ap.add_argument("--out", default="results")
     args = ap.parse_args(argv)
     dev = jax.devices()[0]
-    kind = getattr(dev, "device_kind", dev.platform) if dev.platform == "gpu" else f"cpu ({os.cpu_count()} cores)"
+    gpu = dev.platform == "gpu"
+    kind = getattr(dev, "device_kind", dev.platform) if gpu else f"cpu ({os.cpu_count()} cores)"
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table, content = {}, {}
