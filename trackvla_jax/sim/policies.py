@@ -74,7 +74,7 @@ def expert(
         walking = s_t < cum[-1]
         seen = state.info["target_pixels"][0] > 0
         well_seen = state.info["front_frac"] > 0.015
-        # keep `gap` of route behind a walking target; close in to 1.5 m when it stops or hides round a corner,
+        # keep `gap` of route behind a walking target; close in to 1.5 m when it stops or hides round a corner
         # and to 1.15 m when it has stopped where the robot cannot see it well (an occluder in between)
         want_gap = jnp.where(walking & seen, gap, jnp.where(walking | well_seen, 1.5, 1.15))
         s_goal = jnp.maximum(s_t - want_gap, 0.0)
