@@ -138,15 +138,16 @@ _ACHROMATIC = np.array([c in ("white", "black", "gray") for c in COLOR_NAMES])
 
 
 def color_servo(
-    robot: RobotConfig | None = None,
     hfov: float = math.pi / 2,
     height_2m_frac: float = 0.42,
     k_yaw: float = 2.0,
     k_dist: float = 1.2,
     tol: float = 0.06,
 ) -> Policy:
-    """Image-only colour-mask servoing (carry: (last seen bearing, frames since seen))."""
-    robot = robot or RobotConfig()
+    """Image-only colour-mask servoing (carry: (last seen bearing, frames since seen)).
+
+    Its commands go through the environment's clipping like any other policy's, so it needs no limits.
+    """
     palette = jnp.asarray(hu.COLORS_RGB)
     chroma = palette / jnp.sum(palette, -1, keepdims=True)
 
