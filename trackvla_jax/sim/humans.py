@@ -134,6 +134,11 @@ class PlanGrid:
     def to_world(self, rc):
         return self.origin + (jnp.asarray(rc, jnp.float32)[..., ::-1] + 0.5) * self.resolution
 
+    def centres(self) -> jax.Array:
+        """float32 [h, w, 2]: world (x, y) of every cell centre."""
+        h, w = self.free.shape
+        return self.to_world(jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1))
+
 
 def plan_grid(scene: Scene, factor: int = 2) -> PlanGrid:
     """Coarsen the scene's grid by ``factor``: a coarse cell is free only if all its fine cells are."""

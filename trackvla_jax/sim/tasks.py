@@ -185,9 +185,7 @@ def _split_appearance(key, cfg: TaskConfig, lookalike: jax.Array) -> hu.Appearan
 
 def _nearest_spawn(grid: hu.PlanGrid, xy, avoid=None):
     """World centre of the spawn cell nearest to ``xy`` [2] (optionally excluding cells where avoid)."""
-    h, w = grid.spawn.shape
-    rc = jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1)
-    centres = grid.to_world(rc)
+    centres = grid.centres()
     d = jnp.sum(jnp.square(centres - xy), -1)
     ok = grid.spawn if avoid is None else grid.spawn & ~avoid
     flat = jnp.argmin(jnp.where(ok, d, jnp.inf))
@@ -200,7 +198,7 @@ def _robot_start(key, grid: hu.PlanGrid, route, cum, heading, cfg: TaskConfig):
     walkable grid is always found (the nearest spawn cell with a line of sight if none is in range)."""
     target_xy = route[0]
     h, w = grid.spawn.shape
-    centres = grid.to_world(jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1))
+    centres = grid.centres()
     rel = centres - target_xy
     dist = jnp.linalg.norm(rel, axis=-1)
     off = jnp.mod(jnp.arctan2(rel[..., 1], rel[..., 0]) - heading - math.pi + math.pi, 2 * math.pi) - math.pi
@@ -237,8 +235,7 @@ def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
     start = grid.to_world(hu.sample_free_cell(next(keys), grid.spawn))
     n_goals = jax.random.randint(next(keys), (), 1, g + 1)
     # goals at least 3 m from the previous point, where possible
-    h, w = grid.spawn.shape
-    centres = grid.to_world(jnp.stack(jnp.meshgrid(jnp.arange(h), jnp.arange(w), indexing="ij"), -1))
+    centres = grid.centres()
     goal_list, prev = [], start
     for _ in range(g):
         far = jnp.linalg.norm(centres - prev, axis=-1) > 3.0
