@@ -1,0 +1,208 @@
+"""TrackVLA++ assembly: train/inference parity, gradient to every parameter, overfitting, paper-7b sizes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from flax import nnx
+
+from trackvla_jax import model as model_lib
+from trackvla_jax import policy as policy_lib
+from trackvla_jax.configs import CONFIGS, get_config, override
+from trackvla_jax.nn import dinov2, qwen2, siglip
+from trackvla_jax.train import step as step_lib
+
+ABLATIONS = {
+    "full": (),
+    "tim16": ("model.tim_tokens=16",),
+    "no_tim": ("model.use_tim=false",),
+    "base": ("model.use_tim=false", "model.use_cot=false"),
+}
+
+
+def small_run(*extra, history=3):
+    """The tiny config with a short history so that tests compile and run fast."""
+    return get_config(
+        "tiny", (f"model.history={history}", "train.batch_size=4", "train.qa_batch_size=4", *extra)
+    )
+
+
+def random_batch(cfg, rng, b=4, qa=4):
+    m = cfg.model
+    k, n, s = m.history, m.num_views, m.image_size
+    frame_mask = np.ones((b, k + 1), bool)
+    frame_mask[0, : k // 2 + 1] = False  # an episode start inside the window
+    labels = rng.integers(0, m.polar.vocab_size, (b, k + 1)).astype(np.int32)
+    labels[1, :-1] = m.polar.invalid_id  # target unseen in the history
+    instr = np.zeros((b, m.instruction_len), np.int32)
+    instr[:, :10] = rng.integers(2, m.text_vocab, (b, 10))
+    track = {
+        "frames": rng.integers(0, 256, (b, k + 1, n, s, s, 3), dtype=np.uint8),
+        "frame_mask": frame_mask,
+        "view_mask": np.ones((b, n), bool),
+        "label": labels,
+        "instruction": instr,
+        "waypoints": rng.normal(size=(b, m.num_waypoints, 3)).astype(np.float32) * 0.3,
+    }
+    tokens = rng.integers(2, m.text_vocab, (qa, 12)).astype(np.int32)
+    answer = np.zeros((qa, 12), bool)
+    answer[:, 9:11] = True
+    tokens[:, 11] = 0
+    batch = {"track": track}
+    if qa:
+        batch["qa"] = {
+            "frames": rng.integers(0, 256, (qa, n, s, s, 3), dtype=np.uint8),
+            "view_mask": np.ones((qa, n), bool),
+            "tokens": tokens,
+            "answer_mask": answer,
+        }
+    return batch
+
+
+@pytest.mark.parametrize("name", ["full", "base"])
+def test_teacher_forced_equals_prefill_and_decode(name):
+    """The training pass (label fed back) equals the inference path (KV cache) on the same inputs."""
+    cfg = small_run(*ABLATIONS[name]).model
+    params = model_lib.init_params(cfg, 1)
+    rng = np.random.default_rng(0)
+    obs = [rng.integers(0, 256, (cfg.num_views, 64, 64, 3), dtype=np.uint8) for _ in range(5)]
+    instr = rng.integers(2, cfg.text_vocab, (11,)).astype(np.int32)
+    step = jax.jit(policy_lib.policy_step)
+    carry = policy_lib.init_carry(cfg)
+    for o in obs[:-1]:  # fills the history (3 slots) and the TIM
+        carry, out = step(params, carry, o, instr)
+    # force a confident valid previous token so the TIM update below is non-trivial
+    carry = carry.replace(prev_token=jnp.asarray(617, jnp.int32), prev_confidence=jnp.asarray(0.7))
+    new_carry, out = step(params, carry, obs[-1], instr)
+
+    model = nnx.merge(model_lib.graphdef(cfg), params)
+    memory = policy_lib._tim_step(cfg, carry) if cfg.use_tim else None
+    fine, _ = model.encode(jnp.asarray(obs[-1])[None])
+    embeds, mask = model.prefix(
+        memory.memory[None] if memory is not None else None,
+        memory.initialized[None] if memory is not None else None,
+        carry.history[None],
+        carry.history_mask[None],
+        fine,
+        jnp.ones((1, cfg.num_views), bool),
+        jnp.pad(instr, (0, cfg.instruction_len - len(instr)))[None],
+    )
+    logits, waypoints = model.forward(embeds, mask, out.token[None])
+    np.testing.assert_allclose(waypoints[0], out.waypoints, atol=1e-5, rtol=0)
+    if cfg.use_cot:
+        np.testing.assert_allclose(logits[0], out.reasoning_logits, atol=1e-5, rtol=0)
+        assert bool(new_carry.tim.initialized)
+    assert float(jnp.max(jnp.abs(out.waypoints))) > 0
+
+
+def test_window_tim_matches_policy_updates():
+    """Training-time TIM (teacher-forced over the window) is `tim.update` applied as policy_step does."""
+    from trackvla_jax import polar_cot, tim
+
+    cfg = small_run().model
+    rng = np.random.default_rng(3)
+    k, c = cfg.history, cfg.feature_dim
+    fine = jnp.asarray(rng.normal(size=(1, k, cfg.num_views, 8, 8, c)).astype(np.float32))
+    labels = np.array([[cfg.polar.invalid_id, 400, 1000]], np.int32)
+    mask = np.array([[True, True, True]])
+    model = nnx.merge(model_lib.graphdef(cfg), model_lib.init_params(cfg, 0))
+    got = model.window_tim(fine, labels, mask)
+    state = tim.init(cfg.tim_tokens, c)
+    for j in range(k):
+        angle, _, valid = polar_cot.decode(cfg.polar, labels[0, j])
+        cand = tim.candidate(fine[0, j], angle, cfg.tim_tokens)
+        state = tim.update(state, cand, float(valid))
+    np.testing.assert_allclose(got.memory[0], state.memory, atol=1e-6)
+    assert int(got.count[0]) == 3 and bool(got.initialized[0])
+    # a slot before the episode start is skipped, not counted as a zero confidence
+    got2 = model.window_tim(fine, labels, np.array([[False, True, True]]))
+    assert int(got2.count[0]) == 2
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_every_parameter_receives_gradient(name):
+    cfg = small_run(*ABLATIONS[name])
+    params = model_lib.init_params(cfg.model, 2)
+    batch = random_batch(cfg, np.random.default_rng(1))
+    grads = jax.jit(jax.grad(lambda p: step_lib.loss_fn(p, cfg, batch)[0]))(params)
+    flat = jax.tree_util.tree_leaves_with_path(grads)
+    dead = [jax.tree_util.keystr(p) for p, g in flat if not float(jnp.max(jnp.abs(g))) > 0]
+    assert not dead, f"no gradient reaches {dead}"
+    assert all(bool(jnp.all(jnp.isfinite(g))) for _, g in flat)
+
+
+def test_tiny_model_overfits_eight_samples():
+    cfg = small_run("train.lr=0.003", "train.warmup_steps=5", "train.steps=120", "train.weight_decay=0.0")
+    batch = random_batch(cfg, np.random.default_rng(5), b=8, qa=8)
+    train_step = step_lib.make_train_step(cfg)
+    state = step_lib.init_train_state(cfg)
+    first = None
+    for _ in range(cfg.train.steps):
+        state, metrics = train_step(state, batch)
+        first = first if first is not None else float(metrics["loss/total"])
+    last = float(metrics["loss/total"])
+    assert last < first / 10, (first, last)
+
+
+def test_bf16_compute_matches_f32():
+    cfg32 = small_run()
+    cfg16 = override(cfg32, "model.compute_dtype=bfloat16")
+    params = model_lib.init_params(cfg32.model, 0)
+    batch = random_batch(cfg32, np.random.default_rng(2))
+    l32 = float(step_lib.loss_fn(params, cfg32, batch)[0])
+    l16 = float(step_lib.loss_fn(params, cfg16, batch)[0])
+    assert np.isfinite(l16) and abs(l16 - l32) < 0.05 * abs(l32)
+
+
+def test_frozen_vision_gets_no_update():
+    cfg = small_run("model.train_vision=false")
+    state = step_lib.init_train_state(cfg)
+    before = jax.tree.map(np.asarray, state.params)
+    state, _ = step_lib.make_train_step(cfg)(state, random_batch(cfg, np.random.default_rng(0)))
+    after = state.params
+    np.testing.assert_array_equal(np.asarray(after["siglip"]["pos_embed"].get_value()),
+                                  before["siglip"]["pos_embed"].get_value())  # fmt: skip
+    assert not np.array_equal(np.asarray(after["projector"]["fc1"]["kernel"].get_value()),
+                              before["projector"]["fc1"]["kernel"].get_value())  # fmt: skip
+
+
+def test_paper_7b_builds_abstractly_with_expected_sizes():
+    cfg = CONFIGS["paper-7b"].model
+    counts = model_lib.count_params(cfg)
+    d, c = 3584, 1152 + 1024
+    # published counts: Qwen2-7B 7,615,616,512; SigLIP so400m/14-384 vision tower 428,225,600 of which the
+    # attention-pooling head (dropped here) is probe + MHA + LayerNorm + MLP; DINOv2-L/14 304,368,640
+    s = 1152
+    head = s + (3 * s * s + 3 * s) + (s * s + s) + 2 * s + (s * 4304 + 4304 + 4304 * s + s)
+    assert counts["siglip"] == 428_225_600 - head
+    assert counts["dinov2"] == 304_368_640
+    assert counts["llm"] == 7_615_616_512 + (2 + 1801) * d * 2  # <cot>, <act>, K reasoning rows (untied)
+    assert counts["projector"] == c * d + d + d * d + d
+    assert counts["action_head"] == 2 * (d * d + d) + d * 24 + 24
+    assert counts["view_embed"] + counts["age_embed"] + counts["tim_embed"] == (4 + 33 + 4) * d
+    assert counts["total"] == sum(v for k, v in counts.items() if k != "total")
+    assert 8.3e9 < counts["total"] < 8.5e9
+    # tokens per step: 4 TIM + 32 history x 4 views x 4 + 4 views x 64 + 16 instruction + <cot> + 2
+    assert cfg.tokens_per_step == 4 + 32 * 4 * 4 + 4 * 64 + 16 + 1 + 2 == 791
+    assert qwen2.count_params(qwen2.QWEN2_7B) == 7_615_616_512
+    assert siglip.count_params(dataclasses.replace(cfg.siglip, use_head=True)) == 428_225_600
+    assert dinov2.count_params(cfg.dinov2) == 304_368_640
+
+
+def test_config_errors_and_overrides():
+    cfg = get_config("tiny", ["model.tim_tokens=16", "train.lr=3e-4", "data.split=DT"])
+    assert cfg.model.tim_tokens == 16 and cfg.train.lr == 3e-4 and cfg.data.split == "DT"
+    with pytest.raises(ValueError, match="tim_tokens"):
+        get_config("tiny", ["model.tim_tokens=8"])
+    with pytest.raises(ValueError, match="use_tim"):
+        get_config("tiny", ["model.use_cot=false"])
+    with pytest.raises(ValueError, match="no field 'nope'"):
+        get_config("tiny", ["model.nope=1"])
+    with pytest.raises(ValueError, match=r"train\.steps"):
+        get_config("tiny", ["train.steps=1.5"])
+    with pytest.raises(ValueError, match="config"):
+        get_config("huge")

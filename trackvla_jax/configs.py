@@ -1,0 +1,336 @@
+"""Named configurations: ``tiny`` (CPU, minutes), ``small`` (one GPU) and ``paper-7b`` (the paper's model).
+
+A `RunConfig` bundles the model, the training recipe and the data to train on; every field is reachable from
+the command line as a dotted override::
+
+    trackvla-jax train --config tiny --set train.steps=400 model.use_tim=false data.episodes=32
+
+`override` parses the values (ints, floats, bools, None, tuples, strings) against the field's current type,
+and names the field when a path or value is wrong.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import math
+from typing import Any
+
+import jax.numpy as jnp
+
+from trackvla_jax.nn.dinov2 import CONFIGS as DINOV2_CONFIGS
+from trackvla_jax.nn.dinov2 import Dinov2Config
+from trackvla_jax.nn.qwen2 import QWEN2_0_5B, QWEN2_7B, Qwen2Config
+from trackvla_jax.nn.siglip import CONFIGS as SIGLIP_CONFIGS
+from trackvla_jax.nn.siglip import SiglipVisionConfig
+from trackvla_jax.polar_cot import PolarCoTConfig
+from trackvla_jax.tokenizer import VOCAB
+
+__all__ = ["CONFIGS", "DataConfig", "ModelConfig", "RunConfig", "TrainConfig", "get_config", "override"]
+
+
+@dataclasses.dataclass(frozen=True)
+class ModelConfig:
+    """The TrackVLA++ model (paper, "Architecture"; DESIGN.md section 4).
+
+    Attributes:
+      siglip, dinov2: the two vision towers; their features are concatenated on channels (C = D_s + D_d).
+      siglip_input, dinov2_input: side (pixels) the observations are resized to (bilinear) for each tower;
+        None = the tower's native ``image_size``. Other sizes must be multiples of the patch size (position
+        embeddings are then resized bicubically, as transformers' ``interpolate_pos_encoding`` does).
+      llm: the decoder. Its ``vocab_size`` is the TEXT vocabulary; the model appends ``<cot>``, ``<act>`` and
+        the Polar-CoT reasoning vocabulary (K = ``polar.vocab_size``) after it.
+      polar: the Polar-CoT discretisation.
+      num_views: N cameras. image_size: observation side in pixels (square).
+      history: k coarse history frames (paper: 32). fine_grid / coarse_grid: 8 / 2 (paper).
+      tim_tokens: 4 or 16 TIM tokens. use_cot / use_tim: the paper's ablation switches (TIM needs CoT: its
+        candidate is read at the predicted sector).
+      num_waypoints: M predicted waypoints (x, y, theta). instruction_len: padded instruction length.
+      hfov: camera field of view assumed by the TIM candidate (radians).
+      train_vision: whether the vision towers are trained (paper: pretrained towers; tiny: from scratch).
+      remat: rematerialise every transformer layer in the backward pass.
+      compute_dtype: dtype of the forward pass; parameters are stored in float32 (mixed precision).
+    """
+
+    siglip: SiglipVisionConfig
+    dinov2: Dinov2Config
+    llm: Qwen2Config
+    polar: PolarCoTConfig = PolarCoTConfig()
+    siglip_input: int | None = None
+    dinov2_input: int | None = None
+    num_views: int = 1
+    image_size: int = 64
+    history: int = 32
+    fine_grid: int = 8
+    coarse_grid: int = 2
+    tim_tokens: int = 4
+    use_cot: bool = True
+    use_tim: bool = True
+    num_waypoints: int = 8
+    instruction_len: int = 16
+    hfov: float = math.pi / 2
+    train_vision: bool = True
+    remat: bool = False
+    compute_dtype: str = "float32"
+
+    def __post_init__(self):
+        for name in ("num_views", "image_size", "num_waypoints", "instruction_len"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"model.{name}: expected an int >= 1, got {v!r}")
+        if isinstance(self.history, bool) or not isinstance(self.history, int) or self.history < 0:
+            raise ValueError(f"model.history: expected an int >= 0, got {self.history!r}")
+        if self.fine_grid != 8:
+            raise ValueError(f"model.fine_grid: the TIM candidate reads an 8x8 grid, got {self.fine_grid}")
+        if self.coarse_grid < 1:
+            raise ValueError(f"model.coarse_grid: expected >= 1, got {self.coarse_grid}")
+        if self.tim_tokens not in (4, 16):
+            raise ValueError(f"model.tim_tokens: expected 4 or 16 (paper), got {self.tim_tokens!r}")
+        if self.use_tim and not self.use_cot:
+            raise ValueError(
+                "model.use_tim: TIM needs use_cot=True (its candidate is read at the CoT sector)"
+            )
+        if not 0 < self.hfov < math.pi:
+            raise ValueError(f"model.hfov: expected radians in (0, pi), got {self.hfov!r}")
+        if self.compute_dtype not in ("float32", "bfloat16"):
+            raise ValueError(
+                f"model.compute_dtype: expected 'float32' or 'bfloat16', got {self.compute_dtype!r}"
+            )
+        for name in ("siglip", "dinov2"):
+            tower, size = getattr(self, name), getattr(self, f"{name}_input")
+            if size is not None and size != tower.image_size and (size < 1 or size % tower.patch_size):
+                raise ValueError(
+                    f"model.{name}_input: expected the native {tower.image_size} or a multiple of the patch "
+                    f"size {tower.patch_size}, got {size!r}"
+                )
+
+    def tower_input(self, name: str) -> int:
+        """Input side in pixels of tower ``name`` ('siglip' or 'dinov2')."""
+        size = getattr(self, f"{name}_input")
+        return getattr(self, name).image_size if size is None else size
+
+    # ---- derived sizes
+    @property
+    def feature_dim(self) -> int:
+        """C: channels of the pooled visual features (SigLIP + DINOv2)."""
+        return self.siglip.hidden_size + self.dinov2.hidden_size
+
+    @property
+    def text_vocab(self) -> int:
+        return self.llm.vocab_size
+
+    @property
+    def cot_id(self) -> int:
+        return self.text_vocab
+
+    @property
+    def act_id(self) -> int:
+        return self.text_vocab + 1
+
+    @property
+    def reason_offset(self) -> int:
+        """LLM id of Polar-CoT token 0 (reasoning token r has LLM id ``reason_offset + r``)."""
+        return self.text_vocab + 2
+
+    @property
+    def llm_vocab(self) -> int:
+        return self.text_vocab + 2 + self.polar.vocab_size
+
+    @property
+    def dtype(self):
+        return jnp.dtype(self.compute_dtype)
+
+    @property
+    def num_tim(self) -> int:
+        """TIM tokens in the sequence (0 without TIM)."""
+        return self.tim_tokens if self.use_tim else 0
+
+    @property
+    def prefix_len(self) -> int:
+        """Tokens up to and including the query (``<cot>``, or ``<act>`` without CoT)."""
+        n, c, f = self.num_views, self.coarse_grid, self.fine_grid
+        return self.num_tim + self.history * n * c * c + n * f * f + self.instruction_len + 1
+
+    @property
+    def tokens_per_step(self) -> int:
+        """LLM tokens processed per control step: the prefix plus ``[emb(r_T), <act>]`` with CoT."""
+        return self.prefix_len + (2 if self.use_cot else 0)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """The training recipe (paper: L = L_traj + 0.2 L_reason + 0.5 L_text, one epoch, AdamW)."""
+
+    steps: int = 300
+    batch_size: int = 16
+    qa_batch_size: int = 16  # 1:1 with tracking samples, as in the paper
+    lr: float = 1e-3
+    warmup_steps: int = 30
+    end_lr_frac: float = 0.05
+    weight_decay: float = 0.01
+    b1: float = 0.9
+    b2: float = 0.98
+    clip_norm: float = 1.0
+    alpha_reason: float = 0.2
+    beta_text: float = 0.5
+    view_dropout: float = 0.5
+    seed: int = 0
+    save_every: int = 100
+    log_every: int = 10
+    keep_checkpoints: int = 2
+
+    def __post_init__(self):
+        for name in ("steps", "batch_size", "save_every", "log_every", "keep_checkpoints"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"train.{name}: expected an int >= 1, got {v!r}")
+        if self.qa_batch_size < 0 or self.warmup_steps < 0:
+            raise ValueError("train.qa_batch_size / train.warmup_steps: expected >= 0")
+        if not self.lr > 0:
+            raise ValueError(f"train.lr: expected > 0, got {self.lr!r}")
+        if not 0.0 <= self.view_dropout <= 1.0:
+            raise ValueError(f"train.view_dropout: expected a probability, got {self.view_dropout!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Expert data generation in MJX-EVT (paper, "Dataset Construction")."""
+
+    split: str = "STT"
+    episodes: int = 32
+    worlds: int = 16
+    shard_episodes: int = 16
+    steps: int = 300
+    camera_jitter: bool = True
+    seed: int = 0
+
+    def __post_init__(self):
+        for name in ("episodes", "worlds", "shard_episodes", "steps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"data.{name}: expected an int >= 1, got {v!r}")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunConfig:
+    name: str
+    model: ModelConfig
+    train: TrainConfig = TrainConfig()
+    data: DataConfig = DataConfig()
+
+
+def _text_llm(base: Qwen2Config, **kw) -> Qwen2Config:
+    return dataclasses.replace(base, **kw)
+
+
+_TINY = RunConfig(
+    name="tiny",
+    model=ModelConfig(
+        siglip=SiglipVisionConfig(
+            hidden_size=64, intermediate_size=128, num_hidden_layers=2, num_attention_heads=4,
+            image_size=64, patch_size=8, use_head=False,
+        ),
+        dinov2=Dinov2Config(
+            hidden_size=64, num_hidden_layers=2, num_attention_heads=4, mlp_ratio=2, image_size=64,
+            patch_size=8, use_mask_token=False,
+        ),
+        llm=Qwen2Config(
+            vocab_size=len(VOCAB), hidden_size=128, intermediate_size=256, num_hidden_layers=2,
+            num_attention_heads=4, num_key_value_heads=2, rope_theta=10000.0,
+        ),
+        num_views=1, image_size=64, history=8,
+    ),
+    train=TrainConfig(),
+    data=DataConfig(),
+)  # fmt: skip
+
+_SMALL = RunConfig(
+    name="small",
+    model=ModelConfig(
+        siglip=SiglipVisionConfig(image_size=224, patch_size=16, use_head=False),  # SigLIP-B/16 sizes
+        dinov2=DINOV2_CONFIGS["dinov2-small"],
+        dinov2_input=224,
+        llm=_text_llm(QWEN2_0_5B, vocab_size=len(VOCAB)),
+        num_views=4, image_size=224, history=32, compute_dtype="bfloat16", remat=True,
+    ),
+    train=TrainConfig(
+        steps=20_000, batch_size=32, qa_batch_size=32, lr=2e-4, warmup_steps=500, save_every=1000
+    ),
+    data=DataConfig(episodes=4096, worlds=512, shard_episodes=64),
+)  # fmt: skip
+
+_PAPER_7B = RunConfig(
+    name="paper-7b",
+    model=ModelConfig(
+        siglip=dataclasses.replace(SIGLIP_CONFIGS["siglip-so400m-patch14-384"], use_head=False),
+        dinov2=DINOV2_CONFIGS["dinov2-large"],  # native 518 (checkpoint-compatible), fed 224 px: 16 x 16 grid
+        dinov2_input=224,
+        llm=QWEN2_7B,
+        num_views=4, image_size=224, history=32, tim_tokens=4, train_vision=False,
+        compute_dtype="bfloat16", remat=True,
+    ),
+    train=TrainConfig(
+        steps=62_500, batch_size=16, qa_batch_size=16, lr=2e-5, warmup_steps=1000, save_every=2000
+    ),
+    data=DataConfig(episodes=100_000, worlds=2048, shard_episodes=256),
+)  # fmt: skip
+
+CONFIGS: dict[str, RunConfig] = {c.name: c for c in (_TINY, _SMALL, _PAPER_7B)}
+
+
+def get_config(name: str, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:
+    """The named config with dotted ``key=value`` overrides applied (see `override`)."""
+    if name not in CONFIGS:
+        raise ValueError(f"config: expected one of {sorted(CONFIGS)}, got {name!r}")
+    cfg = CONFIGS[name]
+    for item in overrides:
+        cfg = override(cfg, item)
+    return cfg
+
+
+def _parse(path: str, text: str, current: Any) -> Any:
+    if text.lower() in ("true", "false"):
+        value: Any = text.lower() == "true"
+    elif text.lower() == "none":
+        value = None
+    else:
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+    if isinstance(current, bool) and not isinstance(value, bool):
+        raise ValueError(f"{path}: expected true or false, got {text!r}")
+    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
+        value = float(value)
+    if isinstance(current, int) and not isinstance(current, bool) and isinstance(value, float):
+        raise ValueError(f"{path}: expected an int, got {text!r}")
+    if (
+        current is not None
+        and not isinstance(value, type(current))
+        and not (isinstance(current, jnp.dtype) and isinstance(value, str))
+    ):
+        raise ValueError(f"{path}: expected a {type(current).__name__}, got {text!r}")
+    return value
+
+
+def override(cfg, item: str):
+    """``cfg`` with one ``a.b.c=value`` applied (a new frozen dataclass; ``cfg`` is untouched)."""
+    if "=" not in item:
+        raise ValueError(f"override: expected key=value, got {item!r}")
+    path, text = item.split("=", 1)
+    keys = path.strip().split(".")
+
+    def apply(obj, i):
+        key = keys[i]
+        names = {f.name for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else set()
+        if key not in names:
+            where = ".".join(keys[:i]) or "the config"
+            raise ValueError(f"override {path!r}: {where} has no field {key!r} (fields: {sorted(names)})")
+        current = getattr(obj, key)
+        if i == len(keys) - 1:
+            if dataclasses.is_dataclass(current):
+                raise ValueError(f"override {path!r}: is a group of settings; set one of its fields")
+            return dataclasses.replace(obj, **{key: _parse(path, text.strip(), current)})
+        return dataclasses.replace(obj, **{key: apply(current, i + 1)})
+
+    return apply(cfg, 0)

@@ -1,0 +1,370 @@
+"""TrackVLA++: dual vision encoder, grid pooling, projector, Qwen2 with Polar-CoT vocabulary, action head.
+
+Paper, "Architecture"; DESIGN.md section 4. One control step reads, in this order (``S = cfg.prefix_len``)::
+
+    [ TIM (n_tim) | history coarse, oldest first, views in order (k * N * c^2) | current fine (N * 64)
+      | instruction (L) | <cot> ]  ->  reasoning logits at <cot> (Eq. 2)
+    ... then [ emb(r_T), <act> ]   ->  hidden state at <act> -> ActionHead -> M waypoints (Eqs. 5-6)
+
+Visual and TIM tokens go through the shared projector P (Eq. 1); learned view and frame-age embeddings
+are added to visual tokens (age 0 = current frame, age a = a steps ago), a learned slot embedding to TIM
+tokens. Empty history slots, dropped views, instruction padding and a not-yet-initialised TIM are masked
+out of attention. RoPE positions count real tokens only, so a masked slot changes nothing downstream.
+
+Two ways through the same weights:
+  * training (`TrackVLA.forward`): one causal pass over ``S + 2`` tokens with the label token teacher-forced;
+  * inference (`TrackVLA.prefill` then `TrackVLA.act`): prefill S tokens into a KV cache, take r_T from the
+    reasoning logits, then decode the 2 tokens ``[emb(r_T), <act>]``. Both give the same numbers (tested).
+Without CoT (``use_cot=False``, the paper's base row) the query is ``<act>`` and there is no second pass.
+
+The LLM vocabulary is the text vocabulary, then ``<cot>``, ``<act>``, then the K Polar-CoT tokens; the
+reasoning loss and the confidence use the K reasoning rows of the LM head only (DESIGN.md section 2).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from trackvla_jax import tim
+from trackvla_jax._checks import check_rank
+from trackvla_jax.configs import ModelConfig
+from trackvla_jax.nn.dinov2 import Dinov2
+from trackvla_jax.nn.heads import ActionHead, Projector
+from trackvla_jax.nn.qwen2 import KVCache, Qwen2
+from trackvla_jax.nn.siglip import SiglipVision
+from trackvla_jax.polar_cot import decode
+from trackvla_jax.pooling import grid_pool, tokens_to_grid
+from trackvla_jax.tokenizer import PAD_ID
+
+__all__ = ["TrackVLA", "abstract_params", "cast_floating", "count_params", "graphdef", "init_params"]
+
+_SIGLIP_MEAN, _SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
+_DINO_MEAN, _DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
+_EMBED_STD = 0.02
+
+
+def _resize(x: jax.Array, size: int) -> jax.Array:
+    """[B, H, W, 3] -> [B, size, size, 3] (bilinear, antialiased when shrinking); identity at equal size."""
+    if x.shape[1] == size and x.shape[2] == size:
+        return x
+    return jax.image.resize(x, (x.shape[0], size, size, x.shape[3]), "bilinear")
+
+
+def _normalize(x: jax.Array, mean, std) -> jax.Array:
+    return (x - jnp.asarray(mean, x.dtype)) / jnp.asarray(std, x.dtype)
+
+
+def cast_floating(tree, dtype):
+    """Cast every floating leaf of ``tree`` to ``dtype`` (mixed precision: f32 master -> compute dtype)."""
+    dtype = jnp.dtype(dtype)
+    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+
+
+class TrackVLA(nnx.Module):
+    """The TrackVLA++ model; see the module docstring for the sequence layout."""
+
+    def __init__(self, cfg: ModelConfig, *, rngs: nnx.Rngs):
+        self.cfg = cfg
+        self.siglip = SiglipVision(cfg.siglip, remat=cfg.remat, rngs=rngs)
+        self.dinov2 = Dinov2(cfg.dinov2, remat=cfg.remat, rngs=rngs)
+        llm_cfg = dataclasses.replace(
+            cfg.llm, vocab_size=cfg.llm_vocab, dtype=cfg.dtype, param_dtype=jnp.float32, remat=cfg.remat
+        )
+        self.llm = Qwen2(llm_cfg, rngs=rngs)
+        d = llm_cfg.hidden_size
+        self.projector = Projector(cfg.feature_dim, d, rngs=rngs)
+        init = nnx.initializers.normal(_EMBED_STD)
+        self.view_embed = nnx.Param(init(rngs.params(), (cfg.num_views, d), jnp.float32))
+        self.age_embed = nnx.Param(init(rngs.params(), (cfg.history + 1, d), jnp.float32))
+        self.tim_embed = (
+            nnx.Param(init(rngs.params(), (cfg.tim_tokens, d), jnp.float32)) if cfg.use_tim else None
+        )
+        self.action_head = ActionHead(d, cfg.num_waypoints, rngs=rngs)
+
+    # ---- observation encoding (paper: "Observation Encoding")
+
+    def encode(self, images: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """uint8 images [..., H, W, 3] -> (fine [..., 8, 8, C], coarse [..., c, c, C]), float32.
+
+        Each image is encoded once by both towers; their patch grids are grid-pooled separately (each to the
+        same fine and coarse sizes) and concatenated on channels (C = D_siglip + D_dinov2).
+        """
+        cfg = self.cfg
+        if images.dtype != jnp.uint8:
+            raise ValueError(f"images: expected uint8 RGB, got dtype {images.dtype}")
+        if images.ndim < 4 or images.shape[-1] != 3:
+            raise ValueError(f"images: expected [..., H, W, 3] RGB, got shape {tuple(images.shape)}")
+        lead, (h, w) = images.shape[:-3], images.shape[-3:-1]
+        x = images.reshape(-1, h, w, 3).astype(jnp.float32) / 255.0
+        grids = []
+        for name, tower, mean, std, skip in (
+            ("siglip", self.siglip, _SIGLIP_MEAN, _SIGLIP_STD, 0),
+            ("dinov2", self.dinov2, _DINO_MEAN, _DINO_STD, self.dinov2.num_prefix_tokens),
+        ):
+            size, patch = cfg.tower_input(name), tower.cfg.patch_size
+            xin = _normalize(_resize(x, size), mean, std).astype(cfg.dtype)
+            tokens = tower(xin)[:, skip:].astype(jnp.float32)
+            grids.append(tokens_to_grid(tokens, size // patch, size // patch))
+        fine = jnp.concatenate([grid_pool(g, cfg.fine_grid) for g in grids], -1)
+        coarse = jnp.concatenate([grid_pool(g, cfg.coarse_grid) for g in grids], -1)
+        if not cfg.train_vision:
+            fine, coarse = jax.lax.stop_gradient(fine), jax.lax.stop_gradient(coarse)
+        f, c = cfg.fine_grid, cfg.coarse_grid
+        return fine.reshape(*lead, f, f, -1), coarse.reshape(*lead, c, c, -1)
+
+    # ---- the input sequence (DESIGN.md section 4)
+
+    def _project(self, x: jax.Array) -> jax.Array:
+        return self.projector(x.astype(jnp.float32))
+
+    def prefix(
+        self,
+        tim_memory: jax.Array | None,
+        tim_valid: jax.Array | None,
+        history: jax.Array,
+        history_mask: jax.Array,
+        fine: jax.Array,
+        view_mask: jax.Array,
+        instruction: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
+        """Embeddings and attention mask of the first ``S = cfg.prefix_len`` tokens.
+
+        Args:
+          tim_memory: [B, n_tim, C] TIM features (ignored without TIM; may be None then).
+          tim_valid: bool [B]: the TIM holds a target (``TIMState.initialized``).
+          history: [B, k, N, c, c, C] coarse features, oldest first; history_mask: bool [B, k].
+          fine: [B, N, 8, 8, C] current frame; view_mask: bool [B, N] (dropped views are masked everywhere).
+          instruction: int [B, L] word ids, ``<pad>`` (0) masked.
+        Returns:
+          (embeds [B, S, D] in the compute dtype, mask bool [B, S]).
+        """
+        cfg = self.cfg
+        b = fine.shape[0]
+        n, k, c, f = cfg.num_views, cfg.history, cfg.coarse_grid, cfg.fine_grid
+        c_dim = cfg.feature_dim
+        _expect("fine", fine, (b, n, f, f, c_dim), "[B, N, 8, 8, C]")
+        _expect("view_mask", view_mask, (b, n), "bool [B, N]")
+        _expect("instruction", instruction, (b, cfg.instruction_len), "int [B, L]")
+        views = self.view_embed[...]
+        ages = self.age_embed[...]
+        parts, masks = [], []
+        if cfg.use_tim:
+            _expect("tim_memory", tim_memory, (b, cfg.tim_tokens, c_dim), "[B, n_tim, C]")
+            _expect("tim_valid", tim_valid, (b,), "bool [B]")
+            parts.append(self._project(tim_memory) + self.tim_embed[...])
+            masks.append(jnp.broadcast_to(jnp.asarray(tim_valid, bool)[:, None], (b, cfg.tim_tokens)))
+        if k:
+            _expect("history", history, (b, k, n, c, c, c_dim), "[B, k, N, c, c, C]")
+            _expect("history_mask", history_mask, (b, k), "bool [B, k]")
+            e = (
+                self._project(history)
+                + views[None, None, :, None, None]
+                + ages[k - np.arange(k)][None, :, None, None, None]
+            )
+            parts.append(e.reshape(b, k * n * c * c, -1))
+            m = jnp.asarray(history_mask, bool)[:, :, None] & jnp.asarray(view_mask, bool)[:, None, :]
+            masks.append(jnp.repeat(m.reshape(b, k * n), c * c, axis=1))
+        e = self._project(fine) + views[None, :, None, None] + ages[0]
+        parts.append(e.reshape(b, n * f * f, -1))
+        masks.append(jnp.repeat(jnp.asarray(view_mask, bool), f * f, axis=1))
+        parts.append(self.llm.embed(instruction).astype(jnp.float32))
+        masks.append(instruction != PAD_ID)
+        query = cfg.cot_id if cfg.use_cot else cfg.act_id
+        parts.append(
+            jnp.broadcast_to(self.llm.embed(jnp.asarray([query])).astype(jnp.float32), (b, 1, e.shape[-1]))
+        )
+        masks.append(jnp.ones((b, 1), bool))
+        embeds = jnp.concatenate([p.astype(cfg.dtype) for p in parts], axis=1)
+        return embeds, jnp.concatenate(masks, axis=1)
+
+    def _tail(self, token: jax.Array) -> jax.Array:
+        """[emb(r_T), <act>] for reasoning tokens ``token`` int [B] -> [B, 2, D]."""
+        cfg = self.cfg
+        ids = jnp.stack([cfg.reason_offset + token, jnp.full_like(token, cfg.act_id)], axis=1)
+        return self.llm.embed(ids.astype(jnp.int32))
+
+    def reasoning_logits(self, hidden: jax.Array) -> jax.Array:
+        """[..., D] hidden state at ``<cot>`` -> float32 [..., K] logits of the reasoning vocabulary."""
+        lo = self.cfg.reason_offset
+        return self.llm.logits(hidden, rows=slice(lo, lo + self.cfg.polar.vocab_size))
+
+    # ---- training: one teacher-forced pass
+
+    def forward(
+        self, embeds: jax.Array, mask: jax.Array, token: jax.Array | None
+    ) -> tuple[jax.Array, jax.Array]:
+        """Teacher-forced step: (reasoning logits [B, K] or None without CoT, waypoints [B, M, 3]).
+
+        ``embeds``/``mask`` are `prefix` outputs; ``token`` int [B] is the reasoning token fed back as
+        ``emb(r_T)`` (the label in training). Without CoT ``token`` is ignored.
+        """
+        if not self.cfg.use_cot:
+            h, _ = self.llm.forward_embeds(embeds, mask)
+            return None, self.action_head(h[:, -1])
+        b, s = mask.shape
+        token = jnp.asarray(token, jnp.int32)
+        _expect("token", token, (b,), "int [B] reasoning token ids")
+        x = jnp.concatenate([embeds, self._tail(token).astype(embeds.dtype)], axis=1)
+        m = jnp.concatenate([mask, jnp.ones((b, 2), bool)], axis=1)
+        h, _ = self.llm.forward_embeds(x, m)
+        return self.reasoning_logits(h[:, s - 1]), self.action_head(h[:, -1])
+
+    # ---- inference: prefill, then a 2-token decode
+
+    def prefill(self, embeds: jax.Array, mask: jax.Array, cache: KVCache) -> tuple[jax.Array, KVCache]:
+        """Prefill the S prefix tokens into ``cache`` (room for S + 2).
+
+        Returns (reasoning logits [B, K] with CoT, else waypoints [B, M, 3]; the cache).
+        """
+        h, cache = self.llm.forward_embeds(embeds, mask, cache=cache)
+        if not self.cfg.use_cot:
+            return self.action_head(h[:, -1]), cache
+        return self.reasoning_logits(h[:, -1]), cache
+
+    def act(self, cache: KVCache, token: jax.Array) -> jax.Array:
+        """Decode ``[emb(token), <act>]`` on the prefilled ``cache`` -> waypoints [B, M, 3]."""
+        h, _ = self.llm.forward_embeds(self._tail(jnp.asarray(token, jnp.int32)), cache=cache)
+        return self.action_head(h[:, -1])
+
+    def init_cache(self, batch: int) -> KVCache:
+        return self.llm.init_cache(batch, self.cfg.tokens_per_step)
+
+    # ---- teacher-forced TIM over a training window
+
+    def window_tim(self, fine: jax.Array, labels: jax.Array, frame_mask: jax.Array) -> tim.TIMState:
+        """TIM after the frames of a window, with their label tokens as the reasoning (teacher forcing).
+
+        Args:
+          fine: [B, k, N, 8, 8, C] fine features of the history frames, oldest first.
+          labels: int [B, k] their Polar-CoT labels; frame_mask: bool [B, k] (False = before the episode).
+        Returns:
+          batched `tim.TIMState` ([B, n_tim, C] memory): `tim.update` applied frame by frame, exactly as
+          `policy.policy_step` does at inference, with candidate = `tim.candidate` at the label's bearing and
+          confidence = 1 for a valid label, 0 for ``<invalid>`` (the confidence of a one-hot label; Eq. 5).
+          Slots before the episode start are skipped, not folded in as zeros.
+        """
+        cfg = self.cfg
+        yaws = tim.default_view_yaws(cfg.num_views)
+        angle, _, valid = decode(cfg.polar, labels)
+        conf = (valid & frame_mask).astype(jnp.float32)
+
+        def one(fine_w, angle_w, conf_w, live_w):
+            def body(state, xs):
+                f, a, c_, live = xs
+                new = tim.update(state, tim.candidate(f, a, cfg.tim_tokens, yaws, cfg.hfov), c_)
+                return jax.tree.map(lambda n_, o: jnp.where(live, n_, o), new, state), None
+
+            state0 = tim.init(cfg.tim_tokens, cfg.feature_dim)
+            return jax.lax.scan(body, state0, (fine_w, angle_w, conf_w, live_w))[0]
+
+        return jax.vmap(one)(fine, angle, conf, frame_mask)
+
+    def forward_tracking(
+        self,
+        frames: jax.Array,
+        frame_mask: jax.Array,
+        view_mask: jax.Array,
+        labels: jax.Array,
+        instruction: jax.Array,
+    ) -> tuple[jax.Array, jax.Array]:
+        """A tracking sample end to end (training). Returns (reasoning logits [B, K] or None, waypoints).
+
+        Args:
+          frames: uint8 [B, k + 1, N, H, W, 3], frames T-k .. T (the last is the current one).
+          frame_mask: bool [B, k + 1]; view_mask: bool [B, N]; labels: int [B, k + 1] Polar-CoT labels of the
+            same frames (history labels drive the TIM, the last one is teacher-forced);
+          instruction: int [B, L].
+        """
+        cfg = self.cfg
+        k = cfg.history
+        check_rank("frames", frames, 6, "uint8 [B, k + 1, N, H, W, 3]")
+        b = frames.shape[0]
+        _expect("frames", frames, (b, k + 1, cfg.num_views, cfg.image_size, cfg.image_size, 3),
+                "uint8 [B, k + 1, N, H, W, 3]")  # fmt: skip
+        _expect("labels", labels, (b, k + 1), "int [B, k + 1]")
+        _expect("frame_mask", frame_mask, (b, k + 1), "bool [B, k + 1]")
+        fine, coarse = self.encode(frames)
+        frame_mask = jnp.asarray(frame_mask, bool)
+        memory = valid = None
+        if cfg.use_tim:
+            state = self.window_tim(fine[:, :k], labels[:, :k], frame_mask[:, :k])
+            memory, valid = state.memory, state.initialized
+        embeds, mask = self.prefix(
+            memory, valid, coarse[:, :k], frame_mask[:, :k], fine[:, k], view_mask, instruction
+        )
+        return self.forward(embeds, mask, labels[:, k] if cfg.use_cot else None)
+
+    # ---- question answering (L_text)
+
+    def text_logits(self, frames: jax.Array, view_mask: jax.Array, tokens: jax.Array) -> jax.Array:
+        """QA sample: [current fine (N * 64) | tokens] -> float32 logits [B, T, text_vocab] at the tokens.
+
+        Args: frames uint8 [B, N, H, W, 3]; view_mask bool [B, N]; tokens int [B, T] (question then answer).
+        Logit j predicts token j + 1 (next-token prediction over the text vocabulary rows).
+        """
+        cfg = self.cfg
+        check_rank("frames", frames, 5, "uint8 [B, N, H, W, 3]")
+        b, n = frames.shape[:2]
+        _expect("view_mask", view_mask, (b, cfg.num_views), "bool [B, N]")
+        fine, _ = self.encode(frames)
+        f = cfg.fine_grid
+        vis = self._project(fine) + self.view_embed[...][None, :, None, None] + self.age_embed[...][0]
+        vis = vis.reshape(b, n * f * f, -1)
+        txt = self.llm.embed(tokens).astype(jnp.float32)
+        x = jnp.concatenate([vis, txt], axis=1).astype(cfg.dtype)
+        m = jnp.concatenate([jnp.repeat(jnp.asarray(view_mask, bool), f * f, axis=1), tokens != PAD_ID], 1)
+        h, _ = self.llm.forward_embeds(x, m)
+        return self.llm.logits(h[:, n * f * f :], rows=slice(0, cfg.text_vocab))
+
+
+def _expect(name: str, x, shape: tuple[int, ...], what: str) -> None:
+    if x is None or tuple(np.shape(x)) != tuple(shape):
+        got = None if x is None else tuple(np.shape(x))
+        raise ValueError(f"{name}: expected shape {tuple(shape)} ({what}), got {got}")
+
+
+# ---- functional boundary: graphdef + params
+
+
+@functools.lru_cache(maxsize=16)
+def _abstract(cfg: ModelConfig):
+    return nnx.split(nnx.eval_shape(lambda: TrackVLA(cfg, rngs=nnx.Rngs(0))))
+
+
+def graphdef(cfg: ModelConfig) -> nnx.GraphDef:
+    """The model's structure for ``cfg`` (static; `nnx.merge` it with params inside jitted code)."""
+    return _abstract(cfg)[0]
+
+
+def abstract_params(cfg: ModelConfig) -> nnx.State:
+    """Parameter shapes and dtypes (``jax.ShapeDtypeStruct`` leaves); nothing is allocated."""
+    return _abstract(cfg)[1]
+
+
+def init_params(cfg: ModelConfig, key) -> nnx.State:
+    """Freshly initialised parameters (float32), deterministic per ``key`` (a PRNG key or int seed)."""
+    key = jax.random.key(key) if isinstance(key, int) else key
+    if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key):
+        key = jax.random.wrap_key_data(key)
+    return _init_jit(cfg)(key)
+
+
+@functools.lru_cache(maxsize=16)
+def _init_jit(cfg: ModelConfig):
+    return jax.jit(lambda key: nnx.split(TrackVLA(cfg, rngs=nnx.Rngs(key)))[1])
+
+
+def count_params(cfg: ModelConfig) -> dict[str, int]:
+    """Parameter scalars per top-level group and in total (from `abstract_params`)."""
+    out: dict[str, int] = {}
+    for path, leaf in jax.tree_util.tree_leaves_with_path(abstract_params(cfg)):
+        group = str(getattr(path[0], "key", path[0]))
+        out[group] = out.get(group, 0) + int(np.prod(leaf.shape))
+    out["total"] = sum(out.values())
+    return out

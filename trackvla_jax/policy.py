@@ -1,0 +1,244 @@
+"""The TrackVLA++ policy as one pure step: observation in, waypoints and Polar-CoT reasoning out.
+
+Top to bottom, one control step T of one robot (`policy_step`; vmap it for many robots):
+
+    1. TIM update (paper Eqs. 3-4): M_T from M_{T-1}, the candidate f_{T-1} read from the previous frame's
+       fine features at the previous reasoning token's sector, gated by its confidence C_{T-1};
+    2. encode the current views once -> fine 8x8 (this step) and coarse 2x2 (kept in the history ring);
+    3. prefill [TIM | history | fine | instruction | <cot>] into a KV cache -> reasoning logits (Eq. 2);
+    4. r_T = argmax, its confidence C_T = 1 - H / log K (0 for <invalid>; Eq. 5), computed right here;
+    5. decode [emb(r_T), <act>] on the cache -> action token -> ActionHead -> M waypoints (Eqs. 5-6);
+    6. push the coarse features into the ring; keep fine, r_T and C_T for the next step's TIM update.
+
+Everything the policy remembers is the explicit `PolicyCarry` pytree; nothing is stored elsewhere.
+`rollout` scans the policy and the MJX environment together (one jitted call for a whole batch of
+episodes), and `sim_policy` wraps the model as an MJX-EVT `Policy` for the banked evaluation driver.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx, struct
+
+from trackvla_jax import model as model_lib
+from trackvla_jax import polar_cot, tim
+from trackvla_jax.configs import ModelConfig
+from trackvla_jax.tokenizer import PAD_ID
+
+__all__ = ["PolicyCarry", "PolicyOutput", "init_carry", "policy_step", "rollout", "sim_policy"]
+
+
+@struct.dataclass
+class PolicyCarry:
+    """What the policy carries between steps (one robot; leading axes added by vmap).
+
+    Attributes:
+      tim: `tim.TIMState` ([n_tim, C] memory; a 1-token dummy without TIM).
+      history: [k, N, c, c, C] coarse features of the last k frames, oldest first; history_mask: bool [k].
+      prev_fine: [N, 8, 8, C] fine features of the previous frame (the next TIM candidate is read here).
+      prev_token: int32 [] previous reasoning token; prev_confidence: float32 [] its confidence.
+      t: int32 [] steps taken this episode.
+      cfg: the `ModelConfig` (static metadata, not a leaf).
+    """
+
+    tim: tim.TIMState
+    history: jax.Array
+    history_mask: jax.Array
+    prev_fine: jax.Array
+    prev_token: jax.Array
+    prev_confidence: jax.Array
+    t: jax.Array
+    cfg: ModelConfig = struct.field(pytree_node=False)
+
+
+@struct.dataclass
+class PolicyOutput:
+    """One step's outputs (one robot).
+
+    waypoints [M, 3] (x, y, theta in the robot frame, one per future control step); token int32 [] the
+    reasoning token r_T; angle, distance float32 [] its sector centre; valid bool [] (False = <invalid>);
+    confidence float32 [] C_T; reasoning_logits float32 [K] (zeros without CoT).
+    """
+
+    waypoints: jax.Array
+    token: jax.Array
+    angle: jax.Array
+    distance: jax.Array
+    valid: jax.Array
+    confidence: jax.Array
+    reasoning_logits: jax.Array
+
+
+def init_carry(cfg: ModelConfig) -> PolicyCarry:
+    """The carry at the start of an episode: null TIM, empty history, no previous reasoning."""
+    if not isinstance(cfg, ModelConfig):
+        raise ValueError(f"cfg: expected a ModelConfig, got {type(cfg).__name__}")
+    c, n, g = cfg.feature_dim, cfg.num_views, cfg.coarse_grid
+    return PolicyCarry(
+        tim=tim.init(cfg.tim_tokens, c),
+        history=jnp.zeros((cfg.history, n, g, g, c), jnp.float32),
+        history_mask=jnp.zeros((cfg.history,), bool),
+        prev_fine=jnp.zeros((n, cfg.fine_grid, cfg.fine_grid, c), jnp.float32),
+        prev_token=jnp.asarray(cfg.polar.invalid_id, jnp.int32),
+        prev_confidence=jnp.zeros((), jnp.float32),
+        t=jnp.zeros((), jnp.int32),
+        cfg=cfg,
+    )
+
+
+def _check_inputs(cfg: ModelConfig, obs, instruction) -> jax.Array:
+    want = (cfg.num_views, cfg.image_size, cfg.image_size, 3)
+    if tuple(np.shape(obs)) != want:
+        raise ValueError(
+            f"obs: expected shape {want} (N views of {cfg.image_size}x{cfg.image_size} RGB, one robot; "
+            f"vmap for batches), got {tuple(np.shape(obs))}"
+        )
+    if jnp.asarray(obs).dtype != jnp.uint8:
+        raise ValueError(f"obs: expected dtype uint8, got {jnp.asarray(obs).dtype}")
+    instruction = jnp.asarray(instruction)
+    if instruction.ndim != 1 or not jnp.issubdtype(instruction.dtype, jnp.integer):
+        raise ValueError(
+            f"instruction: expected int token ids [L], got shape {tuple(instruction.shape)} "
+            f"{instruction.dtype}"
+        )
+    if instruction.shape[0] > cfg.instruction_len:
+        raise ValueError(
+            f"instruction: {instruction.shape[0]} tokens exceed instruction_len={cfg.instruction_len}"
+        )
+    pad = cfg.instruction_len - instruction.shape[0]
+    return jnp.pad(instruction.astype(jnp.int32), (0, pad), constant_values=PAD_ID)
+
+
+def _tim_step(cfg: ModelConfig, carry: PolicyCarry) -> tim.TIMState:
+    """Step 1: M_T from (M_{T-1}, f_{T-1}, C_{T-1}); nothing happens at T = 0 (there is no T - 1)."""
+    angle, _, _ = polar_cot.decode(cfg.polar, carry.prev_token)
+    cand = tim.candidate(
+        carry.prev_fine, angle, cfg.tim_tokens, tim.default_view_yaws(cfg.num_views), cfg.hfov
+    )
+    new = tim.update(carry.tim, cand, carry.prev_confidence)
+    return jax.tree.map(lambda n, o: jnp.where(carry.t > 0, n, o), new, carry.tim)
+
+
+def policy_step(params: nnx.State, carry: PolicyCarry, obs, instruction) -> tuple[PolicyCarry, PolicyOutput]:
+    """One control step of the TrackVLA++ policy (module docstring: the six stages).
+
+    Args:
+      params: model parameters (`model.init_params` / a checkpoint), float32 masters; cast to
+        ``cfg.compute_dtype`` here.
+      carry: `PolicyCarry` from `init_carry` or the previous step (its ``cfg`` selects the model).
+      obs: uint8 [N, H, W, 3] the current views. instruction: int [L <= instruction_len] word ids.
+    Returns:
+      (the next carry, `PolicyOutput`). Pure and jit/vmap-able.
+    """
+    cfg = carry.cfg
+    instruction = _check_inputs(cfg, obs, instruction)
+    model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
+    memory = carry.tim
+    if cfg.use_tim:
+        memory = _tim_step(cfg, carry)
+    fine, coarse = model.encode(jnp.asarray(obs)[None])  # [1, N, 8, 8, C], [1, N, c, c, C]
+    embeds, mask = model.prefix(
+        memory.memory[None] if cfg.use_tim else None,
+        memory.initialized[None] if cfg.use_tim else None,
+        carry.history[None],
+        carry.history_mask[None],
+        fine,
+        jnp.ones((1, cfg.num_views), bool),
+        instruction[None],
+    )
+    k_rows = cfg.polar.vocab_size
+    if cfg.use_cot:
+        logits, cache = model.prefill(embeds, mask, model.init_cache(1))
+        logits = logits[0]
+        token = jnp.argmax(logits).astype(jnp.int32)
+        conf = polar_cot.confidence(cfg.polar, logits)
+        waypoints = model.act(cache, token[None])[0]
+    else:
+        h, _ = model.llm.forward_embeds(embeds, mask)
+        waypoints = model.action_head(h[:, -1])[0]
+        logits = jnp.zeros((k_rows,), jnp.float32)
+        token, conf = jnp.asarray(cfg.polar.invalid_id, jnp.int32), jnp.zeros((), jnp.float32)
+    angle, dist, valid = polar_cot.decode(cfg.polar, token)
+    history, history_mask = carry.history, carry.history_mask
+    if cfg.history:
+        history = jnp.concatenate([history[1:], coarse], axis=0)
+        history_mask = jnp.concatenate([history_mask[1:], jnp.ones((1,), bool)])
+    new_carry = carry.replace(
+        tim=memory,
+        history=history,
+        history_mask=history_mask,
+        prev_fine=fine[0],
+        prev_token=token,
+        prev_confidence=conf.astype(jnp.float32),
+        t=carry.t + 1,
+    )
+    out = PolicyOutput(
+        waypoints=waypoints.astype(jnp.float32),
+        token=token,
+        angle=angle,
+        distance=dist,
+        valid=valid,
+        confidence=conf,
+        reasoning_logits=logits.astype(jnp.float32),
+    )
+    return new_carry, out
+
+
+def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla"):
+    """The model as an MJX-EVT `Policy` (for `sim.evaluate.run_episodes`, `sim.video.record_episode`).
+
+    It reads only ``state.obs`` and ``state.instruction`` and drives towards its first waypoint
+    (`sim.robot.waypoints_to_command`).
+    """
+    from trackvla_jax.sim.policies import Policy
+    from trackvla_jax.sim.robot import RobotConfig, waypoints_to_command
+
+    robot = RobotConfig()
+
+    def init(state):
+        return init_carry(cfg)
+
+    def act(carry, state, key):
+        del key
+        carry, out = policy_step(params, carry, state.obs, state.instruction)
+        return carry, waypoints_to_command(robot, out.waypoints)
+
+    return Policy(name=name, init=init, act=act)
+
+
+def rollout(params: nnx.State, cfg: ModelConfig, env, states, steps: int):
+    """Policy and environment scanned together for ``steps`` control steps, vmapped over worlds.
+
+    Args:
+      params: model parameters; cfg: their `ModelConfig` (its views / image size must match ``env``).
+      env: a `sim.env.Env`; states: a batch of `sim.env.State` [W] (e.g. ``jax.vmap(env.reset)(keys)``).
+    Returns:
+      (final states [W], final carries [W], outputs: `PolicyOutput` with leaves [steps, W, ...], and
+      ``done`` bool [steps, W]). One compiled call: ``jax.jit(rollout, static_argnums=(1, 2, 4))``.
+    """
+    from trackvla_jax.sim.robot import waypoints_to_command
+
+    if env.cfg.num_views != cfg.num_views or env.cfg.image_size != cfg.image_size:
+        raise ValueError(
+            f"env: renders {env.cfg.num_views} view(s) at {env.cfg.image_size} px but the model expects "
+            f"{cfg.num_views} at {cfg.image_size} px"
+        )
+    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
+        raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
+    n_worlds = jax.tree_util.tree_leaves(states)[0].shape[0]
+    carries = jax.vmap(lambda _: init_carry(cfg))(jnp.arange(n_worlds))
+
+    def one(carry, state):
+        carry, out = policy_step(params, carry, state.obs, state.instruction)
+        state = env.step(state, waypoints_to_command(env.cfg.robot, out.waypoints))
+        return carry, state, out
+
+    def body(c, _):
+        carry, state = c
+        carry, state, out = jax.vmap(one)(carry, state)
+        return (carry, state), (out, state.done)
+
+    (carries, states), (outs, done) = jax.lax.scan(body, (carries, states), None, length=steps)
+    return states, carries, outs, done

@@ -1,0 +1,1 @@
+"""Training utilities: checkpoints of the training state, parameter exports and metric logs."""

@@ -1,0 +1,143 @@
+"""The pure training step: ``state, metrics = train_step(state, batch)``, jitted with the state donated.
+
+`TrainState` is a pytree (params as float32 masters, the optax state, the step). `loss_fn` merges the
+parameters, cast to the compute dtype (bfloat16 for the GPU configs: mixed precision, gradients flow back to
+the float32 masters through the cast), into the model and evaluates L = L_traj + alpha L_reason + beta L_text
+on a batch that holds tracking samples and, 1:1, question-answer samples (`trackvla_jax.train.data`).
+
+The optimizer is AdamW with linear warmup then cosine decay, global-norm clipping, weight decay on matrices
+only (no norms, biases, or 1-D embeddings), and the vision towers frozen when ``model.train_vision`` is off.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from flax import nnx, struct
+
+from trackvla_jax import model as model_lib
+from trackvla_jax.configs import RunConfig
+from trackvla_jax.train import losses
+
+__all__ = ["TrainState", "init_train_state", "loss_fn", "make_optimizer", "make_train_step"]
+
+
+@struct.dataclass
+class TrainState:
+    params: nnx.State
+    opt_state: optax.OptState
+    step: jax.Array
+
+
+def _schedule(cfg: RunConfig):
+    """Learning rate at update ``count`` (0-based): linear warmup reaching ``lr`` at update ``warmup_steps``
+    (the first update already moves: lr / warmup_steps), then cosine decay to ``lr * end_lr_frac``."""
+    t = cfg.train
+    warmup = min(t.warmup_steps, max(t.steps - 1, 0))
+    base = optax.warmup_cosine_decay_schedule(
+        init_value=0.0,
+        peak_value=t.lr,
+        warmup_steps=warmup,
+        decay_steps=max(t.steps, warmup + 1),
+        end_value=t.lr * t.end_lr_frac,
+    )
+    return lambda count: base(count + 1)
+
+
+def make_optimizer(cfg: RunConfig, params) -> optax.GradientTransformation:
+    """AdamW + warmup/cosine + clipping; the vision towers get zero updates unless ``train_vision``."""
+    t = cfg.train
+    decay_mask = jax.tree.map(lambda x: x.ndim >= 2, params)
+    tx = optax.chain(
+        optax.clip_by_global_norm(t.clip_norm),
+        optax.adamw(_schedule(cfg), b1=t.b1, b2=t.b2, weight_decay=t.weight_decay, mask=decay_mask),
+    )
+    if cfg.model.train_vision:
+        return tx
+    labels = jax.tree_util.tree_map_with_path(
+        lambda path, _: "frozen" if str(getattr(path[0], "key", "")) in ("siglip", "dinov2") else "trained",
+        params,
+    )
+    return optax.multi_transform({"trained": tx, "frozen": optax.set_to_zero()}, labels)
+
+
+def init_train_state(cfg: RunConfig, key=None) -> TrainState:
+    """Fresh parameters (seeded by ``key``, default ``cfg.train.seed``) and optimizer state, step 0."""
+    params = model_lib.init_params(cfg.model, cfg.train.seed if key is None else key)
+    opt_state = make_optimizer(cfg, params).init(params)
+    return TrainState(params=params, opt_state=opt_state, step=jnp.zeros((), jnp.int32))
+
+
+def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, dict]:
+    """Total loss and its terms on ``batch`` = {"track": tracking batch, "qa": QA batch (optional)}.
+
+    Tracking batch (see `trackvla_jax.train.data`): frames uint8 [B, k+1, N, H, W, 3], frame_mask bool
+    [B, k+1], view_mask bool [B, N], label int32 [B, k+1], instruction int32 [B, L], waypoints f32 [B, M, 3].
+    QA batch: frames uint8 [B', N, H, W, 3], view_mask bool [B', N], tokens int32 [B', T],
+    answer_mask bool [B', T].
+    """
+    mcfg, tcfg = cfg.model, cfg.train
+    model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
+    tr = batch["track"]
+    logits, waypoints = model.forward_tracking(
+        tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"]
+    )
+    l_traj = losses.trajectory_loss(waypoints, tr["waypoints"])
+    total = l_traj
+    metrics = {"loss/traj": l_traj}
+    if mcfg.use_cot:
+        label = tr["label"][:, -1]
+        l_reason = losses.reasoning_loss(logits, label)
+        total = total + tcfg.alpha_reason * l_reason
+        metrics |= {"loss/reason": l_reason, "acc/reason": losses.reasoning_accuracy(logits, label)}
+    if "qa" in batch:
+        qa = batch["qa"]
+        text = model.text_logits(qa["frames"], qa["view_mask"], qa["tokens"])
+        l_text = losses.text_loss(text, qa["tokens"], qa["answer_mask"])
+        total = total + tcfg.beta_text * l_text
+        metrics["loss/text"] = l_text
+    metrics["loss/total"] = total
+    return total, metrics
+
+
+def _check_batch(cfg: RunConfig, batch: dict) -> None:
+    if not isinstance(batch, dict) or "track" not in batch:
+        raise ValueError("batch: expected a dict with a 'track' entry (and optionally 'qa')")
+    need = ("frames", "frame_mask", "view_mask", "label", "instruction", "waypoints")
+    missing = [k for k in need if k not in batch["track"]]
+    if missing:
+        raise ValueError(f"batch['track']: missing {missing}")
+    fr = batch["track"]["frames"]
+    m = cfg.model
+    want = (m.history + 1, m.num_views, m.image_size, m.image_size, 3)
+    if np.ndim(fr) != 6 or tuple(np.shape(fr)[1:]) != want:
+        raise ValueError(f"batch['track']['frames']: expected [B, *{want}], got {tuple(np.shape(fr))}")
+
+
+def make_train_step(cfg: RunConfig):
+    """``train_step(state, batch) -> (state, metrics)``: jitted, with ``state`` donated (updated in place)."""
+    tx = None
+
+    def step(state: TrainState, batch: dict):
+        (_, metrics), grads = jax.value_and_grad(
+            functools.partial(loss_fn, cfg=cfg, batch=batch), has_aux=True
+        )(state.params)
+        updates, opt_state = tx.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        metrics |= {"grad_norm": optax.global_norm(grads), "lr": _schedule(cfg)(state.step)}
+        return TrainState(params=params, opt_state=opt_state, step=state.step + 1), metrics
+
+    jitted = jax.jit(step, donate_argnums=0)
+
+    def train_step(state: TrainState, batch: dict):
+        nonlocal tx
+        if tx is None:
+            tx = make_optimizer(cfg, state.params)
+        _check_batch(cfg, batch)
+        return jitted(state, batch)
+
+    return train_step
