@@ -334,3 +334,213 @@ def test_bad_pose_and_inputs_raise():
         C.render(scene, "humans", jnp.zeros(3), cfg)
     with pytest.raises(ValueError, match="body"):
         C.render(scene, S.stand_in_human(jnp.zeros(2), body=300), jnp.zeros(3), cfg)
+
+
+# ----------------------------------------------------------------------------------------------------
+# Per-world camera parameters (the traced rig)
+
+
+def _params(height=0.7, hfov=math.pi / 2, offset=(0.0, 0.0)):
+    return C.CameraParams(
+        height=jnp.float32(height), hfov=jnp.float32(hfov), offset=jnp.asarray(offset, jnp.float32)
+    )
+
+
+JITTER = C.CameraJitter()
+
+
+@pytest.mark.parametrize("num_views", [1, 4])
+def test_traced_params_fast_path_matches_reference(worlds, num_views):
+    """Random rigs (height, hfov, offset) on two generated worlds: the fast path gives the reference's
+    segmentation on every pixel and its depth wherever both hit the same prism (1e-3 m: the offset camera
+    centre is not on the float32 grid of the pose, so grazing silhouette hits move slightly), with and
+    without per-view culling (whose wedge must follow the traced hfov)."""
+    cfg = C.CameraConfig(num_views=num_views, image_size=SIZE)
+    culled = C.CameraConfig(num_views=num_views, image_size=SIZE, cull_budget=48)
+    human_px = 0
+    for w, (sc, hum, pose) in enumerate(worlds[:2]):
+        for i in range(2):
+            params = C.sample_camera_params(jax.random.key(10 * w + i), JITTER)
+            fast = C.render_full(sc, hum, pose, cfg, params)
+            ref = C.render_reference_full(sc, hum, pose, cfg, params=params)
+            np.testing.assert_array_equal(np.asarray(fast["seg"]), np.asarray(ref["seg"]))
+            fi, ri = np.asarray(fast["index"]), np.asarray(ref["index"])
+            assert (fi == ri).mean() > 0.999
+            same = fi == ri
+            np.testing.assert_allclose(
+                np.asarray(fast["depth"])[same], np.asarray(ref["depth"])[same], atol=1e-3
+            )
+            drgb = np.abs(np.asarray(fast["rgb"], int) - np.asarray(ref["rgb"], int))[same]
+            assert drgb.max() <= 2 and (drgb > 0).mean() < 0.01
+            cull = C.render_full(sc, hum, pose, culled, params)
+            for key in fast:
+                np.testing.assert_array_equal(np.asarray(cull[key]), np.asarray(fast[key]))
+            human_px += (np.asarray(fast["seg"]) >= 1).sum()
+    assert human_px > 100, "humans should be in view"
+
+
+def test_default_params_reproduce_the_static_rig(worlds):
+    """params = the rig of cfg gives the params=None images (up to float32 rounding of the per-pixel
+    tables: same prisms, depth to 1e-4 m, colours within one level), in both renderers."""
+    sc, hum, pose = worlds[0]
+    cfg = C.CameraConfig(num_views=4, image_size=SIZE)
+    params = C.CameraParams.from_config(cfg)
+    np.testing.assert_allclose(np.asarray(params.as_vector()), [0.7, math.pi / 2, 0.0, 0.0], rtol=1e-7)
+    pairs = [
+        (C.render_full(sc, hum, pose, cfg), C.render_full(sc, hum, pose, cfg, params)),
+        (
+            C.render_reference_full(sc, hum, pose, cfg),
+            C.render_reference_full(sc, hum, pose, cfg, params=params),
+        ),
+    ]
+    for static, traced in pairs:
+        for key in ("seg", "index"):
+            np.testing.assert_array_equal(np.asarray(traced[key]), np.asarray(static[key]))
+        np.testing.assert_allclose(
+            np.asarray(traced["depth"]), np.asarray(static["depth"]), atol=1e-4, rtol=1e-5
+        )
+        assert np.abs(np.asarray(traced["rgb"], int) - np.asarray(static["rgb"], int)).max() <= 1
+
+
+def test_wider_fov_shrinks_the_target_by_the_tangent_ratio():
+    """A pinhole image scales by T_narrow / T_wide about its centre when only the fov changes, so target
+    areas scale by (T_narrow / T_wide)^2 (= 2.88 for 105 vs 75 degrees); summed over six targets near the
+    optical axis to average out aliasing."""
+    spots = [
+        np.array([d * math.cos(b), d * math.sin(b)])
+        for d, b in ((1.8, 0.0), (2.2, 0.25), (2.6, -0.2), (2.0, 0.35), (3.0, -0.3), (2.4, 0.1))
+    ]
+    hum = S.concat_prisms(*[S.stand_in_human(xy, 0.4 * i, body=1) for i, xy in enumerate(spots)])
+    cfg = C.CameraConfig(num_views=1, image_size=SIZE)
+    counts = {}
+    for deg in (75.0, 105.0):
+        _, seg, _ = C.render(_empty_scene(), hum, jnp.zeros(3), cfg, _params(hfov=math.radians(deg)))
+        counts[deg] = int((np.asarray(seg) == 1).sum())
+    want = (math.tan(math.radians(52.5)) / math.tan(math.radians(37.5))) ** 2
+    assert counts[105.0] > 50
+    assert abs(counts[75.0] / counts[105.0] / want - 1.0) < 0.15, (counts, want)
+
+
+def test_offset_and_height_move_the_camera():
+    """Robot at (1, -2) facing yaw 0.7, a wall 3 m ahead perpendicular to its heading: moving the camera
+    0.25 m forward (robot frame) scales every wall depth by (D - 0.25) / D; 0.3 m to the left leaves them
+    unchanged and moves a person 2 m straight ahead by 0.15 tangent units (2.4 columns) to the right; on
+    an empty floor, depth scales with the camera height."""
+    yaw, dist = 0.7, 3.0
+    fwd = np.array([math.cos(yaw), math.sin(yaw)])
+    robot = np.array([1.0, -2.0])
+    wall = S.make_prisms([S.BOX], [robot + (dist + 0.06) * fwd], [[0.06, 4.0]], [0.0], [3.0], yaw=[yaw])
+    scene = _empty_scene(wall, ceiling=3.0)
+    pose = jnp.array([robot[0], robot[1], yaw], jnp.float32)
+    cfg = C.CameraConfig(num_views=1, image_size=SIZE)
+    full = lambda sc, hum, params: C.render_full(sc, hum, pose, cfg, params)
+    base = full(scene, NO_HUMANS, _params())
+    for offset, factor in (((0.25, 0.0), (dist - 0.25) / dist), ((0.0, 0.3), 1.0)):
+        out = full(scene, NO_HUMANS, _params(offset=offset))
+        on_wall = (np.asarray(out["index"]) == 0) & (np.asarray(base["index"]) == 0)
+        assert on_wall.mean() > 0.3
+        np.testing.assert_allclose(
+            np.asarray(out["depth"])[on_wall], factor * np.asarray(base["depth"])[on_wall], rtol=2e-5
+        )
+    hum = _human_set([robot + 2.0 * fwd], [0.0], [1.75], [False])
+    cols = [_target_columns(full(scene, hum, _params(offset=o))["seg"], 0).mean() for o in ((0, 0), (0, 0.3))]
+    assert abs(cols[0] - (SIZE - 1) / 2) < 1.0
+    assert abs(cols[1] - cols[0] - 0.15 / 2 * SIZE) < 0.75, cols
+    floor = _empty_scene()
+    lo, hi = full(floor, NO_HUMANS, _params(height=0.5)), full(floor, NO_HUMANS, _params(height=0.8))
+    is_floor = np.asarray(lo["index"]) == C.FLOOR
+    np.testing.assert_array_equal(is_floor, np.asarray(hi["index"]) == C.FLOOR)
+    assert is_floor[0, SIZE // 2 :].all() and not is_floor[0, : SIZE // 2].any()
+    np.testing.assert_allclose(
+        np.asarray(hi["depth"])[is_floor], 1.6 * np.asarray(lo["depth"])[is_floor], rtol=1e-5
+    )
+
+
+def test_vmap_over_worlds_with_different_rigs(worlds):
+    """jit(vmap(render)) over worlds, each with its own params (and culling on): the images and
+    segmentation of rendering each world alone with its params, depth to float32 rounding (batched
+    transcendentals may round differently); the rigs really differ in the output."""
+    cfg = C.CameraConfig(num_views=4, image_size=SIZE, cull_budget=48)
+    stack = lambda xs: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *xs)
+    params = [
+        _params(0.6, math.radians(80.0), (0.05, -0.08)),
+        _params(0.85, math.radians(104.0), (-0.1, 0.1)),
+    ]
+    batch = jax.jit(jax.vmap(lambda s, h, p, q: C.render(s, h, p, cfg, q)))(
+        stack([w[0] for w in worlds[:2]]),
+        stack([w[1] for w in worlds[:2]]),
+        jnp.stack([w[2] for w in worlds[:2]]),
+        stack(params),
+    )
+    for b in range(2):
+        one = C.render(*worlds[b], cfg, params[b])
+        np.testing.assert_array_equal(np.asarray(one[0]), np.asarray(batch[0][b]))
+        np.testing.assert_array_equal(np.asarray(one[1]), np.asarray(batch[1][b]))
+        np.testing.assert_allclose(np.asarray(one[2]), np.asarray(batch[2][b]), rtol=1e-6)
+        swapped = C.render(*worlds[b], cfg, params[1 - b])
+        assert not np.array_equal(np.asarray(swapped[1]), np.asarray(one[1]))
+
+
+@pytest.mark.parametrize(
+    ("params", "name"),
+    [
+        (_params(hfov=0.0), "params.hfov"),
+        (_params(hfov=math.pi), "params.hfov"),
+        (_params(hfov=float("nan")), "params.hfov"),
+        (_params(height=0.0), "params.height"),
+        (_params(height=float("inf")), "params.height"),
+        (_params(offset=(float("nan"), 0.0)), "params.offset"),
+        (C.CameraParams(jnp.float32(0.7), jnp.float32(1.5), jnp.zeros(3)), "params.offset"),
+        (C.CameraParams(jnp.ones(2), jnp.float32(1.5), jnp.zeros(2)), "params.height"),
+        ((0.7, 1.5, 0.0, 0.0), "params"),
+    ],
+)
+def test_bad_params_raise(params, name):
+    scene = _empty_scene()
+    cfg = C.CameraConfig(num_views=1, image_size=SIZE)
+    for fn in (C.render, C.render_reference):
+        with pytest.raises(ValueError, match=name.replace(".", r"\.")):
+            fn(scene, None, jnp.zeros(3), cfg, params)
+
+
+def test_bad_params_under_jit_render_blank():
+    scene = _empty_scene()
+    cfg = C.CameraConfig(num_views=1, image_size=SIZE)
+    prisms = S.concat_prisms(scene.prisms, NO_HUMANS)
+    for bad in (_params(hfov=4.0), _params(height=-0.5), _params(offset=(0.0, float("inf")))):
+        out = C._render_fast_jit(scene, prisms, jnp.zeros(3), cfg, bad)
+        assert (np.asarray(out["seg"]) == -1).all() and (np.asarray(out["depth"]) == cfg.max_depth).all()
+        assert not np.asarray(out["rgb"]).any()
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "name"),
+    [
+        (dict(height_range=(0.0, 0.8)), "height_range"),
+        (dict(height_range=(0.9, 0.6)), "height_range"),
+        (dict(height_range=0.7), "height_range"),
+        (dict(hfov_range=(1.0, 3.5)), "hfov_range"),
+        (dict(hfov_range=(1.0, float("nan"))), "hfov_range"),
+        (dict(offset_max=-0.1), "offset_max"),
+        (dict(offset_max=float("inf")), "offset_max"),
+    ],
+)
+def test_jitter_errors_name_the_argument(kwargs, name):
+    with pytest.raises(ValueError, match=name):
+        C.CameraJitter(**kwargs)
+
+
+def test_sampled_params_lie_in_their_ranges():
+    jit = C.CameraJitter(height_range=(0.5, 0.6), hfov_range=(1.2, 1.4), offset_max=0.05)
+    p = jax.vmap(lambda k: C.sample_camera_params(k, jit))(jax.random.split(jax.random.key(3), 256))
+    v = np.asarray(p.as_vector())
+    assert v.shape == (256, 4) and v.dtype == np.float32
+    for col, (lo, hi) in enumerate(((0.5, 0.6), (1.2, 1.4), (-0.05, 0.05), (-0.05, 0.05))):
+        assert lo <= v[:, col].min() and v[:, col].max() <= hi
+        assert v[:, col].max() - v[:, col].min() > 0.8 * (hi - lo)
+    again = C.sample_camera_params(jax.random.key(3), jit)
+    np.testing.assert_array_equal(
+        np.asarray(again.as_vector()), np.asarray(C.sample_camera_params(jax.random.key(3), jit).as_vector())
+    )
+    with pytest.raises(ValueError, match="jitter"):
+        C.sample_camera_params(jax.random.key(0), (0.5, 0.6))

@@ -8,8 +8,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from trackvla_jax.sim import camera, physics
 from trackvla_jax.sim import humans as hu
-from trackvla_jax.sim import physics
 from trackvla_jax.sim.env import EnvConfig, make_env
 
 WORLDS = 6
@@ -236,3 +236,47 @@ def test_bad_input():
         env.step(s, jnp.array([jnp.nan, 0.0, 0.0]))
     with pytest.raises(ValueError, match="cfg"):
         make_env("STT")
+
+
+JITTER_WORLDS = 6  # the batch of the `scripted` fixture's jitter-off reset, so its compilation is reused
+
+
+@functools.cache
+def jitter_env():
+    env = make_env(EnvConfig(split="STT", num_views=1, image_size=32, camera_jitter=camera.CameraJitter()))
+    return env, jax.jit(jax.vmap(env.reset))
+
+
+def test_camera_jitter_draws_a_rig_per_episode_and_nothing_else():
+    env, reset_many = jitter_env()
+    keys = jax.random.split(jax.random.PRNGKey(8), JITTER_WORLDS)
+    on, again = reset_many(keys), reset_many(keys)
+    for x, y in zip(jax.tree.leaves(on), jax.tree.leaves(again)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    _, off = resets("STT", 1, 32, JITTER_WORLDS, 8)
+    rig = np.asarray(on.info["camera"])
+    assert rig.shape == (JITTER_WORLDS, 4) and rig.dtype == np.float32
+    np.testing.assert_array_equal(rig, np.asarray(on.sim.camera.as_vector()))
+    jit = env.cfg.camera_jitter
+    for col, (lo, hi) in enumerate((jit.height_range, jit.hfov_range, (-0.1, 0.1), (-0.1, 0.1))):
+        assert np.all((rig[:, col] >= lo) & (rig[:, col] <= hi)), (col, rig[:, col])
+        assert len(np.unique(rig[:, col])) == JITTER_WORLDS, "every key draws its own rig"
+    np.testing.assert_allclose(np.asarray(off.info["camera"]), [[0.7, math.pi / 2, 0.0, 0.0]] * JITTER_WORLDS)
+    # the episode itself is the jitter-off one: scene, humans, instruction, robot pose, base-relative label
+    for x, y in zip(jax.tree.leaves(on.sim.scene), jax.tree.leaves(off.sim.scene)):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    for name in ("robot_pose", "target_pose", "target_rel"):
+        np.testing.assert_array_equal(np.asarray(on.info[name]), np.asarray(off.info[name]))
+    np.testing.assert_array_equal(np.asarray(on.instruction), np.asarray(off.instruction))
+    np.testing.assert_array_equal(np.asarray(on.sim.humans.xy), np.asarray(off.sim.humans.xy))
+    # ... seen through another camera
+    assert all(
+        not np.array_equal(np.asarray(on.obs[w]), np.asarray(off.obs[w])) for w in range(JITTER_WORLDS)
+    )
+
+
+def test_camera_jitter_config_errors():
+    with pytest.raises(ValueError, match="camera_jitter"):
+        EnvConfig(camera_jitter=(0.55, 0.85))
+    with pytest.raises(ValueError, match="hfov_range"):
+        EnvConfig(camera_jitter=camera.CameraJitter(hfov_range=(0.5, 3.2)))

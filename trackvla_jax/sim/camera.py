@@ -2,7 +2,8 @@
 
 Camera conventions (shared with `trackvla_jax.polar_cot` / `trackvla_jax.tim.candidate`):
   * The robot pose is (x, y, yaw) in the world frame (metres, radians CCW from +x). Every camera sits at
-    the robot's (x, y) at height `CameraConfig.height`, level (no pitch/roll).
+    the robot's (x, y) at height `CameraConfig.height`, level (no pitch/roll); per-world `CameraParams`
+    (end of this docstring) can move the centre and change the height and field of view.
   * View v looks along yaw + v * 2pi / N (counter-clockwise; N = 4: front, left, back, right).
   * Images are square, W = H = image_size, row 0 at the top, column 0 at the left edge.
   * Pinhole with square pixels, T = tan(hfov / 2) (vfov = hfov). Column c has the horizontal tangent
@@ -55,6 +56,23 @@ pixel, because XLA otherwise re-evaluates shared per-column work for every pixel
 for every channel.
 
 Everything is jittable (`cfg` is static and hashable) and vmaps over worlds; views are batched inside.
+
+Per-world camera parameters (`CameraParams`, optional ``params`` of every renderer). ``params=None`` (the
+default) renders with `cfg.height` / `cfg.hfov` at the robot's (x, y), with the per-pixel tables folded
+into compile-time constants. A `CameraParams(height f32[], hfov f32[], offset f32[2])` overrides them with
+array values that may be traced and vmapped over worlds (one rig per world, e.g. per-episode
+randomisation): tangents, slopes, the culling wedge and the reference's pixel rays are then computed at
+run time from ``params.hfov``; `cfg.height` / `cfg.hfov` are ignored (`num_views`, `image_size` and the
+rest still come from `cfg`). Every view's camera centre is the robot's (x, y) + R(yaw) @ ``offset``
+(``offset`` = (forward, left) in the robot frame, metres) at height ``params.height``; the views still
+look along yaw + v * 2pi / N, so the pixel conventions above hold with T = tan(params.hfov / 2). Concrete
+params are checked (finite; hfov in (0, pi); height > 0; ValueError naming the field); under jit they
+cannot raise, and a world whose params break these rules renders a blank frame, as for a non-finite pose.
+The traced path builds its per-pixel tables at run time instead of folding constants (on a 2-core CPU,
+16 worlds x 1 view x 64 px, jit(vmap): about 10% fewer frames/s); with params equal to
+`CameraParams.from_config(cfg)` it gives the static path's images up to float32 rounding of those tables
+(tan and atan are evaluated in float32 instead of float64).
+`CameraJitter` describes ranges to draw per-episode params from (`sample_camera_params`).
 """
 
 from __future__ import annotations
@@ -65,6 +83,7 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+from flax import struct
 
 from trackvla_jax._checks import check_positive_int, is_concrete
 from trackvla_jax.sim.scene import BANDS, BOX, CHECKER, STRIPES, Prisms, Scene, check_prisms, concat_prisms
@@ -74,11 +93,15 @@ __all__ = [
     "FLOOR",
     "NOTHING",
     "CameraConfig",
+    "CameraJitter",
+    "CameraParams",
+    "check_camera_params",
     "pixel_rays",
     "render",
     "render_full",
     "render_reference",
     "render_reference_full",
+    "sample_camera_params",
     "view_yaws",
 ]
 
@@ -132,6 +155,111 @@ class CameraConfig:
             raise ValueError("fog_color/light_dir: expected 3 numbers each (light_dir not all zero)")
 
 
+@struct.dataclass
+class CameraParams:
+    """Per-world camera rig values that may be traced (a pytree; vmap it over worlds with the scene).
+
+    height: f32 [] camera height above the floor, metres (> 0). hfov: f32 [] horizontal (= vertical) field
+    of view, radians in (0, pi). offset: f32 [2] camera centre in the robot frame, (forward, left) metres.
+    """
+
+    height: jax.Array
+    hfov: jax.Array
+    offset: jax.Array
+
+    @classmethod
+    def from_config(cls, cfg: CameraConfig) -> CameraParams:
+        """The static rig of `cfg` as params: cfg.height, cfg.hfov, no offset (float32)."""
+        if not isinstance(cfg, CameraConfig):
+            raise ValueError(f"cfg: expected a CameraConfig, got {type(cfg).__name__}")
+        return cls(
+            height=jnp.float32(cfg.height), hfov=jnp.float32(cfg.hfov), offset=jnp.zeros(2, jnp.float32)
+        )
+
+    def as_vector(self) -> jax.Array:
+        """float32 [..., 4]: (height, hfov, offset forward, offset left); leading batch axes are kept."""
+        f = lambda x: jnp.asarray(x, jnp.float32)
+        off = f(self.offset)
+        return jnp.stack([f(self.height), f(self.hfov), off[..., 0], off[..., 1]], -1)
+
+
+def check_camera_params(params, name: str = "params") -> None:
+    """Raise ValueError unless `params` is a `CameraParams` of one world (height [], hfov [], offset [2]);
+    concrete values must also be finite with hfov in (0, pi) and height > 0 (skipped for tracers)."""
+    if not isinstance(params, CameraParams):
+        raise ValueError(f"{name}: expected a CameraParams (or None), got {type(params).__name__}")
+    for field, shape in (("height", ()), ("hfov", ()), ("offset", (2,))):
+        x = getattr(params, field)
+        if np.shape(x) != shape:
+            raise ValueError(
+                f"{name}.{field}: expected shape {shape} for one world (vmap for batches), got {np.shape(x)}"
+            )
+        if not jnp.issubdtype(jnp.result_type(x), jnp.number) or jnp.issubdtype(
+            jnp.result_type(x), jnp.complexfloating
+        ):
+            raise ValueError(f"{name}.{field}: expected real numbers, got dtype {jnp.result_type(x)}")
+        if is_concrete(x) and not np.all(np.isfinite(np.asarray(x, np.float64))):
+            raise ValueError(f"{name}.{field}: expected finite values, got {np.asarray(x).tolist()}")
+    if is_concrete(params.hfov) and not 0.0 < float(params.hfov) < math.pi:
+        raise ValueError(f"{name}.hfov: expected radians in (0, pi), got {float(params.hfov)!r}")
+    if is_concrete(params.height) and not float(params.height) > 0.0:
+        raise ValueError(f"{name}.height: expected a positive number of metres, got {float(params.height)!r}")
+
+
+def _check_range(name, value, lo, hi, *, open_lo=False, open_hi=False):
+    """A (low, high) pair of finite floats with low <= high inside [lo, hi] (or the open ends); as a tuple."""
+    try:
+        pair = tuple(float(x) for x in value)
+    except (TypeError, ValueError):
+        pair = ()
+    if len(pair) != 2 or not all(math.isfinite(x) for x in pair) or pair[0] > pair[1]:
+        raise ValueError(f"{name}: expected a (low, high) pair of finite numbers, low <= high, got {value!r}")
+    bad_lo = pair[0] <= lo if open_lo else pair[0] < lo
+    bad_hi = pair[1] >= hi if open_hi else pair[1] > hi
+    if bad_lo or bad_hi:
+        span = f"{'(' if open_lo else '['}{lo:g}, {hi:g}{')' if open_hi else ']'}"
+        raise ValueError(f"{name}: expected both ends in {span}, got {value!r}")
+    return pair
+
+
+@dataclasses.dataclass(frozen=True)
+class CameraJitter:
+    """Ranges of per-episode camera randomisation (hashable; sampled by `sample_camera_params`).
+
+    height_range: (low, high) metres, low > 0. hfov_range: (low, high) radians inside (0, pi).
+    offset_max: metres >= 0; the camera centre moves by up to this much along each robot-frame axis
+    (forward and left, independently). Every value is drawn uniformly.
+    """
+
+    height_range: tuple[float, float] = (0.55, 0.85)
+    hfov_range: tuple[float, float] = (math.radians(75.0), math.radians(105.0))
+    offset_max: float = 0.1
+
+    def __post_init__(self):
+        pair = _check_range("height_range", self.height_range, 0.0, math.inf, open_lo=True, open_hi=True)
+        object.__setattr__(self, "height_range", pair)
+        pair = _check_range("hfov_range", self.hfov_range, 0.0, math.pi, open_lo=True, open_hi=True)
+        object.__setattr__(self, "hfov_range", pair)
+        v = self.offset_max
+        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"offset_max: expected a finite number of metres >= 0, got {v!r}")
+        object.__setattr__(self, "offset_max", float(v))
+
+
+def sample_camera_params(key, jitter: CameraJitter) -> CameraParams:
+    """`CameraParams` drawn uniformly from the ranges of `jitter` (deterministic per key; jittable)."""
+    if not isinstance(jitter, CameraJitter):
+        raise ValueError(f"jitter: expected a CameraJitter, got {type(jitter).__name__}")
+    k_h, k_f, k_o = jax.random.split(key, 3)
+    uniform = lambda k, lo, hi, shape=(): jax.random.uniform(k, shape, jnp.float32, lo, hi)
+    m = jitter.offset_max
+    return CameraParams(
+        height=uniform(k_h, *jitter.height_range),
+        hfov=uniform(k_f, *jitter.hfov_range),
+        offset=uniform(k_o, -m, m, (2,)),
+    )
+
+
 def view_yaws(cfg: CameraConfig) -> np.ndarray:
     """float32 [N]: yaw offsets of the views, v * 2pi / N."""
     return (np.arange(cfg.num_views) * (2.0 * np.pi / cfg.num_views)).astype(np.float32)
@@ -156,9 +284,11 @@ def pixel_rays(cfg: CameraConfig, dtype=np.float32) -> np.ndarray:
 # Checks and shared pieces
 
 
-def _prepare(scene, prisms_dynamic, cam_pose, cfg, dtype=jnp.float32):
+def _prepare(scene, prisms_dynamic, cam_pose, cfg, params=None, dtype=jnp.float32):
     if not isinstance(cfg, CameraConfig):
         raise ValueError(f"cfg: expected a CameraConfig, got {type(cfg).__name__}")
+    if params is not None:
+        check_camera_params(params)
     if not isinstance(scene, Scene):
         raise ValueError(f"scene: expected a Scene, got {type(scene).__name__}")
     check_prisms("scene.prisms", scene.prisms)
@@ -188,7 +318,11 @@ def _prepare(scene, prisms_dynamic, cam_pose, cfg, dtype=jnp.float32):
         cast = lambda x: jnp.asarray(x, dtype) if jnp.issubdtype(jnp.asarray(x).dtype, jnp.floating) else x
         prisms = jax.tree_util.tree_map(cast, prisms)
         scene = jax.tree_util.tree_map(cast, scene)
-    return scene, prisms, jnp.asarray(cam_pose, dtype)
+    if params is not None:
+        params = jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype), params)
+        # The static rig fields are unused with params: normalise them so compilations are shared.
+        cfg = dataclasses.replace(cfg, hfov=CameraConfig.hfov, height=CameraConfig.height)
+    return scene, prisms, jnp.asarray(cam_pose, dtype), cfg, params
 
 
 def _pattern_factor(pattern, scale, ta, tb):
@@ -263,10 +397,25 @@ def _u32_to_rgb(packed):
     return jnp.stack([(packed >> (8 * i)).astype(jnp.uint8) for i in range(3)], -1)
 
 
-def _blank_if_bad(pose, out, cfg):
-    """A non-finite pose (only possible under jit, where it cannot raise) renders a blank frame: rgb 0,
-    seg -1, depth max_depth, index NOTHING; never NaN."""
+def _bad_params(params):
+    """bool []: traced params outside their domain (non-finite, hfov not in (0, pi), height <= 0)."""
+    finite = jnp.isfinite(params.height) & jnp.isfinite(params.hfov) & jnp.all(jnp.isfinite(params.offset))
+    return ~(finite & (params.hfov > 0) & (params.hfov < jnp.pi) & (params.height > 0))
+
+
+def _camera_origin(pose, params):
+    """(x, y, yaw) of the camera centre: the robot's (x, y) + R(yaw) @ params.offset, same yaw."""
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    ox, oy = params.offset[0], params.offset[1]
+    return jnp.stack([pose[0] + c * ox - s * oy, pose[1] + s * ox + c * oy, pose[2]])
+
+
+def _blank_if_bad(pose, out, cfg, params=None):
+    """A non-finite pose or, with params, params outside their domain (only possible under jit, where
+    they cannot raise) render a blank frame: rgb 0, seg -1, depth max_depth, index NOTHING; never NaN."""
     bad = ~jnp.all(jnp.isfinite(pose))
+    if params is not None:
+        bad = bad | _bad_params(params)
     return {
         "rgb": jnp.where(bad, jnp.uint8(0), out["rgb"]),
         "seg": jnp.where(bad, -1, out["seg"]),
@@ -275,25 +424,60 @@ def _blank_if_bad(pose, out, cfg):
     }
 
 
-def _render_fast(scene: Scene, p: Prisms, pose, cfg: CameraConfig):
+def _ray_tables(cfg: CameraConfig, params):
+    """Per-pixel slope, 1 / slope (0 where level), distance factor sqrt(1 + slope^2) [H, W], the
+    downward mask [H, W], the camera height, the cos / sin of every column's azimuth offset [V, W] and
+    the half field of view. params None: compile-time constants from cfg (float64, rounded once);
+    otherwise float32 arrays computed from the (possibly traced) params."""
+    f32 = lambda a: jnp.asarray(a, jnp.float32)
+    u, v, tt = _tangents(cfg)
+    if params is None:
+        hnorm = np.sqrt(1.0 + (u * tt) ** 2)  # [W]
+        slope_np = (v[:, None] * tt) / hnorm[None, :]  # [H, W]
+        with np.errstate(divide="ignore"):
+            inv_np = np.where(slope_np != 0, 1.0 / np.where(slope_np != 0, slope_np, 1.0), 0.0)
+        az = view_yaws(cfg)[:, None].astype(np.float64) + np.arctan(u * tt)[None, :]  # [V, W] offsets
+        return dict(
+            slope=f32(slope_np),
+            inv_s=f32(inv_np),
+            dist_factor=f32(np.sqrt(1.0 + slope_np**2)),
+            down=jnp.asarray(slope_np < 0),
+            zc=jnp.float32(cfg.height),
+            ca=f32(np.cos(az)),
+            sa=f32(np.sin(az)),
+            half_fov=cfg.hfov / 2,
+        )
+    t = jnp.tan(params.hfov / 2)
+    ut = f32(u) * t  # [W]
+    slope = f32(v)[:, None] * (t / jnp.sqrt(1.0 + ut * ut))[None, :]  # [H, W]
+    level = v[:, None] == 0  # exact zero slopes, static (odd sizes only)
+    az = f32(view_yaws(cfg))[:, None] + jnp.arctan(ut)[None, :]
+    return dict(
+        slope=slope,
+        inv_s=jnp.where(level, 0.0, 1.0 / jnp.where(level, 1.0, slope)),
+        dist_factor=jnp.sqrt(1.0 + slope * slope),
+        down=jnp.asarray(np.broadcast_to(v[:, None] < 0, (len(v), len(u)))),
+        zc=params.height,
+        ca=jnp.cos(az),
+        sa=jnp.sin(az),
+        half_fov=params.hfov / 2,
+    )
+
+
+def _render_fast(scene: Scene, p: Prisms, pose, cfg: CameraConfig, params=None):
     n, nv = cfg.image_size, cfg.num_views
     k = min(cfg.k_nearest, p.num)
     f32 = lambda a: jnp.asarray(a, jnp.float32)
-    u, v, tt = _tangents(cfg)
-    hnorm = np.sqrt(1.0 + (u * tt) ** 2)  # [W]
-    slope_np = (v[:, None] * tt) / hnorm[None, :]  # [H, W]
-    with np.errstate(divide="ignore"):
-        inv_np = np.where(slope_np != 0, 1.0 / np.where(slope_np != 0, slope_np, 1.0), 0.0)
-    slope, inv_s = f32(slope_np), f32(inv_np)
-    dist_factor = f32(np.sqrt(1.0 + slope_np**2))
-    down = jnp.asarray(slope_np < 0)
-    zc = jnp.float32(cfg.height)
+    robot_pose = pose
+    if params is not None:
+        pose = _camera_origin(pose, params)  # from here on pose[:2] is the camera centre
+    tab = _ray_tables(cfg, params)
+    slope, inv_s, dist_factor, down, zc = (tab[f] for f in ("slope", "inv_s", "dist_factor", "down", "zc"))
     ceil = scene.ceiling_height
     light = _light(cfg)
 
     # --- column stage: every prism against the 2-D ray of every column, [V, W, G]
-    az = view_yaws(cfg)[:, None].astype(np.float64) + np.arctan(u * tt)[None, :]  # [V, W] offsets
-    ca, sa = f32(np.cos(az)), f32(np.sin(az))
+    ca, sa = tab["ca"], tab["sa"]
     cyaw, syaw = jnp.cos(pose[2]), jnp.sin(pose[2])
     dirs = _materialize(jnp.stack([cyaw * ca - syaw * sa, syaw * ca + cyaw * sa], -1))  # [V, W, 2] unit
     dx, dy = dirs[..., 0], dirs[..., 1]
@@ -353,7 +537,7 @@ def _render_fast(scene: Scene, p: Prisms, pose, cfg: CameraConfig):
         alpha = jnp.where(dist > rho, jnp.arcsin(jnp.clip(rho / jnp.maximum(dist, 1e-9), 0.0, 1.0)), jnp.pi)
         psi = pose[2] + jnp.asarray(view_yaws(cfg))
         delta = jnp.mod(jnp.arctan2(q[:, 1], q[:, 0])[None, :] - psi[:, None] + jnp.pi, 2 * jnp.pi) - jnp.pi
-        vis = live & (jnp.abs(delta) <= cfg.hfov / 2 + alpha + 1e-3)  # [V, G]
+        vis = live & (jnp.abs(delta) <= tab["half_fov"] + alpha + 1e-3)  # [V, G]
         score, sel = jax.lax.top_k(-jnp.where(vis, dist - rho, jnp.inf), gv)  # [V, gv]
         vtable = table[sel]  # [V, gv, 17]
         vtable = vtable.at[..., P_LIVE].set(jnp.where(jnp.isfinite(score), vtable[..., P_LIVE], 0.0))
@@ -471,19 +655,32 @@ def _render_fast(scene: Scene, p: Prisms, pose, cfg: CameraConfig):
     rgb = _u32_to_rgb(packed)
     seg = jnp.where(hit, jnp.where(plane, 0, (ids >> 10) & 255), -1)
     index = jnp.where(hit, jnp.where(plane, jnp.where(down, FLOOR, CEILING), ids & 1023), NOTHING)
-    return _blank_if_bad(pose, {"rgb": rgb, "seg": seg, "depth": depth, "index": index}, cfg)
+    out = {"rgb": rgb, "seg": seg, "depth": depth, "index": index}
+    return _blank_if_bad(robot_pose, out, cfg, params)
 
 
 _render_fast_jit = jax.jit(_render_fast, static_argnums=3)
 
 
-def render_full(scene: Scene, prisms_dynamic: Prisms | None, cam_pose, cfg: CameraConfig) -> dict:
+def render_full(
+    scene: Scene,
+    prisms_dynamic: Prisms | None,
+    cam_pose,
+    cfg: CameraConfig,
+    params: CameraParams | None = None,
+) -> dict:
     """Fast column renderer; dict with rgb, seg, depth and index (see the module docstring)."""
-    scene, p, pose = _prepare(scene, prisms_dynamic, cam_pose, cfg)
-    return _render_fast_jit(scene, p, pose, cfg)
+    scene, p, pose, cfg, params = _prepare(scene, prisms_dynamic, cam_pose, cfg, params)
+    return _render_fast_jit(scene, p, pose, cfg, params)
 
 
-def render(scene: Scene, prisms_dynamic: Prisms | None, cam_pose, cfg: CameraConfig):
+def render(
+    scene: Scene,
+    prisms_dynamic: Prisms | None,
+    cam_pose,
+    cfg: CameraConfig,
+    params: CameraParams | None = None,
+):
     """Render N views of one world from the robot pose (fast column ray casting).
 
     Args:
@@ -493,10 +690,13 @@ def render(scene: Scene, prisms_dynamic: Prisms | None, cam_pose, cfg: CameraCon
       cam_pose: float [3] robot (x, y, yaw), metres / radians; must be finite (a ValueError when concrete;
         under jit a non-finite pose renders a blank frame: rgb 0, seg -1, depth max_depth).
       cfg: `CameraConfig` (static).
+      params: None (the static rig of `cfg`, camera at the robot's (x, y)), or `CameraParams` of this world
+        (arrays, may be traced): its height, hfov and robot-frame offset replace cfg.height / cfg.hfov
+        (see the module docstring).
     Returns:
       (rgb uint8 [N, H, W, 3], seg int32 [N, H, W], depth float32 [N, H, W]).
     """
-    out = render_full(scene, prisms_dynamic, cam_pose, cfg)
+    out = render_full(scene, prisms_dynamic, cam_pose, cfg, params)
     return out["rgb"], out["seg"], out["depth"]
 
 
@@ -504,9 +704,23 @@ def render(scene: Scene, prisms_dynamic: Prisms | None, cam_pose, cfg: CameraCon
 # Reference: one 3-D ray per pixel against every prism
 
 
-def _render_reference(scene: Scene, p: Prisms, pose, cfg: CameraConfig):
+def _reference_rays(cfg: CameraConfig, params, dt):
+    """[H, W, 3] unit camera-frame pixel rays: constants from cfg, or computed from params.hfov."""
+    if params is None:
+        return jnp.asarray(pixel_rays(cfg, np.float64), dt)
+    u, v, _ = _tangents(cfg)
+    t = jnp.tan(params.hfov / 2)
+    one = jnp.ones((len(v), len(u)), dt)
+    d = jnp.stack([one, one * (jnp.asarray(u, dt) * t)[None, :], one * (jnp.asarray(v, dt) * t)[:, None]], -1)
+    return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
+
+
+def _render_reference(scene: Scene, p: Prisms, pose, cfg: CameraConfig, params=None):
     dt = pose.dtype  # float32, or float64 for precision checks
-    cam = jnp.asarray(pixel_rays(cfg, np.float64), dt)  # [H, W, 3] (forward, left, up)
+    robot_pose = pose
+    if params is not None:
+        pose = _camera_origin(pose, params)  # from here on pose[:2] is the camera centre
+    cam = _reference_rays(cfg, params, dt)  # [H, W, 3] (forward, left, up)
     yaw = pose[2] + jnp.asarray(np.arange(cfg.num_views) * (2.0 * np.pi / cfg.num_views), dt)  # [V]
     cy, sy = jnp.cos(yaw)[:, None, None], jnp.sin(yaw)[:, None, None]
     d = jnp.stack(
@@ -517,7 +731,7 @@ def _render_reference(scene: Scene, p: Prisms, pose, cfg: CameraConfig):
         ],
         -1,
     )  # [V, H, W, 3]
-    origin = jnp.stack([pose[0], pose[1], jnp.asarray(cfg.height, dt)])
+    origin = jnp.stack([pose[0], pose[1], jnp.asarray(cfg.height if params is None else params.height, dt)])
 
     # Rays in every prism's local frame: [V, H, W, G].
     gc, gs = jnp.cos(p.yaw), jnp.sin(p.yaw)
@@ -613,25 +827,40 @@ def _render_reference(scene: Scene, p: Prisms, pose, cfg: CameraConfig):
     depth = jnp.where(hit_any, t_all, cfg.max_depth)
     rgb = _shade(cfg, color, pattern, scale, ndl, tex_a, tex_b, jnp.where(hit_any, t_all, jnp.inf))
     seg = jnp.where(index >= 0, p.body[g], jnp.where(hit_any, 0, -1)).astype(jnp.int32)
-    return _blank_if_bad(pose, {"rgb": rgb, "seg": seg, "depth": depth.astype(dt), "index": index}, cfg)
+    out = {"rgb": rgb, "seg": seg, "depth": depth.astype(dt), "index": index}
+    return _blank_if_bad(robot_pose, out, cfg, params)
 
 
 _render_reference_jit = jax.jit(_render_reference, static_argnums=3)
 
 
 def render_reference_full(
-    scene: Scene, prisms_dynamic: Prisms | None, cam_pose, cfg: CameraConfig, dtype=jnp.float32
+    scene: Scene,
+    prisms_dynamic: Prisms | None,
+    cam_pose,
+    cfg: CameraConfig,
+    dtype=jnp.float32,
+    *,
+    params: CameraParams | None = None,
 ) -> dict:
     """Brute-force reference; same outputs as `render_full`. `dtype=jnp.float64` (inside
-    ``jax.enable_x64(True)``) casts every input to float64 for precision checks (depth then float64)."""
-    scene, p, pose = _prepare(scene, prisms_dynamic, cam_pose, cfg, dtype)
+    ``jax.enable_x64(True)``) casts every input (params too) to float64 for precision checks (depth then
+    float64). `params` as for `render`."""
+    scene, p, pose, cfg, params = _prepare(scene, prisms_dynamic, cam_pose, cfg, params, dtype)
     # The fast-path knobs do not affect the reference: normalise them so its compilations are shared.
-    return _render_reference_jit(scene, p, pose, dataclasses.replace(cfg, k_nearest=8, cull_budget=None))
+    cfg = dataclasses.replace(cfg, k_nearest=8, cull_budget=None)
+    return _render_reference_jit(scene, p, pose, cfg, params)
 
 
-def render_reference(scene: Scene, prisms_dynamic: Prisms | None, cam_pose, cfg: CameraConfig):
+def render_reference(
+    scene: Scene,
+    prisms_dynamic: Prisms | None,
+    cam_pose,
+    cfg: CameraConfig,
+    params: CameraParams | None = None,
+):
     """Brute-force reference renderer: every pixel's 3-D ray against every prism (exact slab test for
     boxes, quadratic + caps for cylinders), the floor and the ceiling. Same arguments and outputs as
     `render`; memory grows as N * H * W * G, so keep it to tests and small batches."""
-    out = render_reference_full(scene, prisms_dynamic, cam_pose, cfg)
+    out = render_reference_full(scene, prisms_dynamic, cam_pose, cfg, params=params)
     return out["rgb"], out["seg"], out["depth"]

@@ -18,8 +18,16 @@ EVT-Bench metrics are updated.
   info         dict of PRIVILEGED data that policies must not read (the expert and the data generator do):
                robot_pose [3], target_pose [3] (world), target_rel [2] (bearing rad, distance m, robot
                frame), target_pixels int32 [N] per view, front_frac [], label int32 [] (Polar-CoT token),
-               label_valid bool [], contact bool [] (robot touching static geometry), seg int32 [N, H, W].
-  sim          the simulator's own state (scene, humans, MJX data, episode facts).
+               label_valid bool [], contact bool [] (robot touching static geometry), seg int32 [N, H, W],
+               camera float32 [4] this episode's camera rig (height m, hfov rad, offset forward m, offset
+               left m; the static `EnvConfig` rig when `camera_jitter` is None).
+  sim          the simulator's own state (scene, humans, MJX data, episode facts, camera params).
+
+Camera randomisation: with `EnvConfig.camera_jitter` set (a `camera.CameraJitter`), every reset draws the
+episode's camera height, field of view and robot-frame offset (`camera.sample_camera_params`) from
+``fold_in(key, 7)``, so the scene, humans and instruction of a key are the same with jitter on or off; the
+cameras then render through the traced-params path. The Polar-CoT label and `target_rel` stay relative to
+the robot base (not the camera centre).
 """
 
 from __future__ import annotations
@@ -61,8 +69,13 @@ class EnvConfig:
     scene: SceneConfig = SceneConfig()
     robot: RobotConfig = RobotConfig()
     polar: PolarCoTConfig = PolarCoTConfig()
+    # per-episode camera randomisation; None keeps the static rig (hfov, camera_height, no offset)
+    camera_jitter: camera.CameraJitter | None = None
 
     def __post_init__(self):
+        if self.camera_jitter is not None and not isinstance(self.camera_jitter, camera.CameraJitter):
+            got = type(self.camera_jitter).__name__
+            raise ValueError(f"camera_jitter: expected a camera.CameraJitter or None, got {got}")
         if self.split not in tasks.SPLITS:
             raise ValueError(f"split: expected one of {tasks.SPLITS}, got {self.split!r}")
         if self.protocol not in ("evt-bench", "unrealcv"):
@@ -109,6 +122,8 @@ class SimState:
     lookalikes: jax.Array
     tailgater: jax.Array
     t: jax.Array
+    # the episode's camera rig; `Env.reset` always fills it (the static rig when jitter is off)
+    camera: camera.CameraParams | None = None
 
 
 @struct.dataclass
@@ -137,7 +152,10 @@ class Env:
         cfg = self.cfg
         pose = physics.robot_pose(sim.data)
         parts = hu.human_prisms(sim.humans)
-        rgb, seg, _ = camera.render(sim.scene, parts, pose, self._cam)
+        rig = camera.CameraParams.from_config(self._cam) if sim.camera is None else sim.camera
+        # Jitter off: the static (constant-table) renderer, whatever the state holds.
+        params = None if cfg.camera_jitter is None else rig
+        rgb, seg, _ = camera.render(sim.scene, parts, pose, self._cam, params)
         n_px = cfg.image_size * cfg.image_size
         target_px = jnp.sum(seg == 1, axis=(1, 2)).astype(jnp.int32)
         txy = sim.humans.xy[0]
@@ -157,13 +175,20 @@ class Env:
             "label_valid": valid,
             "contact": contact,
             "seg": seg,
+            "camera": rig.as_vector(),
         }
         return rgb, info
 
     # -- API ----------------------------------------------------------------------------------------
     def reset(self, key) -> State:
-        """A new episode: scene, humans, robot pose and instruction drawn from ``key`` (deterministic)."""
+        """A new episode: scene, humans, robot pose, instruction and (with `camera_jitter`) camera rig
+        drawn from ``key`` (deterministic)."""
         k_scene, k_task = jax.random.split(key)
+        if self.cfg.camera_jitter is None:
+            rig = camera.CameraParams.from_config(self._cam)
+        else:
+            # a key of its own: the scene and task draws are those of the jitter-off reset
+            rig = camera.sample_camera_params(jax.random.fold_in(key, 7), self.cfg.camera_jitter)
         scene = generate_scene(k_scene, self.cfg.scene)
         ep = tasks.sample_episode(k_task, scene, self._task)
         model = physics.world_model(self.world, scene.prisms)
@@ -176,6 +201,7 @@ class Env:
             lookalikes=ep.lookalikes,
             tailgater=ep.tailgater,
             t=jnp.zeros((), jnp.int32),
+            camera=rig,
         )
         obs, info = self.observe(sim)
         return State(
