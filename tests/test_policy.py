@@ -93,3 +93,18 @@ def test_policy_step_bad_input(tiny):
     env = make_env(EnvConfig(num_views=1, image_size=32))
     with pytest.raises(ValueError, match="env: renders 1 view"):
         policy_lib.rollout(params, cfg, env, None, 3)
+
+
+def test_waypoints_to_command():
+    from trackvla_jax.sim.robot import RobotConfig
+
+    robot = RobotConfig()
+    w = np.zeros((8, 3), np.float32)
+    w[:, 0] = 0.05 * np.arange(1, 9)  # 0.5 m/s straight ahead
+    w[:, 2] = 0.02 * np.arange(1, 9)  # 0.2 rad/s to the left
+    np.testing.assert_allclose(waypoints_to_command(robot, w), [0.5, 0.0, 0.2], atol=1e-6)
+    np.testing.assert_allclose(waypoints_to_command(robot, w, horizon=8), [0.5, 0.0, 0.2], atol=1e-6)
+    w[0] = [0.5, 0.0, 0.0]  # 5 m/s asked: clipped to the speed limit
+    np.testing.assert_allclose(waypoints_to_command(robot, w), [1.2, 0.0, 0.0], atol=1e-6)
+    with pytest.raises(ValueError, match="horizon"):
+        waypoints_to_command(robot, w, horizon=9)

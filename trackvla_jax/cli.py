@@ -21,12 +21,107 @@ def _env_config(args):
     )
 
 
-def _policy(name: str):
+def _policy(name: str, args=None):
     from trackvla_jax.sim.policies import POLICIES
 
+    if name == "trackvla":
+        return _trained_policy(args)
     if name not in POLICIES:
-        raise SystemExit(f"--policy: expected one of {sorted(POLICIES)}, got {name!r}")
+        raise SystemExit(f"--policy: expected one of {sorted(POLICIES)} or trackvla, got {name!r}")
     return POLICIES[name]()
+
+
+def _trained_policy(args):
+    from trackvla_jax import policy as policy_lib
+    from trackvla_jax.configs import get_config
+    from trackvla_jax.train.loop import load_policy_params
+
+    if not getattr(args, "checkpoint", None):
+        raise SystemExit("--policy trackvla needs --checkpoint (a training workdir or its params folder)")
+    cfg = get_config(args.config, args.set)
+    if (cfg.model.num_views, cfg.model.image_size) != (args.views, args.image_size):
+        raise SystemExit(
+            f"--views/--image-size: the model expects {cfg.model.num_views} view(s) "
+            f"at {cfg.model.image_size} px"
+        )
+    params = load_policy_params(args.checkpoint, cfg)
+    return policy_lib.sim_policy(params, cfg.model)
+
+
+def _mesh(args):
+    """Join a multi-host job when asked, then build the (data, fsdp) mesh (None on one device)."""
+    import jax
+
+    from trackvla_jax import sharding
+
+    if args.coordinator_address or args.num_processes or args.auto_distributed:
+        sharding.initialize_distributed(args.coordinator_address, args.num_processes, args.process_id)
+    if jax.device_count() == 1 and args.mesh_fsdp in (1, -1) and args.mesh_data in (1, -1):
+        return None
+    return sharding.make_mesh(data=args.mesh_data, fsdp=args.mesh_fsdp)
+
+
+def _add_mesh_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("devices and hosts")
+    g.add_argument("--mesh-data", type=int, default=-1, help="data-parallel axis size (-1: what is left)")
+    g.add_argument("--mesh-fsdp", type=int, default=1, help="FSDP axis size (parameters sharded over it)")
+    g.add_argument("--coordinator-address", default=None, help="host:port of process 0 (multi-host)")
+    g.add_argument("--num-processes", type=int, default=None, help="processes in the job (multi-host)")
+    g.add_argument("--process-id", type=int, default=None, help="this process's index (multi-host)")
+    g.add_argument(
+        "--auto-distributed",
+        action="store_true",
+        help="jax.distributed.initialize() from the cluster environment (SLURM, Kubernetes, MPI)",
+    )
+
+
+def _setup_logging() -> None:
+    import logging
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+
+
+def _demo(args: argparse.Namespace) -> int:
+    from trackvla_jax.demo import run_demo
+
+    _setup_logging()
+    report = run_demo(
+        config=args.config, overrides=tuple(args.set), workdir=args.workdir, results=args.results,
+        eval_episodes=args.episodes, seed=args.seed, video=not args.no_video,
+    )  # fmt: skip
+    print((__import__("pathlib").Path(args.results) / "demo.md").read_text())
+    return 0 if report else 1
+
+
+def _gen_data(args: argparse.Namespace) -> int:
+    import jax
+
+    from trackvla_jax.configs import get_config
+    from trackvla_jax.demo import _env_config
+    from trackvla_jax.train import data as data_lib
+
+    _setup_logging()
+    cfg = get_config(args.config, args.set)
+    d = cfg.data
+    manifest = data_lib.generate(
+        _env_config(cfg, d.camera_jitter), args.out, d.episodes, jax.random.PRNGKey(d.seed),
+        num_worlds=d.worlds, shard_episodes=d.shard_episodes, steps=d.steps,
+    )  # fmt: skip
+    print(f"{args.out}: {manifest.to_dict().get('num_episodes', d.episodes)} episodes")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from trackvla_jax.configs import get_config
+    from trackvla_jax.train import data as data_lib
+    from trackvla_jax.train.loop import fit
+
+    _setup_logging()
+    mesh = _mesh(args)
+    cfg = get_config(args.config, args.set)
+    state = fit(cfg, data_lib.Dataset(args.data), args.workdir, mesh=mesh)
+    print(f"trained {cfg.name} to step {int(state.step)}; parameters in {args.workdir}/params")
+    return 0
 
 
 def _eval(args: argparse.Namespace) -> int:
@@ -38,14 +133,14 @@ def _eval(args: argparse.Namespace) -> int:
     from trackvla_jax.sim.env import make_env
 
     env = make_env(_env_config(args))
-    policy = _policy(args.policy)
+    policy = _policy(args.policy, args)
     print(
         f"evaluating {policy.name} on {args.split}: {args.episodes} episodes, {args.worlds} worlds, "
         f"{args.views} view(s) at {args.image_size} px, {jax.devices()[0].platform}",
         flush=True,
     )
     recs, timing = evaluate.run_episodes(
-        env, policy, jax.random.PRNGKey(args.seed), args.episodes, args.worlds
+        env, policy, jax.random.PRNGKey(args.seed), args.episodes, args.worlds, mesh=_mesh(args)
     )
     summary = metrics.summarize(recs)
     print(f"\n{'metric':<15}{'mean':>9}{'95% CI':>20}")
@@ -71,7 +166,11 @@ def _video(args: argparse.Namespace) -> int:
 
     env = make_env(_env_config(args))
     print(f"recording one {args.split} episode of {args.policy} ...", flush=True)
-    traj = video.record_episode(env, _policy(args.policy), jax.random.PRNGKey(args.seed), steps=args.steps)
+    policy = _policy(args.policy, args)
+    token_fn = (lambda carry: carry.prev_token) if args.policy == "trackvla" else None
+    traj = video.record_episode(
+        env, policy, jax.random.PRNGKey(args.seed), steps=args.steps, token_fn=token_fn
+    )
     path = video.write_video(env, traj, args.out, every=args.every)
     print(f"wrote {path} ({len(traj['done'])} steps)")
     return 0
@@ -82,13 +181,44 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--views", type=int, default=1, help="cameras (1 or 4; default 1)")
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--protocol", default="evt-bench", choices=["evt-bench", "unrealcv"])
-    p.add_argument("--policy", default="expert", help="expert, color_servo, random or stationary")
+    p.add_argument("--policy", default="expert", help="expert, color_servo, random, stationary or trackvla")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--checkpoint", default=None, help="trackvla: a training workdir or its params folder")
+    _add_config_args(p)
+
+
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", default="tiny", help="named config: tiny, small or paper-7b (default tiny)")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                   help="overrides, e.g. train.steps=400 model.use_tim=false")  # fmt: skip
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trackvla-jax", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
+    de = sub.add_parser(
+        "demo", help="the main job: generate data, train tiny, evaluate on STT, write results/demo.md"
+    )
+    _add_config_args(de)
+    de.add_argument("--workdir", default="runs/demo", help="data and checkpoints (resumable)")
+    de.add_argument("--results", default="results")
+    de.add_argument("--episodes", type=int, default=32, help="evaluation episodes per policy")
+    de.add_argument("--seed", type=int, default=0)
+    de.add_argument("--no-video", action="store_true")
+    de.set_defaults(func=_demo)
+
+    gd = sub.add_parser("gen-data", help="write expert episodes (sharded, resumable) for training")
+    _add_config_args(gd)
+    gd.add_argument("--out", required=True)
+    gd.set_defaults(func=_gen_data)
+
+    tr = sub.add_parser("train", help="train a config on generated data (resumes from its checkpoints)")
+    _add_config_args(tr)
+    tr.add_argument("--data", required=True)
+    tr.add_argument("--workdir", required=True)
+    _add_mesh_args(tr)
+    tr.set_defaults(func=_train)
+
     ex = sub.add_parser("example", help="run Polar-CoT + TIM + grid pooling on a toy batch of episodes")
     ex.add_argument("--steps", type=int, default=200, help="steps per episode (default 200)")
     ex.add_argument("--robots", type=int, default=16, help="episodes run in parallel with vmap (default 16)")
@@ -100,6 +230,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--episodes", type=int, default=64)
     ev.add_argument("--worlds", type=int, default=32, help="parallel worlds (vmap)")
     ev.add_argument("--out", default=None, help="write the summary as JSON here")
+    _add_mesh_args(ev)
     ev.set_defaults(func=_eval)
 
     vi = sub.add_parser("video", help="record one episode: camera views, top-down map and Polar-CoT sector")

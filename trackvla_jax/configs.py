@@ -240,8 +240,8 @@ _TINY = RunConfig(
         ),
         num_views=1, image_size=64, history=8,
     ),
-    train=TrainConfig(),
-    data=DataConfig(),
+    train=TrainConfig(steps=400, batch_size=8, qa_batch_size=8, lr=2e-3, warmup_steps=30, save_every=100),
+    data=DataConfig(episodes=64, worlds=32, shard_episodes=32),
 )  # fmt: skip
 
 _SMALL = RunConfig(

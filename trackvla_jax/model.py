@@ -42,7 +42,16 @@ from trackvla_jax.polar_cot import decode
 from trackvla_jax.pooling import grid_pool, tokens_to_grid
 from trackvla_jax.tokenizer import PAD_ID
 
-__all__ = ["TrackVLA", "abstract_params", "cast_floating", "count_params", "graphdef", "init_params"]
+__all__ = [
+    "TrackVLA",
+    "abstract_params",
+    "cast_floating",
+    "count_params",
+    "graphdef",
+    "init_params",
+    "init_reasoning_rows",
+    "reasoning_row_features",
+]
 
 _SIGLIP_MEAN, _SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
 _DINO_MEAN, _DINO_STD = (0.485, 0.456, 0.406), (0.229, 0.224, 0.225)
@@ -77,6 +86,7 @@ class TrackVLA(nnx.Module):
             cfg.llm, vocab_size=cfg.llm_vocab, dtype=cfg.dtype, param_dtype=jnp.float32, remat=cfg.remat
         )
         self.llm = Qwen2(llm_cfg, rngs=rngs)
+        init_reasoning_rows(self.llm, cfg, rngs.params())
         d = llm_cfg.hidden_size
         self.projector = Projector(cfg.feature_dim, d, rngs=rngs)
         init = nnx.initializers.normal(_EMBED_STD)
@@ -321,6 +331,46 @@ class TrackVLA(nnx.Module):
         m = jnp.concatenate([jnp.repeat(jnp.asarray(view_mask, bool), f * f, axis=1), tokens != PAD_ID], 1)
         h, _ = self.llm.forward_embeds(x, m)
         return self.llm.logits(h[:, n * f * f :], rows=slice(0, cfg.text_vocab))
+
+
+def reasoning_row_features(cfg: ModelConfig) -> np.ndarray:
+    """float32 [K, F]: smooth features of each Polar-CoT sector (angle Fourier terms, distance bumps).
+
+    Sector (a, d) gets cos/sin(j * theta_a) for j = 1..4 and Gaussian bumps over the distance bins
+    (width 2 bins, every 3rd bin a centre); ``<invalid>`` gets its own indicator feature.
+    """
+    p = cfg.polar
+    ids = np.arange(p.vocab_size - 1)
+    a, d = ids // p.num_dist_bins, ids % p.num_dist_bins
+    theta = -np.pi + (a + 0.5) * (2 * np.pi / p.num_angle_bins)
+    ang = np.concatenate([f(j * theta)[:, None] for j in range(1, 5) for f in (np.cos, np.sin)], 1)
+    centres = np.arange(0, p.num_dist_bins, 3)
+    dist = np.exp(-0.5 * ((d[:, None] - centres[None, :]) / 2.0) ** 2)
+    feats = np.concatenate([ang, dist, np.zeros((len(ids), 1))], 1)
+    invalid = np.zeros((1, feats.shape[1]))
+    invalid[0, -1] = 1.0
+    return np.concatenate([feats, invalid], 0).astype(np.float32)
+
+
+def init_reasoning_rows(llm: Qwen2, cfg: ModelConfig, key) -> None:
+    """Initialise the K reasoning rows of the embedding and the LM head with sector structure (in place).
+
+    Rows are a fixed random projection of `reasoning_row_features`, scaled to the usual init std, so that
+    neighbouring sectors start with similar embeddings and logits (each of the 1,801 rows is seen rarely in a
+    short run; independent random rows would have to be learnt one by one). Plain random rows otherwise: this
+    only changes the starting point, not the model. Used at construction and after `Qwen2.resize_vocab`.
+    """
+    feats = jnp.asarray(reasoning_row_features(cfg))
+    lo, k = cfg.reason_offset, cfg.polar.vocab_size
+    d = llm.config.hidden_size
+    for i, param in enumerate((llm.embed_tokens, llm.lm_head)):
+        if param is None:
+            continue
+        proj = jax.random.normal(jax.random.fold_in(key, i), (feats.shape[1], d), jnp.float32)
+        rows = feats @ proj
+        rows = rows / jnp.sqrt(jnp.mean(jnp.square(rows), axis=1, keepdims=True)) * _EMBED_STD
+        w = param.get_value()
+        param.set_value(w.at[lo : lo + k].set(rows.astype(w.dtype)))
 
 
 def _expect(name: str, x, shape: tuple[int, ...], what: str) -> None:

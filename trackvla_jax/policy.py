@@ -186,11 +186,11 @@ def policy_step(params: nnx.State, carry: PolicyCarry, obs, instruction) -> tupl
     return new_carry, out
 
 
-def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla"):
+def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla", command_horizon: int = 1):
     """The model as an MJX-EVT `Policy` (for `sim.evaluate.run_episodes`, `sim.video.record_episode`).
 
-    It reads only ``state.obs`` and ``state.instruction`` and drives towards its first waypoint
-    (`sim.robot.waypoints_to_command`).
+    It reads only ``state.obs`` and ``state.instruction`` and drives towards its waypoint number
+    ``command_horizon`` (`sim.robot.waypoints_to_command`).
     """
     from trackvla_jax.sim.policies import Policy
     from trackvla_jax.sim.robot import RobotConfig, waypoints_to_command
@@ -203,7 +203,7 @@ def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla"):
     def act(carry, state, key):
         del key
         carry, out = policy_step(params, carry, state.obs, state.instruction)
-        return carry, waypoints_to_command(robot, out.waypoints)
+        return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
 
     return Policy(name=name, init=init, act=act)
 

@@ -58,17 +58,22 @@ def clip_command(cfg: RobotConfig, command) -> jax.Array:
     return jnp.concatenate([c[..., :2] * scale, c[..., 2:]], axis=-1)
 
 
-def waypoints_to_command(cfg: RobotConfig, waypoints) -> jax.Array:
+def waypoints_to_command(cfg: RobotConfig, waypoints, horizon: int = 1) -> jax.Array:
     """Predicted waypoints [..., M, 3] (x, y, theta; robot frame, one per control step) -> command [..., 3].
 
-    The first waypoint is where the robot should be after one step: the command is that displacement and
-    heading change over `control_dt`, clipped. (The later waypoints inform training, not this step.)
+    Waypoint ``horizon`` (1-based) is where the robot should be after that many steps: the command is its
+    displacement and heading change divided by ``horizon * control_dt``, clipped. ``horizon=1`` follows the
+    first waypoint exactly; a longer horizon averages the plan's velocity over more steps (less sensitive to
+    noise in the first, smallest waypoint).
     """
     waypoints = jnp.asarray(waypoints, jnp.float32)
     check_min_rank("waypoints", waypoints, 2, "[..., M, 3]")
     check_axis("waypoints", waypoints, -1, 3, "(x, y, theta) per waypoint")
-    w = waypoints[..., 0, :]
-    return clip_command(cfg, w / cfg.control_dt)
+    m = waypoints.shape[-2]
+    if isinstance(horizon, bool) or not isinstance(horizon, int) or not 1 <= horizon <= m:
+        raise ValueError(f"horizon: expected an int in [1, {m}] (the number of waypoints), got {horizon!r}")
+    w = waypoints[..., horizon - 1, :]
+    return clip_command(cfg, w / (horizon * cfg.control_dt))
 
 
 def poses_to_waypoints(pose, future) -> jax.Array:

@@ -23,7 +23,7 @@ from trackvla_jax import model as model_lib
 from trackvla_jax.configs import RunConfig
 from trackvla_jax.train import losses
 
-__all__ = ["TrainState", "init_train_state", "loss_fn", "make_optimizer", "make_train_step"]
+__all__ = ["TrainState", "init_train_state", "loss_fn", "make_optimizer", "make_train_step", "step_fn"]
 
 
 @struct.dataclass
@@ -68,7 +68,7 @@ def make_optimizer(cfg: RunConfig, params) -> optax.GradientTransformation:
 def init_train_state(cfg: RunConfig, key=None) -> TrainState:
     """Fresh parameters (seeded by ``key``, default ``cfg.train.seed``) and optimizer state, step 0."""
     params = model_lib.init_params(cfg.model, cfg.train.seed if key is None else key)
-    opt_state = make_optimizer(cfg, params).init(params)
+    opt_state = make_optimizer(cfg, model_lib.abstract_params(cfg.model)).init(params)
     return TrainState(params=params, opt_state=opt_state, step=jnp.zeros((), jnp.int32))
 
 
@@ -118,25 +118,34 @@ def _check_batch(cfg: RunConfig, batch: dict) -> None:
         raise ValueError(f"batch['track']['frames']: expected [B, *{want}], got {tuple(np.shape(fr))}")
 
 
-def make_train_step(cfg: RunConfig):
-    """``train_step(state, batch) -> (state, metrics)``: jitted, with ``state`` donated (updated in place)."""
-    tx = None
+@functools.lru_cache(maxsize=8)
+def step_fn(cfg: RunConfig):
+    """The un-jitted ``step(state, batch) -> (state, metrics)`` of ``cfg`` (jit it with your shardings)."""
+    tx = make_optimizer(cfg, model_lib.abstract_params(cfg.model))
+    schedule = _schedule(cfg)
 
     def step(state: TrainState, batch: dict):
-        (_, metrics), grads = jax.value_and_grad(
-            functools.partial(loss_fn, cfg=cfg, batch=batch), has_aux=True
-        )(state.params)
+        loss = functools.partial(loss_fn, cfg=cfg, batch=batch)
+        (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics |= {"grad_norm": optax.global_norm(grads), "lr": _schedule(cfg)(state.step)}
+        metrics |= {"grad_norm": optax.global_norm(grads), "lr": schedule(state.step)}
         return TrainState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
-    jitted = jax.jit(step, donate_argnums=0)
+    return step
+
+
+@functools.lru_cache(maxsize=8)
+def _jitted_step(cfg: RunConfig):
+    return jax.jit(step_fn(cfg), donate_argnums=0)
+
+
+def make_train_step(cfg: RunConfig):
+    """``train_step(state, batch) -> (state, metrics)``: jitted (compiled once per config and batch shapes),
+    with ``state`` donated (its buffers are reused for the new state)."""
+    jitted = _jitted_step(cfg)
 
     def train_step(state: TrainState, batch: dict):
-        nonlocal tx
-        if tx is None:
-            tx = make_optimizer(cfg, state.params)
         _check_batch(cfg, batch)
         return jitted(state, batch)
 

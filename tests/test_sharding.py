@@ -1,0 +1,39 @@
+"""Sharded training on 8 host devices (a subprocess: the device count is fixed when jax starts)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from trackvla_jax import sharding
+
+
+def test_sharded_step_and_cross_mesh_checkpoint():
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    script = Path(__file__).parent / "sharded_check.py"
+    root = str(Path(__file__).parents[1])
+    env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")
+    r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=1200)
+    assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
+    for line in (
+        "OK sharded step 2x4",
+        "OK sharded step 1x8",
+        "OK checkpoint 4x2 -> 8x1",
+        "OK worlds sharding",
+    ):
+        assert line in r.stdout
+
+
+def test_logical_axes_and_mesh_errors():
+    assert sharding.logical_axes("llm/layers/q_kernel", 3) == ("layers", "embed", "heads")
+    assert sharding.logical_axes("llm/embed_tokens", 2) == ("vocab", "embed")
+    assert sharding.logical_axes("dinov2/layers/attn/o/kernel", 3) == ("layers", "mlp", "embed")
+    assert sharding.logical_axes("llm/norm", 1) == (None,)
+    with pytest.raises(ValueError, match="mesh"):
+        sharding.make_mesh(data=3, fsdp=1)
+    with pytest.raises(ValueError, match="at most one -1"):
+        sharding.make_mesh(data=-1, fsdp=-1)

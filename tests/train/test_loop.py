@@ -1,0 +1,90 @@
+"""The training loop: resuming after a crash reaches the same parameters; logs, exports, config guard."""
+
+from __future__ import annotations
+
+import jax
+import numpy as np
+import pytest
+from synthetic import write_synthetic  # tests/train/synthetic.py
+
+from trackvla_jax import policy as policy_lib
+from trackvla_jax.configs import get_config
+from trackvla_jax.train.logs import read_jsonl
+from trackvla_jax.train.loop import batch_for_step, fit, load_policy_params
+
+CFG = get_config(
+    "tiny",
+    (
+        "model.history=2", "train.steps=4", "train.save_every=2", "train.log_every=1", "train.batch_size=2",
+        "train.qa_batch_size=2", "train.warmup_steps=1",
+    ),
+)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    return write_synthetic(tmp_path_factory.mktemp("synthetic"), episodes=3, frames=10, views=1, size=64)
+
+
+def _leaves(tree):
+    return [np.asarray(x) for x in jax.tree_util.tree_leaves(tree)]
+
+
+class Crash(RuntimeError):
+    pass
+
+
+def test_killed_and_resumed_run_equals_uninterrupted(dataset, tmp_path):
+    straight = fit(CFG, dataset, tmp_path / "straight", progress=False)
+
+    def crash(step, metrics):
+        if step == 3:  # after the checkpoint at step 2, before the one at 4
+            raise Crash
+
+    with pytest.raises(Crash):
+        fit(CFG, dataset, tmp_path / "resumed", progress=False, on_step=crash)
+    assert not (tmp_path / "resumed" / "params").exists()
+    resumed = fit(CFG, dataset, tmp_path / "resumed", progress=False)
+    assert int(resumed.step) == int(straight.step) == 4
+    for a, b in zip(_leaves(straight.params), _leaves(resumed.params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(_leaves(straight.opt_state), _leaves(resumed.opt_state), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+    # logs: one jsonl row per step per run segment, every loss term, and a TensorBoard event file
+    rows = read_jsonl(tmp_path / "straight" / "logs")
+    assert [r["step"] for r in rows] == [1, 2, 3, 4]
+    assert {"loss/total", "loss/traj", "loss/reason", "loss/text", "grad_norm", "lr"} <= set(
+        rows[0]["values"]
+    )
+    assert list((tmp_path / "straight" / "logs").glob("events.out.tfevents.*"))
+
+    # the params-only export restores onto the model and drives the policy
+    params = load_policy_params(tmp_path / "straight", CFG)
+    for a, b in zip(_leaves(straight.params), _leaves(params), strict=True):
+        np.testing.assert_array_equal(a, b)
+    _, out = jax.jit(policy_lib.policy_step)(
+        params, policy_lib.init_carry(CFG.model), np.zeros((1, 64, 64, 3), np.uint8), np.arange(2, 9)
+    )
+    assert out.waypoints.shape == (8, 3)
+
+    # a finished run is a no-op when resumed; a different config refuses the workdir
+    again = fit(CFG, dataset, tmp_path / "straight", progress=False)
+    assert int(again.step) == 4
+    other = get_config("tiny", ("model.history=2", "train.steps=4", "train.lr=0.5"))
+    with pytest.raises(ValueError, match="different config"):
+        fit(other, dataset, tmp_path / "straight", progress=False)
+
+
+def test_batches_depend_only_on_seed_and_step(dataset):
+    a, b = batch_for_step(CFG, dataset, 7), batch_for_step(CFG, dataset, 7)
+    c = batch_for_step(CFG, dataset, 8)
+    np.testing.assert_array_equal(a["track"]["frames"], b["track"]["frames"])
+    np.testing.assert_array_equal(a["qa"]["tokens"], b["qa"]["tokens"])
+    assert not np.array_equal(a["track"]["frames"], c["track"]["frames"])
+
+
+def test_dataset_shape_mismatch_is_refused(tmp_path):
+    small = write_synthetic(tmp_path / "d", episodes=1, frames=4, views=1, size=16)
+    with pytest.raises(ValueError, match="dataset: frames are"):
+        fit(CFG, small, tmp_path / "run", progress=False)

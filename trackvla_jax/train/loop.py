@@ -1,0 +1,153 @@
+"""The training loop: batches -> `train_step` -> logs and atomic checkpoints; resumes where it stopped.
+
+    state = fit(cfg, Dataset("data/stt"), "runs/tiny")      # a killed run continues from its last checkpoint
+
+Batch ``s`` is drawn from ``np.random.default_rng([seed, s])``, so the data a step sees depends only on the
+seed and the step number: a run resumed from the checkpoint at step ``n`` replays exactly the batches an
+uninterrupted run would have seen after ``n`` and reaches the same parameters. Metrics go to TensorBoard
+event files and ``metrics.jsonl`` under ``workdir/logs``; checkpoints (params, optimizer state, step) to
+``workdir/checkpoints`` every ``train.save_every`` steps and at the end; the final parameters alone are
+exported to ``workdir/params`` for inference (`load_policy_params`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from trackvla_jax import model as model_lib
+from trackvla_jax.configs import RunConfig
+from trackvla_jax.train.checkpoint import Checkpointer, export_params, load_params
+from trackvla_jax.train.logs import MetricsLogger
+from trackvla_jax.train.step import TrainState, init_train_state, make_train_step
+
+__all__ = ["batch_for_step", "config_json", "fit", "load_policy_params"]
+
+log = logging.getLogger(__name__)
+
+
+def config_json(cfg: RunConfig) -> dict:
+    """The run config as JSON-able nested dicts (stored with every checkpoint)."""
+
+    def conv(x):
+        if dataclasses.is_dataclass(x):
+            return {f.name: conv(getattr(x, f.name)) for f in dataclasses.fields(x)}
+        if isinstance(x, tuple | list):
+            return [conv(v) for v in x]
+        if isinstance(x, int | float | str | bool) or x is None:
+            return x
+        return str(x)
+
+    return conv(cfg)
+
+
+def batch_for_step(cfg: RunConfig, dataset, step: int) -> dict:
+    """The batch of training step ``step`` (deterministic in (seed, step)): tracking + QA samples."""
+    t = cfg.train
+    rng = np.random.default_rng([t.seed, step])
+    batch = {
+        "track": dataset.tracking_batch(
+            rng, t.batch_size, history=cfg.model.history, view_dropout=t.view_dropout
+        )
+    }
+    if t.qa_batch_size:
+        batch["qa"] = dataset.qa_batch(rng, t.qa_batch_size)
+    return batch
+
+
+def _check_dataset(cfg: RunConfig, dataset) -> None:
+    probe = dataset.tracking_batch(np.random.default_rng(0), 1, history=0)["frames"]
+    m = cfg.model
+    want = (m.num_views, m.image_size, m.image_size, 3)
+    if tuple(probe.shape[2:]) != want:
+        raise ValueError(
+            f"dataset: frames are {tuple(probe.shape[2:])} but model {cfg.name!r} expects {want} "
+            "(num_views, image_size, image_size, 3)"
+        )
+
+
+def fit(
+    cfg: RunConfig,
+    dataset,
+    workdir,
+    *,
+    progress: bool = True,
+    stop_at: int | None = None,
+    on_step=None,
+    mesh=None,
+) -> TrainState:
+    """Train ``cfg`` on ``dataset`` (a `trackvla_jax.train.data.Dataset`) in ``workdir``.
+
+    Resumes from the newest complete checkpoint in ``workdir/checkpoints`` (refusing one written for another
+    config). ``stop_at`` ends the run early after that step (checkpointing it), as an interruption would;
+    ``on_step(step, metrics)`` is called after every step (e.g. to fail on purpose in tests). With a
+    ``mesh`` (`trackvla_jax.sharding.make_mesh`) the state is created and restored sharded (data + FSDP) and
+    each batch is split over the devices. Returns the final `TrainState`.
+    """
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    _check_dataset(cfg, dataset)
+    t = cfg.train
+    meta = {"config": config_json(cfg)}
+    if mesh is None:
+        state = init_train_state(cfg)
+    else:
+        from trackvla_jax import sharding
+
+        state = sharding.init_sharded_train_state(cfg, mesh)
+    ckpt = Checkpointer(workdir / "checkpoints", save_every=t.save_every, max_to_keep=t.keep_checkpoints)
+    start = ckpt.latest_step() or 0
+    if start:
+        state, saved = ckpt.restore(start, target=state)
+        if saved.get("config") != meta["config"]:
+            raise ValueError(
+                f"workdir: {workdir} holds checkpoints of a different config; use a fresh workdir "
+                "(or the same config to resume)"
+            )
+        log.info("resumed from step %d in %s", start, ckpt.directory)
+    (workdir / "config.json").write_text(json.dumps(meta["config"], indent=1))
+    end = t.steps if stop_at is None else min(stop_at, t.steps)
+    if mesh is None:
+        train_step = make_train_step(cfg)
+    else:
+        train_step = sharding.sharded_train_step(cfg, mesh, state)
+    bar = None
+    if progress and end > start:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=end - start, desc=f"train {cfg.name}", unit="step")
+    t0 = time.perf_counter()
+    with MetricsLogger(workdir / "logs") as logger:
+        for step in range(start, end):
+            state, metrics = train_step(state, batch_for_step(cfg, dataset, step))
+            done = step + 1
+            if done % t.log_every == 0 or done == end:
+                values = {k: float(v) for k, v in metrics.items()}
+                values["perf/steps_per_s"] = (done - start) / (time.perf_counter() - t0)
+                logger.scalars(done, values)
+                if bar is not None:
+                    bar.set_postfix(loss=f"{values['loss/total']:.3f}")
+            ckpt.maybe_save(done, state, meta, force=done == end)
+            if on_step is not None:
+                on_step(done, metrics)
+            if bar is not None:
+                bar.update(1)
+    if bar is not None:
+        bar.close()
+    ckpt.close()
+    if end == t.steps:
+        export_params(workdir / "params", state.params, meta, overwrite=True)
+    return state
+
+
+def load_policy_params(workdir_or_params, cfg: RunConfig):
+    """Parameters exported by `fit` (``workdir/params`` or that folder), restored onto ``cfg``'s model."""
+    path = Path(workdir_or_params)
+    if (path / "params").is_dir():
+        path = path / "params"
+    return load_params(path, target=model_lib.abstract_params(cfg.model))
