@@ -52,11 +52,12 @@ def main() -> None:
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-6)
         print(f"OK sharded step {data}x{fsdp} == single device (loss {float(metrics['loss/total']):.6f})")
 
-    # the sharded initialisation is the same state as the single-device one
+    # the sharded initialisation is the same state as the single-device one (up to float32 rounding of the
+    # partitioned matmul that builds the reasoning rows)
     for a, b in zip(
         leaves(init_train_state(cfg)), leaves(sharding.init_sharded_train_state(cfg, mesh)), strict=True
     ):
-        np.testing.assert_array_equal(a, b)
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
     print("OK sharded init == single-device init")
 
     # checkpoint written on a 4 x 2 mesh, restored onto 8 x 1

@@ -127,7 +127,8 @@ def test_window_tim_matches_policy_updates():
 def test_every_parameter_receives_gradient(name):
     cfg = small_run(*ABLATIONS[name])
     params = model_lib.init_params(cfg.model, 2)
-    batch = random_batch(cfg, np.random.default_rng(1))
+    # QA samples are what reaches the LM head without CoT; with CoT the reasoning loss does (a smaller graph)
+    batch = random_batch(cfg, np.random.default_rng(1), qa=0 if cfg.model.use_cot and name != "full" else 4)
     grads = jax.jit(jax.grad(lambda p: step_lib.loss_fn(p, cfg, batch)[0]))(params)
     flat = jax.tree_util.tree_leaves_with_path(grads)
     dead = [jax.tree_util.keystr(p) for p, g in flat if not float(jnp.max(jnp.abs(g))) > 0]

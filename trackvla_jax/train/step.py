@@ -5,8 +5,9 @@ parameters, cast to the compute dtype (bfloat16 for the GPU configs: mixed preci
 the float32 masters through the cast), into the model and evaluates L = L_traj + alpha L_reason + beta L_text
 on a batch that holds tracking samples and, 1:1, question-answer samples (`trackvla_jax.train.data`).
 
-The optimizer is AdamW with linear warmup then cosine decay, global-norm clipping, weight decay on matrices
-only (no norms, biases, or 1-D embeddings), and the vision towers frozen when ``model.train_vision`` is off.
+The optimizer is AdamW with linear warmup then cosine decay, global-norm clipping, weight decay on every
+parameter of rank >= 2 (kernels and embedding tables; not norms or biases), and the vision towers frozen when
+``model.train_vision`` is off.
 """
 
 from __future__ import annotations
