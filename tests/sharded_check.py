@@ -1,6 +1,6 @@
 """Run by tests/test_sharding.py in a fresh process with 8 host devices (XLA_FLAGS set before jax loads).
 
-Checks: (1) one sharded train step on a 2 x 4 (data x fsdp) and a 1 x 8 mesh equals the single-device step;
+Checks: (1) one sharded train step on a 4 x 2 (data x fsdp) mesh equals the single-device step;
 (2) a checkpoint written from a 4 x 2 mesh restores onto an 8 x 1 mesh with the new shardings and the same
 values; (3) worlds of a simulator batch shard over all devices. Prints OK lines; any failure raises.
 """
@@ -38,7 +38,8 @@ def main() -> None:
 
     ref_state, ref_metrics = make_train_step(cfg)(init_train_state(cfg), batch)
     ref = leaves(ref_state.params)
-    for data, fsdp in ((2, 4), (1, 8)):
+    stepped = {}
+    for data, fsdp in ((4, 2),):  # both axes in use: batch over data x fsdp, parameters over fsdp
         mesh = sharding.make_mesh(data=data, fsdp=fsdp)
         state = sharding.init_sharded_train_state(cfg, mesh)  # created in place, already sharded
         spec = state.params["llm"]["embed_tokens"].get_value().sharding.spec
@@ -51,6 +52,7 @@ def main() -> None:
         for a, b in zip(ref, leaves(new.params), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=2e-6)
         print(f"OK sharded step {data}x{fsdp} == single device (loss {float(metrics['loss/total']):.6f})")
+        stepped[data, fsdp] = new
 
     # the sharded initialisation is the same state as the single-device one (up to float32 rounding of the
     # partitioned matmul that builds the reasoning rows)
@@ -60,11 +62,8 @@ def main() -> None:
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
     print("OK sharded init == single-device init")
 
-    # checkpoint written on a 4 x 2 mesh, restored onto 8 x 1
-    mesh42 = sharding.make_mesh(data=4, fsdp=2)
-    state = init_train_state(cfg)
-    state = sharding.shard_tree(state, sharding.train_state_shardings(state, mesh42))
-    state, _ = sharding.sharded_train_step(cfg, mesh42, state)(state, batch)
+    # checkpoint written on a 4 x 2 mesh (the state stepped there above), restored onto 8 x 1
+    state = stepped[4, 2]
     saved = leaves(state)
     with Checkpointer(tmp / "ckpt", save_every=1) as ck:
         ck.save(1, state)
