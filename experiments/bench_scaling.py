@@ -28,38 +28,10 @@ if __package__ in (None, ""):
 
 from trackvla_jax import sharding
 from trackvla_jax.configs import get_config, override
+from trackvla_jax.train.data import random_batch
 
 #: dense bf16 peak FLOP/s per device, by device kind substring
 PEAKS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
-
-
-def synthetic_batch(cfg, b: int, qa: int, rng) -> dict:
-    m = cfg.model
-    k, n, s = m.history, m.num_views, m.image_size
-    labels = rng.integers(0, m.polar.vocab_size, (b, k + 1)).astype(np.int32)
-    instr = np.zeros((b, m.instruction_len), np.int32)
-    instr[:, :12] = rng.integers(2, m.text_vocab, (b, 12))
-    batch = {
-        "track": {
-            "frames": rng.integers(0, 256, (b, k + 1, n, s, s, 3), dtype=np.uint8),
-            "frame_mask": np.ones((b, k + 1), bool),
-            "view_mask": np.ones((b, n), bool),
-            "label": labels,
-            "instruction": instr,
-            "waypoints": rng.normal(size=(b, m.num_waypoints, 3)).astype(np.float32),
-        }
-    }
-    if qa:
-        tokens = rng.integers(2, m.text_vocab, (qa, 28)).astype(np.int32)
-        answer = np.zeros((qa, 28), bool)
-        answer[:, 24:26] = True
-        batch["qa"] = {
-            "frames": rng.integers(0, 256, (qa, n, s, s, 3), dtype=np.uint8),
-            "view_mask": np.ones((qa, n), bool),
-            "tokens": tokens,
-            "answer_mask": answer,
-        }
-    return batch
 
 
 def peak_flops() -> float | None:
@@ -72,7 +44,7 @@ def bench_train(cfg, n: int, per_device: int, steps: int) -> dict:
     cfg = override(
         override(cfg, f"train.batch_size={per_device * n}"), f"train.qa_batch_size={per_device * n}"
     )
-    batch = synthetic_batch(cfg, per_device * n, per_device * n, np.random.default_rng(0))
+    batch = random_batch(cfg, np.random.default_rng(0), batch=per_device * n, qa=per_device * n)
     state = sharding.init_sharded_train_state(cfg, mesh)
     step = sharding.sharded_train_step(cfg, mesh, state)
     t0 = time.perf_counter()

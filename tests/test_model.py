@@ -14,6 +14,7 @@ from trackvla_jax import model as model_lib
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import CONFIGS, get_config, override
 from trackvla_jax.nn import dinov2, qwen2, siglip
+from trackvla_jax.train import data
 from trackvla_jax.train import step as step_lib
 
 ABLATIONS = {
@@ -32,35 +33,7 @@ def small_run(*extra, history=3):
 
 
 def random_batch(cfg, rng, b=4, qa=4):
-    m = cfg.model
-    k, n, s = m.history, m.num_views, m.image_size
-    frame_mask = np.ones((b, k + 1), bool)
-    frame_mask[0, : k // 2 + 1] = False  # an episode start inside the window
-    labels = rng.integers(0, m.polar.vocab_size, (b, k + 1)).astype(np.int32)
-    labels[1, :-1] = m.polar.invalid_id  # target unseen in the history
-    instr = np.zeros((b, m.instruction_len), np.int32)
-    instr[:, :10] = rng.integers(2, m.text_vocab, (b, 10))
-    track = {
-        "frames": rng.integers(0, 256, (b, k + 1, n, s, s, 3), dtype=np.uint8),
-        "frame_mask": frame_mask,
-        "view_mask": np.ones((b, n), bool),
-        "label": labels,
-        "instruction": instr,
-        "waypoints": rng.normal(size=(b, m.num_waypoints, 3)).astype(np.float32) * 0.3,
-    }
-    tokens = rng.integers(2, m.text_vocab, (qa, 12)).astype(np.int32)
-    answer = np.zeros((qa, 12), bool)
-    answer[:, 9:11] = True
-    tokens[:, 11] = 0
-    batch = {"track": track}
-    if qa:
-        batch["qa"] = {
-            "frames": rng.integers(0, 256, (qa, n, s, s, 3), dtype=np.uint8),
-            "view_mask": np.ones((qa, n), bool),
-            "tokens": tokens,
-            "answer_mask": answer,
-        }
-    return batch
+    return data.random_batch(cfg, rng, batch=b, qa=qa)
 
 
 @pytest.mark.parametrize("name", ["full", "base"])
@@ -153,7 +126,7 @@ def test_bf16_compute_matches_f32():
     cfg32 = small_run()
     cfg16 = override(cfg32, "model.compute_dtype=bfloat16")
     params = model_lib.init_params(cfg32.model, 0)
-    batch = random_batch(cfg32, np.random.default_rng(2))
+    batch = random_batch(cfg32, np.random.default_rng(2), qa=0)
     l32 = float(step_lib.loss_fn(params, cfg32, batch)[0])
     l16 = float(step_lib.loss_fn(params, cfg16, batch)[0])
     assert np.isfinite(l16) and abs(l16 - l32) < 0.05 * abs(l32)

@@ -105,6 +105,7 @@ __all__ = [
     "future_waypoints",
     "generate",
     "qa_validity",
+    "random_batch",
     "sample_view_mask",
 ]
 
@@ -917,3 +918,46 @@ class Dataset:
                 "finished": float(np.mean(a["finished"])),
             },
         }
+
+
+def random_batch(cfg, rng: np.random.Generator, batch: int = 4, qa: int = 4) -> dict:
+    """A training batch of random content shaped for ``cfg`` (a `RunConfig`), for tests and benchmarks.
+
+    It holds the cases a real batch has: in row 0 the episode starts inside the window (masked history
+    slots), in row 1 the target is ``<invalid>`` throughout the history. ``qa=0`` leaves out the QA part.
+    """
+    _check_rng(rng)
+    m = cfg.model
+    k, n, s = m.history, m.num_views, m.image_size
+    frame_mask = np.ones((batch, k + 1), bool)
+    frame_mask[0, : k // 2 + 1] = False
+    labels = rng.integers(0, m.polar.vocab_size, (batch, k + 1)).astype(np.int32)
+    if batch > 1:
+        labels[1, :-1] = m.polar.invalid_id
+    instr = np.zeros((batch, m.instruction_len), np.int32)
+    instr[:, : min(10, m.instruction_len)] = rng.integers(
+        2, m.text_vocab, (batch, min(10, m.instruction_len))
+    )
+    out = {
+        "track": {
+            "frames": rng.integers(0, 256, (batch, k + 1, n, s, s, 3), dtype=np.uint8),
+            "frame_mask": frame_mask,
+            "view_mask": np.ones((batch, n), bool),
+            "label": labels,
+            "instruction": instr,
+            "waypoints": (0.3 * rng.normal(size=(batch, m.num_waypoints, 3))).astype(np.float32),
+        }
+    }
+    if qa:
+        length = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS + 2
+        tokens = rng.integers(2, m.text_vocab, (qa, length)).astype(np.int32)
+        tokens[:, -1] = PAD_ID
+        answer = np.zeros((qa, length), bool)
+        answer[:, -3:-1] = True
+        out["qa"] = {
+            "frames": rng.integers(0, 256, (qa, n, s, s, 3), dtype=np.uint8),
+            "view_mask": np.ones((qa, n), bool),
+            "tokens": tokens,
+            "answer_mask": answer,
+        }
+    return out
