@@ -62,6 +62,7 @@ def bench_qwen2(
     batch: int = 1,
     repeats: int = 5,
     seed: int = 0,
+    scan_unroll: int | bool = 1,
 ) -> dict:
     """Time prefill (``seq_len`` tokens into a ``cache_len`` cache) and single-token decode steps.
 
@@ -72,7 +73,7 @@ def bench_qwen2(
         raise ValueError(
             f"cache_len: {cache_len} cannot hold seq_len {seq_len} plus {repeats + 1} decode steps"
         )
-    cfg = dataclasses.replace(cfg, dtype=dtype, param_dtype=dtype)
+    cfg = dataclasses.replace(cfg, dtype=dtype, param_dtype=dtype, scan_unroll=scan_unroll)
     graphdef = nnx.graphdef(nnx.eval_shape(lambda: Qwen2(cfg, rngs=nnx.Rngs(seed))))
 
     # the rbg generator compiles much faster than threefry (and the values only need to be non-degenerate)
@@ -122,6 +123,7 @@ def bench_qwen2(
     return {
         "device": str(jax.devices()[0]),
         "dtype": jnp.dtype(dtype).name,
+        "scan_unroll": scan_unroll,
         "params": n_params,
         "batch": batch,
         "seq_len": seq_len,
@@ -148,11 +150,13 @@ def main(argv=None) -> dict:
     parser.add_argument("--seq-len", type=int, default=None)
     parser.add_argument("--cache-len", type=int, default=None)
     parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--unroll", action="store_true", help="unroll the layer scan completely")
     args = parser.parse_args(argv)
     if args.tiny:
         result = bench_qwen2(
-            TINY, args.seq_len or 16, jnp.float32, cache_len=args.cache_len or 32, repeats=args.repeats
-        )
+            TINY, args.seq_len or 16, jnp.float32, cache_len=args.cache_len or 32, repeats=args.repeats,
+            scan_unroll=args.unroll or 1,
+        )  # fmt: skip
     else:
         result = bench_qwen2(
             QWEN2_7B,
@@ -160,6 +164,7 @@ def main(argv=None) -> dict:
             jnp.bfloat16,
             cache_len=args.cache_len or 1024,
             repeats=args.repeats,
+            scan_unroll=args.unroll or 1,
         )
     print(json.dumps(result, indent=2))
     return result

@@ -104,29 +104,39 @@ def main(argv=None):
     )
 
     rows = []
-    q = bench_qwen2(qwen2.QWEN2_7B, seq_len=800, cache_len=1024, repeats=5)
-    print(json.dumps({k: v for k, v in q.items() if not k.endswith("runs_s")}), flush=True)
-    rows.append(
-        (
-            "Qwen2-7B prefill, 800 tokens, batch 1",
-            q["prefill_compile_s"],
-            1e3 * q["prefill_s"],
-            f"{q['prefill_tflops']:.0f} TFLOP/s "
-            f"({q['prefill_tflops'] / ceil['matmul_tflops']:.0%} of matmul)",
+    variants = {}
+    for label, unroll in (("layer scan", 1), ("unrolled layers", True)):
+        try:
+            q = bench_qwen2(qwen2.QWEN2_7B, seq_len=800, cache_len=1024, repeats=5, scan_unroll=unroll)
+        except Exception as e:  # one variant failing (e.g. out of memory) must not lose the rest
+            print(f"Qwen2-7B ({label}) failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            variants[label] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+            continue
+        variants[label] = q
+        print(json.dumps({k: v for k, v in q.items() if not k.endswith("runs_s")}), flush=True)
+        rows.append(
+            (
+                f"Qwen2-7B prefill, 800 tokens, batch 1 ({label})",
+                q["prefill_compile_s"],
+                1e3 * q["prefill_s"],
+                f"{q['prefill_tflops']:.0f} TFLOP/s "
+                f"({q['prefill_tflops'] / ceil['matmul_tflops']:.0%} of matmul)",
+            )
         )
-    )
-    roofline_ms = (
-        q["params"] * 2 / (ceil["copy_tbps"] / 2 * 1e12) * 1e3
-    )  # weights read once at copy read-rate
-    rows.append(
-        (
-            "Qwen2-7B decode, 1 token, 1024-slot cache",
-            q["decode_compile_s"],
-            1e3 * q["decode_s"],
-            f"{q['decode_weight_gbps'] / 1e3:.2f} TB/s of weights; {1e3 * q['decode_s'] / roofline_ms:.2f}x "
-            f"the {roofline_ms:.1f} ms read roofline",
+        # the decode floor: every weight read once at the card's measured memory rate (the copy's read +
+        # write traffic per second: a read-only stream runs at least that fast)
+        roofline_ms = q["params"] * 2 / (ceil["copy_tbps"] * 1e12) * 1e3
+        q["decode_roofline_ms"] = roofline_ms
+        rows.append(
+            (
+                f"Qwen2-7B decode, 1 token, 1024-slot cache ({label})",
+                q["decode_compile_s"],
+                1e3 * q["decode_s"],
+                f"{q['decode_weight_gbps'] / 1e3:.2f} TB/s of weights; "
+                f"{1e3 * q['decode_s'] / roofline_ms:.2f}x "
+                f"the {roofline_ms:.1f} ms read roofline",
+            )
         )
-    )
     vision = []
     batches = (4,) if args.quick else (1, 4, 16)
     for name in ("siglip-so400m-patch14-224", "dinov2-large"):
@@ -159,7 +169,7 @@ def main(argv=None):
         "jax": jax.__version__,
         "ceilings": ceil,
         "decode_check_max_abs": err,
-        "qwen2_7b": q,
+        "qwen2_7b": variants,
         "vision": vision,
     }
     (out / "backbones.json").write_text(json.dumps(result, indent=1))

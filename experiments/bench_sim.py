@@ -9,7 +9,8 @@ and, as the baseline in the same run, the brute-force per-pixel reference render
 
     python experiments/bench_sim.py --out results [--quick]
 
-Writes ``sim_<device>.json`` and ``sim_<device>.md`` into ``--out``; prints the table last.
+Writes ``sim_<device>.json`` and ``sim_<device>.md`` into ``--out`` and rebuilds ``sim.md`` there from every
+``sim_*.json`` it holds (so CPU and GPU rows sit together); prints the table last.
 """
 
 from __future__ import annotations
@@ -108,7 +109,11 @@ def main(argv=None):
     ap.add_argument("--out", default="results")
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--configs", default=None, help="worlds:views:size,... (default depends on the device)")
+    ap.add_argument("--summary-only", action="store_true", help="only rebuild sim.md from sim_*.json")
     args = ap.parse_args(argv)
+    if args.summary_only:
+        print(f"wrote {write_summary(Path(args.out))}")
+        return
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
     kind = getattr(dev, "device_kind", dev.platform) if gpu else f"cpu, {os.cpu_count()} cores"
@@ -131,8 +136,16 @@ def main(argv=None):
         (out / f"sim_{tag}.json").write_text(
             json.dumps({"device": kind, "jax": jax.__version__, "rows": rows}, indent=1)
         )
+    (out / f"sim_{tag}.md").write_text(device_section(kind, dev.platform, jax.__version__, rows))
+    summary = write_summary(out)
+    print(device_section(kind, dev.platform, jax.__version__, rows))
+    print(f"wrote {out / f'sim_{tag}.md'} and {summary}")
+
+
+def device_section(kind: str, platform: str, jax_version: str, rows: list[dict]) -> str:
+    """The markdown table of one device's rows, with where a step's time goes."""
     lines = [
-        f"## {kind} ({dev.platform}), jax {jax.__version__}",
+        f"## {kind} ({platform}), jax {jax_version}",
         "",
         "| worlds | views | px | world-steps/s | camera frames/s (full step) | render-only frames/s | "
         "physics-only world-steps/s | step ms | render ms | physics ms | compile s |",
@@ -145,6 +158,18 @@ def main(argv=None):
             f"{r['render_frames_per_s']:,.0f} | {r['physics_world_steps_per_s']:,.0f} | {r['step_ms']:.1f} | "
             f"{r['render_ms']:.1f} | {r['physics_ms']:.1f} | {r['step_compile_s']:.0f} |"
         )
+    lines += ["", "Where a step's time goes (each part timed alone, as a share of the whole step):", ""]
+    for r in rows:
+        ren, phy = r["render_ms"] / r["step_ms"], r["physics_ms"] / r["step_ms"]
+        rest = (
+            f"the rest (humans, labels, metrics, glue) {1 - ren - phy:.0%}"
+            if ren + phy <= 1
+            else "timed alone the two add up to more than the fused step"
+        )
+        lines.append(
+            f"- {r['worlds']} worlds x {r['views']} views x {r['size']} px: rendering {ren:.0%}, "
+            f"MJX physics {phy:.0%}, {rest}"
+        )
     r0 = rows[0]
     if "reference_frames_per_s" in r0:
         lines += [
@@ -154,8 +179,27 @@ def main(argv=None):
             f"column caster {r0['fast_frames_per_s_same_batch']:,.0f} frames/s "
             f"({r0['fast_frames_per_s_same_batch'] / r0['reference_frames_per_s']:.1f}x).",
         ]
-    (out / f"sim_{tag}.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    return "\n".join(lines) + "\n"
+
+
+def write_summary(out: Path) -> Path:
+    """``sim.md``: every device's section from the ``sim_*.json`` files in ``out``, CPU first."""
+    files = sorted(out.glob("sim_*.json"), key=lambda f: (not f.stem.startswith("sim_cpu"), f.stem))
+    sections = []
+    for f in files:
+        d = json.loads(f.read_text())
+        platform = "cpu" if f.stem.startswith("sim_cpu") else "gpu"
+        sections.append(device_section(d["device"], platform, d["jax"], d["rows"]))
+    text = (
+        "# MJX-EVT throughput\n\n"
+        "`experiments/bench_sim.py`: the whole environment step (MJX physics with contacts, walking humans, "
+        "every camera, labels, metrics) under random commands, jitted, 20 steps scanned, vmapped over "
+        "worlds; DT split. Each device's rows come from its own run (`sim_<device>.json`).\n\n"
+        + "\n".join(sections)
+    )
+    path = out / "sim.md"
+    path.write_text(text)
+    return path
 
 
 if __name__ == "__main__":

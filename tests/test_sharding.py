@@ -13,7 +13,8 @@ from trackvla_jax import sharding
 
 
 def test_sharded_step_and_cross_mesh_checkpoint():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
+    env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
     script = Path(__file__).parent / "sharded_check.py"
     root = str(Path(__file__).parents[1])
     env["PYTHONPATH"] = root + os.pathsep + env.get("PYTHONPATH", "")

@@ -314,6 +314,22 @@ def test_remat_gives_identical_logits_and_gradients():
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * np.abs(a).max())
 
 
+def test_unrolled_layer_scan_gives_the_same_logits_and_cache():
+    model = random_model(TINY, seed=17)
+    _, state = nnx.split(model)
+    ids = ids_for(TINY, (2, 6), seed=18)
+    outs = []
+    for unroll in (1, True):
+        cfg = dataclasses.replace(TINY, scan_unroll=unroll)
+        m = nnx.merge(nnx.graphdef(nnx.eval_shape(lambda cfg=cfg: q.Qwen2(cfg, rngs=nnx.Rngs(0)))), state)
+        h, cache = m.forward_embeds(m.embed(ids), cache=q.init_cache(cfg, 2, 8))
+        outs.append((np.asarray(m.logits(h)), np.asarray(cache.k), np.asarray(cache.v)))
+    for a, b in zip(*outs, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=2e-6)
+    with pytest.raises(ValueError, match="scan_unroll"):
+        dataclasses.replace(TINY, scan_unroll=0)
+
+
 @pytest.mark.parametrize("tied", [True, False])
 def test_logit_rows_and_resize_vocab(tied):
     cfg = dataclasses.replace(TINY, tie_word_embeddings=tied)

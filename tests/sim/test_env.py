@@ -91,9 +91,9 @@ def test_target_behind_a_wall_is_invalid(env_and_states):
 
 def test_pixel_counts_scale_with_resolution():
     counts = {}
-    for size in (32, 64):
-        _, s = resets("STT", 1, size, 8, 5)
-        counts[size] = np.asarray(s.info["target_pixels"][:, 0], np.float64)
+    for size in (32, 64):  # the batch and configurations of the fixtures above: their compiles are reused
+        px = [resets("STT", 1, size, WORLDS, seed)[1].info["target_pixels"][:, 0] for seed in (5, 6)]
+        counts[size] = np.concatenate([np.asarray(p, np.float64) for p in px])
     big = counts[64] > 60
     assert big.sum() >= 2
     # a human is a few pixels wide at 32 px, so single counts are coarse; their total scales as the area

@@ -96,6 +96,8 @@ class Qwen2Config:
       tie_word_embeddings: the LM head reuses the embedding matrix.
       max_position_embeddings: kept from the HF config for reference; nothing here depends on it.
       remat: recompute each layer in the backward pass (``jax.checkpoint`` on the scanned body).
+      scan_unroll: layers per iteration of the layer scan (``True``: all of them). Unrolling lets XLA
+        see static per-layer weight slices, at the price of compiling every layer.
       dtype: compute dtype. param_dtype: storage dtype of the parameters.
     """
 
@@ -111,6 +113,7 @@ class Qwen2Config:
     tie_word_embeddings: bool = False
     max_position_embeddings: int = 32768
     remat: bool = False
+    scan_unroll: int | bool = 1
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -139,6 +142,8 @@ class Qwen2Config:
                 f"num_key_value_heads: expected a divisor of num_attention_heads {self.num_attention_heads}, "
                 f"got {self.num_key_value_heads}"
             )
+        if not isinstance(self.scan_unroll, bool):
+            check_positive_int("scan_unroll", self.scan_unroll)
         if not self.rope_theta > 0:
             raise ValueError(f"rope_theta: expected a positive base, got {self.rope_theta}")
         if not self.rms_norm_eps >= 0:
@@ -437,7 +442,7 @@ def _run_layers(config: Qwen2Config, stacked: dict, h: jax.Array, rope, allowed:
         def body(h, p):
             return _layer(config, cast(p), h, rope, allowed, None)[0], None
 
-        h, _ = jax.lax.scan(maybe_remat(body), h, stacked)
+        h, _ = jax.lax.scan(maybe_remat(body), h, stacked, unroll=config.scan_unroll)
         return h, None
 
     k_all, v_all, start = cache_kv
@@ -449,7 +454,9 @@ def _run_layers(config: Qwen2Config, stacked: dict, h: jax.Array, rope, allowed:
         return (h, k_all, v_all), None
 
     layers = jnp.arange(config.num_hidden_layers, dtype=jnp.int32)
-    (h, k_all, v_all), _ = jax.lax.scan(maybe_remat(cached_body), (h, k_all, v_all), (stacked, layers))
+    (h, k_all, v_all), _ = jax.lax.scan(
+        maybe_remat(cached_body), (h, k_all, v_all), (stacked, layers), unroll=config.scan_unroll
+    )
     return h, (k_all, v_all)
 
 
