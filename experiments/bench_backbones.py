@@ -152,7 +152,11 @@ def main(argv=None):
                     f"{r['tflops']:.0f} TFLOP/s, {r['images_per_s']:.0f} img/s",
                 )
             )
-        r = bench_vision(name, batch=4, image=224, iters=20, attn_impl="cudnn")
+        try:
+            r = bench_vision(name, batch=4, image=224, iters=20, attn_impl="cudnn")
+        except Exception as e:  # cuDNN attention is optional (needs a GPU and a supported head size)
+            print(f"{name} with cuDNN attention failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
+            continue
         vision.append(r)
         rows.append(
             (
