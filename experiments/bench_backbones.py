@@ -85,6 +85,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="results")
     ap.add_argument("--quick", action="store_true", help="fewer sizes (smoke run)")
+    ap.add_argument("--skip-unrolled", action="store_true", help="only the scanned-layer Qwen2")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -105,13 +106,14 @@ def main(argv=None):
 
     rows = []
     variants = {}
-    for label, unroll in (("layer scan", 1), ("unrolled layers", True)):
+
+    def qwen2_rows(label, unroll):
         try:
             q = bench_qwen2(qwen2.QWEN2_7B, seq_len=800, cache_len=1024, repeats=5, scan_unroll=unroll)
         except Exception as e:  # one variant failing (e.g. out of memory) must not lose the rest
             print(f"Qwen2-7B ({label}) failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
             variants[label] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
-            continue
+            return
         variants[label] = q
         print(json.dumps({k: v for k, v in q.items() if not k.endswith("runs_s")}), flush=True)
         rows.append(
@@ -137,6 +139,8 @@ def main(argv=None):
                 f"the {roofline_ms:.1f} ms read roofline",
             )
         )
+
+    qwen2_rows("layer scan", 1)
     vision = []
     batches = (4,) if args.quick else (1, 4, 16)
     for name in ("siglip-so400m-patch14-224", "dinov2-large"):
@@ -167,32 +171,39 @@ def main(argv=None):
             )
         )
 
-    result = {
-        "device": card,
-        "platform": dev.platform,
-        "jax": jax.__version__,
-        "ceilings": ceil,
-        "decode_check_max_abs": err,
-        "qwen2_7b": variants,
-        "vision": vision,
-    }
-    (out / "backbones.json").write_text(json.dumps(result, indent=1))
-    lines = [
-        "# Backbone benchmark",
-        "",
-        f"Device: **{card}**, jax {jax.__version__}, bf16 weights (random), "
-        "`experiments/bench_backbones.py`.",
-        f"Baseline measured in the same run: bf16 matmul {ceil['matmul_tflops']:.0f} TFLOP/s (8192^3), "
-        f"device copy {ceil['copy_tbps']:.2f} TB/s (read + write).",
-        "Check: KV-cache decoding equals the full forward pass on this device "
-        f"(max |diff| {err:.1e}, float32).",
-        "",
-        "| what | compile (s) | time (ms) | rate |",
-        "| --- | ---: | ---: | --- |",
-    ]
-    lines += [f"| {a} | {b:.1f} | {c:.2f} | {d} |" for a, b, c, d in rows]
-    (out / "backbones.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
+    def write_report(final: bool):
+        result = {
+            "device": card,
+            "platform": dev.platform,
+            "jax": jax.__version__,
+            "ceilings": ceil,
+            "decode_check_max_abs": err,
+            "qwen2_7b": variants,
+            "vision": vision,
+        }
+        (out / "backbones.json").write_text(json.dumps(result, indent=1))
+        lines = [
+            "# Backbone benchmark",
+            "",
+            f"Device: **{card}**, jax {jax.__version__}, bf16 weights (random), "
+            "`experiments/bench_backbones.py`.",
+            f"Baseline measured in the same run: bf16 matmul {ceil['matmul_tflops']:.0f} TFLOP/s (8192^3), "
+            f"device copy {ceil['copy_tbps']:.2f} TB/s (read + write).",
+            "Check: KV-cache decoding equals the full forward pass on this device "
+            f"(max |diff| {err:.1e}, float32).",
+            "",
+            "| what | compile (s) | time (ms) | rate |",
+            "| --- | ---: | ---: | --- |",
+        ]
+        lines += [f"| {a} | {b:.1f} | {c:.2f} | {d} |" for a, b, c, d in rows]
+        (out / "backbones.md").write_text("\n".join(lines) + "\n")
+        if final:
+            print("\n".join(lines))
+
+    write_report(final=args.skip_unrolled)
+    if not args.skip_unrolled:  # last: its compile is the longest; a timeout there loses nothing else
+        qwen2_rows("unrolled layers", True)
+        write_report(final=True)
 
 
 if __name__ == "__main__":
