@@ -1,6 +1,6 @@
 """Test-session settings: CPU only, a session-wide XLA compilation cache, cheaper LLVM passes.
 
-The suite compiles the same environments and models from several files (and from subprocesses):
+The suite compiles the same environments and models from several files (subprocesses inherit the cache):
 a persistent compilation cache in a per-session temporary folder lets every later compile of an
 identical computation load the executable instead (set ``JAX_COMPILATION_CACHE_DIR`` to keep one
 across sessions). The LLVM flag skips expensive optimisation passes: the tests are compile-bound.
