@@ -111,8 +111,8 @@ def main(argv=None):
         try:
             q = bench_qwen2(qwen2.QWEN2_7B, seq_len=800, cache_len=1024, repeats=5, scan_unroll=unroll)
         except Exception as e:  # one variant failing (e.g. out of memory) must not lose the rest
-            print(f"Qwen2-7B ({label}) failed: {type(e).__name__}: {str(e)[:300]}", flush=True)
             variants[label] = {"error": f"{type(e).__name__}: {str(e)[:300]}"}
+            print(f"Qwen2-7B ({label}) failed: {variants[label]['error']}", flush=True)
             return
         variants[label] = q
         print(json.dumps({k: v for k, v in q.items() if not k.endswith("runs_s")}), flush=True)

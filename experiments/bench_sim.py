@@ -136,9 +136,10 @@ def main(argv=None):
         (out / f"sim_{tag}.json").write_text(
             json.dumps({"device": kind, "jax": jax.__version__, "rows": rows}, indent=1)
         )
-    (out / f"sim_{tag}.md").write_text(device_section(kind, dev.platform, jax.__version__, rows))
+    section = device_section(kind, dev.platform, jax.__version__, rows)
+    (out / f"sim_{tag}.md").write_text(section)
     summary = write_summary(out)
-    print(device_section(kind, dev.platform, jax.__version__, rows))
+    print(section)
     print(f"wrote {out / f'sim_{tag}.md'} and {summary}")
 
 

@@ -14,8 +14,8 @@ from trackvla_jax import model as model_lib
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import CONFIGS, get_config, override
 from trackvla_jax.nn import dinov2, qwen2, siglip
-from trackvla_jax.train import data
 from trackvla_jax.train import step as step_lib
+from trackvla_jax.train.data import random_batch
 
 ABLATIONS = {
     "full": (),
@@ -30,10 +30,6 @@ def small_run(*extra, history=3):
     return get_config(
         "tiny", (f"model.history={history}", "train.batch_size=4", "train.qa_batch_size=4", *extra)
     )
-
-
-def random_batch(cfg, rng, b=4, qa=4):
-    return data.random_batch(cfg, rng, batch=b, qa=qa)
 
 
 @pytest.mark.parametrize("name", ["full", "base"])
@@ -111,7 +107,7 @@ def test_every_parameter_receives_gradient(name):
 
 def test_tiny_model_overfits_eight_samples():
     cfg = small_run("train.lr=0.003", "train.warmup_steps=5", "train.steps=120", "train.weight_decay=0.0")
-    batch = random_batch(cfg, np.random.default_rng(5), b=8, qa=8)
+    batch = random_batch(cfg, np.random.default_rng(5), batch=8, qa=8)
     train_step = step_lib.make_train_step(cfg)
     state = step_lib.init_train_state(cfg)
     first = None
