@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -92,6 +93,33 @@ def test_window_tim_matches_policy_updates():
     assert int(got2.count[0]) == 2
 
 
+def test_window_tim_uses_each_samples_field_of_view():
+    """With a recorded camera rig, each sample's hfov places its TIM strips (as `tim.candidate` does)."""
+    from trackvla_jax import polar_cot, tim
+
+    cfg = small_run().model
+    rng = np.random.default_rng(4)
+    k, c = cfg.history, cfg.feature_dim
+    fine = jnp.asarray(rng.normal(size=(2, k, cfg.num_views, 8, 8, c)).astype(np.float32))
+    # bearings well off the axis, where a 75 deg and a 105 deg camera put the target in different columns
+    angle_id = lambda deg: int(polar_cot.encode(cfg.polar, math.radians(deg), 2.0))
+    labels = np.array([[angle_id(30.0), angle_id(-35.0), angle_id(20.0)]] * 2, np.int32)
+    mask = np.ones((2, k), bool)
+    hfov = np.radians([75.0, 105.0]).astype(np.float32)
+    model = nnx.merge(model_lib.graphdef(cfg), model_lib.init_params(cfg, 0))
+    got = model.window_tim(fine, labels, mask, hfov)
+    for i in range(2):
+        state = tim.init(cfg.tim_tokens, c)
+        for j in range(k):
+            angle, _, _ = polar_cot.decode(cfg.polar, labels[i, j])
+            state = tim.update(state, tim.candidate(fine[i, j], angle, cfg.tim_tokens, None, hfov[i]), 1.0)
+        np.testing.assert_allclose(got.memory[i], state.memory, atol=1e-6)
+    nominal = model.window_tim(fine, labels, mask)
+    assert float(jnp.max(jnp.abs(nominal.memory - got.memory))) > 1e-3  # the rig changes the strips
+    with pytest.raises(ValueError, match="hfov"):
+        model.window_tim(fine, labels, mask, hfov[:1])
+
+
 @pytest.mark.parametrize("name", list(ABLATIONS))
 def test_every_parameter_receives_gradient(name):
     cfg = small_run(*ABLATIONS[name])
@@ -176,3 +204,20 @@ def test_config_errors_and_overrides():
         get_config("tiny", ["train.steps=1.5"])
     with pytest.raises(ValueError, match="config"):
         get_config("huge")
+
+
+def test_loss_reads_the_field_of_view_from_the_batch_camera():
+    """``track["camera"][:, 1]`` is the hfov the TIM candidates use: the nominal rig equals no rig."""
+    cfg = small_run()
+    params = model_lib.init_params(cfg.model, 5)
+    batch = random_batch(cfg, np.random.default_rng(6), qa=0)
+    loss = jax.jit(lambda p, b: step_lib.loss_fn(p, cfg, b)[0])
+    base = float(loss(params, batch))
+    b = len(batch["track"]["label"])
+    rig = np.tile(np.float32([0.7, cfg.model.hfov, 0.0, 0.0]), (b, 1))
+    with_rig = dict(batch, track=dict(batch["track"], camera=rig))
+    np.testing.assert_allclose(float(loss(params, with_rig)), base, rtol=1e-6)
+    wide = rig.copy()
+    wide[:, 1] = math.radians(105.0)
+    other = float(loss(params, dict(batch, track=dict(batch["track"], camera=wide))))
+    assert abs(other - base) > 1e-5 * abs(base)

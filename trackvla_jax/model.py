@@ -248,12 +248,16 @@ class TrackVLA(nnx.Module):
 
     # ---- teacher-forced TIM over a training window
 
-    def window_tim(self, fine: jax.Array, labels: jax.Array, frame_mask: jax.Array) -> tim.TIMState:
+    def window_tim(
+        self, fine: jax.Array, labels: jax.Array, frame_mask: jax.Array, hfov: jax.Array | None = None
+    ) -> tim.TIMState:
         """TIM after the frames of a window, with their label tokens as the reasoning (teacher forcing).
 
         Args:
           fine: [B, k, N, 8, 8, C] fine features of the history frames, oldest first.
           labels: int [B, k] their Polar-CoT labels; frame_mask: bool [B, k] (False = before the episode).
+          hfov: float [B] each sample's camera field of view in radians (an episode's rig is fixed, so one
+            value per window), e.g. from a dataset recorded with camera jitter; None = ``cfg.hfov``.
         Returns:
           batched `tim.TIMState` ([B, n_tim, C] memory): `tim.update` applied frame by frame, exactly as
           `policy.policy_step` does at inference, with candidate = `tim.candidate` at the label's bearing and
@@ -261,20 +265,26 @@ class TrackVLA(nnx.Module):
           Slots before the episode start are skipped, not folded in as zeros.
         """
         cfg = self.cfg
+        b = np.shape(labels)[0]
         yaws = tim.default_view_yaws(cfg.num_views)
         angle, _, valid = decode(cfg.polar, labels)
         conf = (valid & frame_mask).astype(jnp.float32)
+        if hfov is None:
+            hfov = jnp.full((b,), cfg.hfov, jnp.float32)
+        else:
+            _expect("hfov", hfov, (b,), "float [B] radians, one field of view per sample")
+            hfov = jnp.asarray(hfov, jnp.float32)
 
-        def one(fine_w, angle_w, conf_w, live_w):
+        def one(fine_w, angle_w, conf_w, live_w, hfov_w):
             def body(state, xs):
                 f, a, c_, live = xs
-                new = tim.update(state, tim.candidate(f, a, cfg.tim_tokens, yaws, cfg.hfov), c_)
+                new = tim.update(state, tim.candidate(f, a, cfg.tim_tokens, yaws, hfov_w), c_)
                 return jax.tree.map(lambda n_, o: jnp.where(live, n_, o), new, state), None
 
             state0 = tim.init(cfg.tim_tokens, cfg.feature_dim)
             return jax.lax.scan(body, state0, (fine_w, angle_w, conf_w, live_w))[0]
 
-        return jax.vmap(one)(fine, angle, conf, frame_mask)
+        return jax.vmap(one)(fine, angle, conf, frame_mask, hfov)
 
     def forward_tracking(
         self,
@@ -283,6 +293,7 @@ class TrackVLA(nnx.Module):
         view_mask: jax.Array,
         labels: jax.Array,
         instruction: jax.Array,
+        hfov: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """A tracking sample end to end (training). Returns (reasoning logits [B, K] or None, waypoints).
 
@@ -290,7 +301,8 @@ class TrackVLA(nnx.Module):
           frames: uint8 [B, k + 1, N, H, W, 3], frames T-k .. T (the last is the current one).
           frame_mask: bool [B, k + 1]; view_mask: bool [B, N]; labels: int [B, k + 1] Polar-CoT labels of the
             same frames (history labels drive the TIM, the last one is teacher-forced);
-          instruction: int [B, L].
+          instruction: int [B, L]; hfov: float [B] per-sample field of view for the TIM candidates (see
+            `window_tim`), None = ``cfg.hfov``.
         """
         cfg = self.cfg
         k = cfg.history
@@ -304,7 +316,7 @@ class TrackVLA(nnx.Module):
         frame_mask = jnp.asarray(frame_mask, bool)
         memory = valid = None
         if cfg.use_tim:
-            state = self.window_tim(fine[:, :k], labels[:, :k], frame_mask[:, :k])
+            state = self.window_tim(fine[:, :k], labels[:, :k], frame_mask[:, :k], hfov)
             memory, valid = state.memory, state.initialized
         embeds, mask = self.prefix(
             memory, valid, coarse[:, :k], frame_mask[:, :k], fine[:, k], view_mask, instruction

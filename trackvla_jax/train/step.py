@@ -77,15 +77,18 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     """Total loss and its terms on ``batch`` = {"track": tracking batch, "qa": QA batch (optional)}.
 
     Tracking batch (see `trackvla_jax.train.data`): frames uint8 [B, k+1, N, H, W, 3], frame_mask bool
-    [B, k+1], view_mask bool [B, N], label int32 [B, k+1], instruction int32 [B, L], waypoints f32 [B, M, 3].
+    [B, k+1], view_mask bool [B, N], label int32 [B, k+1], instruction int32 [B, L], waypoints f32 [B, M, 3],
+    camera f32 [B, 4] (height, hfov, offset x, offset y; optional: its hfov places the TIM candidates).
     QA batch: frames uint8 [B', N, H, W, 3], view_mask bool [B', N], tokens int32 [B', T],
     answer_mask bool [B', T].
     """
     mcfg, tcfg = cfg.model, cfg.train
     model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
     tr = batch["track"]
+    # a dataset recorded with camera jitter carries each sample's rig: its field of view places the TIM strip
+    hfov = tr["camera"][:, 1] if "camera" in tr else None
     logits, waypoints = model.forward_tracking(
-        tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"]
+        tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov
     )
     l_traj = losses.trajectory_loss(waypoints, tr["waypoints"])
     total = l_traj
