@@ -85,7 +85,7 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     mcfg, tcfg = cfg.model, cfg.train
     model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
     tr = batch["track"]
-    # a dataset recorded with camera jitter carries each sample's rig: its field of view places the TIM strip
+    # recorded datasets carry each sample's camera rig (jittered or nominal): its hfov places the TIM strips
     hfov = tr["camera"][:, 1] if "camera" in tr else None
     logits, waypoints = model.forward_tracking(
         tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov
