@@ -171,7 +171,7 @@ def main(argv=None):
             )
         )
 
-    def write_report(final: bool):
+    def write_report() -> list[str]:
         result = {
             "device": card,
             "platform": dev.platform,
@@ -197,13 +197,13 @@ def main(argv=None):
         ]
         lines += [f"| {a} | {b:.1f} | {c:.2f} | {d} |" for a, b, c, d in rows]
         (out / "backbones.md").write_text("\n".join(lines) + "\n")
-        if final:
-            print("\n".join(lines))
+        return lines
 
-    write_report(final=args.skip_unrolled)
+    lines = write_report()
     if not args.skip_unrolled:  # last: its compile is the longest; a timeout there loses nothing else
         qwen2_rows("unrolled layers", True)
-        write_report(final=True)
+        lines = write_report()
+    print("\n".join(lines))
 
 
 if __name__ == "__main__":

@@ -207,7 +207,7 @@ def test_config_errors_and_overrides():
 
 
 def test_loss_reads_the_field_of_view_from_the_batch_camera():
-    """``track["camera"][:, 1]`` is the hfov the TIM candidates use: the nominal rig equals no rig."""
+    """The hfov of ``track["camera"]`` places the TIM candidates: the nominal rig equals no rig."""
     cfg = small_run()
     params = model_lib.init_params(cfg.model, 5)
     batch = random_batch(cfg, np.random.default_rng(6), qa=0)

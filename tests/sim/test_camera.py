@@ -538,6 +538,11 @@ def test_sampled_params_lie_in_their_ranges():
     for col, (lo, hi) in enumerate(((0.5, 0.6), (1.2, 1.4), (-0.05, 0.05), (-0.05, 0.05))):
         assert lo <= v[:, col].min() and v[:, col].max() <= hi
         assert v[:, col].max() - v[:, col].min() > 0.8 * (hi - lo)
+    back = C.CameraParams.from_vector(v)  # the inverse, batch axes kept
+    np.testing.assert_array_equal(np.asarray(back.as_vector()), v)
+    assert back.hfov.shape == (256,) and back.offset.shape == (256, 2)
+    with pytest.raises(ValueError, match="v: expected"):
+        C.CameraParams.from_vector(v[:, :3])
     again = C.sample_camera_params(jax.random.key(3), jit)
     np.testing.assert_array_equal(
         np.asarray(again.as_vector()), np.asarray(C.sample_camera_params(jax.random.key(3), jit).as_vector())

@@ -182,6 +182,16 @@ class CameraParams:
         off = f(self.offset)
         return jnp.stack([f(self.height), f(self.hfov), off[..., 0], off[..., 1]], -1)
 
+    @classmethod
+    def from_vector(cls, v) -> CameraParams:
+        """The inverse of `as_vector`: float [..., 4] (e.g. a dataset's recorded rigs) -> params [...]."""
+        if np.shape(v)[-1:] != (4,):
+            raise ValueError(
+                f"v: expected [..., 4] = (height, hfov, offset forward, offset left), got {np.shape(v)}"
+            )
+        v = jnp.asarray(v, jnp.float32)
+        return cls(height=v[..., 0], hfov=v[..., 1], offset=v[..., 2:])
+
 
 def check_camera_params(params, name: str = "params") -> None:
     """Raise ValueError unless `params` is a `CameraParams` of one world (height [], hfov [], offset [2]);

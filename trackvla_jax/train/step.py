@@ -22,6 +22,7 @@ from flax import nnx, struct
 
 from trackvla_jax import model as model_lib
 from trackvla_jax.configs import RunConfig
+from trackvla_jax.sim.camera import CameraParams
 from trackvla_jax.train import losses
 
 __all__ = ["TrainState", "init_train_state", "loss_fn", "make_optimizer", "make_train_step", "step_fn"]
@@ -86,7 +87,7 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
     tr = batch["track"]
     # recorded datasets carry each sample's camera rig (jittered or nominal): its hfov places the TIM strips
-    hfov = tr["camera"][:, 1] if "camera" in tr else None
+    hfov = CameraParams.from_vector(tr["camera"]).hfov if "camera" in tr else None
     logits, waypoints = model.forward_tracking(
         tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov
     )
