@@ -20,26 +20,56 @@ def tiny():
     return cfg, model_lib.init_params(cfg, 0)
 
 
+def _in_view_reasoning(cfg, params, max_angle: float):
+    """A copy of ``params`` whose reasoning logits can only pick sectors within +-max_angle of the front.
+
+    The LM-head rows of every other reasoning token (and <invalid>) are zeroed, so their logits are 0 and
+    the argmax falls on an in-view sector (a random model otherwise favours bearings behind a 1-view rig,
+    whose TIM strips clip to the image edge whatever the field of view).
+    """
+    from trackvla_jax import polar_cot
+
+    k = cfg.polar.vocab_size
+    angle, _, valid = polar_cot.decode(cfg.polar, jnp.arange(k))
+    keep = (valid & (jnp.abs(angle) < max_angle)).astype(jnp.float32)[:, None]
+    out = jax.tree.map(lambda x: x, params)
+    head = out["llm"]["lm_head"]
+    lo = cfg.reason_offset
+    head.set_value(head.get_value().at[lo : lo + k].multiply(keep))
+    return out
+
+
 def test_rollout_under_scan_equals_step_by_step(tiny):
+    """The scanned rollout == policy_step + env.step called in a loop, with each episode's camera rig."""
+    from trackvla_jax.sim.camera import CameraJitter
+
     cfg, params = tiny
-    env = make_env(EnvConfig(split="STT", num_views=1, image_size=64))
+    params = _in_view_reasoning(cfg, params, np.deg2rad(40.0))
+    # fields of view far enough from the model's 90 deg that the TIM strips land in other columns
+    jitter = CameraJitter(hfov_range=(np.deg2rad(55.0), np.deg2rad(65.0)))
+    env = make_env(EnvConfig(split="STT", num_views=1, image_size=64, camera_jitter=jitter))
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 2))
+    hfov = policy_lib.episode_hfov(states)
+    np.testing.assert_allclose(hfov, states.info["camera"][:, 1])
+    assert float(jnp.abs(hfov[0] - hfov[1])) > 0  # drawn per episode
     steps = 5
     run = jax.jit(policy_lib.rollout, static_argnums=(1, 2, 4))
     final, carries, outs, done = run(params, cfg, env, states, steps)
 
-    step = jax.jit(jax.vmap(policy_lib.policy_step, in_axes=(None, 0, 0, 0)))
+    step = jax.jit(jax.vmap(policy_lib.policy_step, in_axes=(None, 0, 0, 0, 0)))
     env_step = jax.jit(jax.vmap(env.step))
     carry = jax.vmap(lambda _: policy_lib.init_carry(cfg))(jnp.arange(2))
     s = states
     for t in range(steps):
-        carry, out = step(params, carry, s.obs, s.instruction)
+        carry, out = step(params, carry, s.obs, s.instruction, policy_lib.episode_hfov(s))
         s = env_step(s, waypoints_to_command(env.cfg.robot, out.waypoints))
         np.testing.assert_allclose(outs.waypoints[t], out.waypoints, atol=1e-5)
         np.testing.assert_array_equal(outs.token[t], out.token)
         np.testing.assert_allclose(outs.confidence[t], out.confidence, atol=1e-6)
+        assert bool(jnp.all(jnp.abs(out.angle) < np.deg2rad(40.0)))
     np.testing.assert_allclose(final.info["robot_pose"], s.info["robot_pose"], atol=1e-4)
     np.testing.assert_allclose(carries.history, carry.history, atol=1e-5)
+    np.testing.assert_allclose(carries.tim.memory, carry.tim.memory, atol=1e-5)
     assert done.shape == (steps, 2)
     assert int(carries.t[0]) == steps
     assert bool(jnp.all(carries.history_mask))  # 5 steps fill the 3 history slots
@@ -69,6 +99,36 @@ def test_carry_semantics(tiny):
     )
     c4, _ = step(params, frozen, obs[3], instr)
     np.testing.assert_array_equal(c4.tim.memory, c3.tim.memory)
+
+
+def test_tim_strip_follows_the_camera_hfov(tiny):
+    """policy_step places the TIM strip with the hfov it is given (a jittered rig), else cfg.hfov."""
+    from trackvla_jax import polar_cot, tim
+
+    cfg, params = tiny
+    rng = np.random.default_rng(1)
+    obs = rng.integers(0, 256, (2, 1, 64, 64, 3), dtype=np.uint8)
+    instr = np.arange(2, 12, dtype=np.int32)
+    step = jax.jit(policy_lib.policy_step)
+    c1, _ = step(params, policy_lib.init_carry(cfg), obs[0], instr)
+    yaws = tim.default_view_yaws(cfg.num_views)
+    narrow = np.deg2rad(75.0)
+
+    def strip(token, hfov):
+        angle, _, _ = polar_cot.decode(cfg.polar, jnp.asarray(token, jnp.int32))
+        return np.asarray(tim.candidate(c1.prev_fine, angle, cfg.tim_tokens, yaws, hfov))
+
+    # a valid token whose strip moves to another column when the field of view narrows
+    token = next(
+        t for t in range(cfg.polar.invalid_id) if not np.allclose(strip(t, cfg.hfov), strip(t, narrow))
+    )
+    forced = c1.replace(prev_token=jnp.asarray(token, jnp.int32), prev_confidence=jnp.asarray(0.9))
+    for hfov in (None, cfg.hfov, narrow):
+        c2, _ = step(params, forced, obs[1], instr, hfov)
+        want = tim.update(c1.tim, strip(token, cfg.hfov if hfov is None else hfov), jnp.asarray(0.9))
+        np.testing.assert_allclose(c2.tim.memory, want.memory, atol=1e-6)
+    with pytest.raises(ValueError, match="hfov: expected a scalar"):
+        policy_lib.policy_step(params, forced, obs[1], instr, np.full(2, narrow))
 
 
 def test_policy_step_bad_input(tiny):
