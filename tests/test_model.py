@@ -119,6 +119,21 @@ def test_window_tim_uses_each_samples_field_of_view():
     with pytest.raises(ValueError, match="hfov"):
         model.window_tim(fine, labels, mask, hfov[:1])
 
+    # a camera displaced from the robot centre sees the labelled sector at `tim.camera_bearing`
+    offset = np.float32([[0.3, 0.0], [0.0, -0.3]])
+    shifted = model.window_tim(fine, labels, mask, hfov, offset)
+    for i in range(2):
+        state = tim.init(cfg.tim_tokens, c)
+        for j in range(k):
+            angle, dist, _ = polar_cot.decode(cfg.polar, labels[i, j])
+            seen = tim.camera_bearing(angle, dist, offset[i])
+            state = tim.update(state, tim.candidate(fine[i, j], seen, cfg.tim_tokens, None, hfov[i]), 1.0)
+        np.testing.assert_allclose(shifted.memory[i], state.memory, atol=1e-6)
+    assert float(jnp.max(jnp.abs(shifted.memory - got.memory))) > 1e-3
+    np.testing.assert_allclose(model.window_tim(fine, labels, mask, hfov, 0 * offset).memory, got.memory)
+    with pytest.raises(ValueError, match="offset"):
+        model.window_tim(fine, labels, mask, hfov, offset[:, :1])
+
 
 @pytest.mark.parametrize("name", list(ABLATIONS))
 def test_every_parameter_receives_gradient(name):
@@ -207,7 +222,7 @@ def test_config_errors_and_overrides():
 
 
 def test_loss_reads_the_field_of_view_from_the_batch_camera():
-    """The hfov of ``track["camera"]`` places the TIM candidates: the nominal rig equals no rig."""
+    """The hfov and offset of ``track["camera"]`` place the TIM candidates: the nominal rig equals no rig."""
     cfg = small_run()
     params = model_lib.init_params(cfg.model, 5)
     batch = random_batch(cfg, np.random.default_rng(6), qa=0)
@@ -220,4 +235,8 @@ def test_loss_reads_the_field_of_view_from_the_batch_camera():
     wide = rig.copy()
     wide[:, 1] = math.radians(105.0)
     other = float(loss(params, dict(batch, track=dict(batch["track"], camera=wide))))
+    assert abs(other - base) > 1e-5 * abs(base)
+    moved = rig.copy()
+    moved[:, 3] = 0.3  # the camera 0.3 m left of the robot centre
+    other = float(loss(params, dict(batch, track=dict(batch["track"], camera=moved))))
     assert abs(other - base) > 1e-5 * abs(base)

@@ -49,19 +49,20 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
     jitter = CameraJitter(hfov_range=(np.deg2rad(55.0), np.deg2rad(65.0)))
     env = make_env(EnvConfig(split="STT", num_views=1, image_size=64, camera_jitter=jitter))
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 2))
-    hfov = policy_lib.episode_hfov(states)
+    hfov, offset = policy_lib.episode_rig(states)
     np.testing.assert_allclose(hfov, states.info["camera"][:, 1])
-    assert float(jnp.abs(hfov[0] - hfov[1])) > 0  # drawn per episode
+    np.testing.assert_allclose(offset, states.info["camera"][:, 2:])
+    assert float(jnp.abs(hfov[0] - hfov[1])) > 0 and offset.shape == (2, 2)  # drawn per episode
     steps = 5
     run = jax.jit(policy_lib.rollout, static_argnums=(1, 2, 4))
     final, carries, outs, done = run(params, cfg, env, states, steps)
 
-    step = jax.jit(jax.vmap(policy_lib.policy_step, in_axes=(None, 0, 0, 0, 0)))
+    step = jax.jit(jax.vmap(policy_lib.policy_step, in_axes=(None, 0, 0, 0, 0, 0)))
     env_step = jax.jit(jax.vmap(env.step))
     carry = jax.vmap(lambda _: policy_lib.init_carry(cfg))(jnp.arange(2))
     s = states
     for t in range(steps):
-        carry, out = step(params, carry, s.obs, s.instruction, policy_lib.episode_hfov(s))
+        carry, out = step(params, carry, s.obs, s.instruction, *policy_lib.episode_rig(s))
         s = env_step(s, waypoints_to_command(env.cfg.robot, out.waypoints))
         np.testing.assert_allclose(outs.waypoints[t], out.waypoints, atol=1e-5)
         np.testing.assert_array_equal(outs.token[t], out.token)
@@ -102,7 +103,7 @@ def test_carry_semantics(tiny):
 
 
 def test_tim_strip_follows_the_camera_hfov(tiny):
-    """policy_step places the TIM strip with the hfov it is given (a jittered rig), else cfg.hfov."""
+    """policy_step places the TIM strip with the given rig (hfov, offset), else cfg.hfov at the centre."""
     from trackvla_jax import polar_cot, tim
 
     cfg, params = tiny
@@ -114,8 +115,10 @@ def test_tim_strip_follows_the_camera_hfov(tiny):
     yaws = tim.default_view_yaws(cfg.num_views)
     narrow = np.deg2rad(75.0)
 
-    def strip(token, hfov):
-        angle, _, _ = polar_cot.decode(cfg.polar, jnp.asarray(token, jnp.int32))
+    def strip(token, hfov, offset=None):
+        angle, dist, _ = polar_cot.decode(cfg.polar, jnp.asarray(token, jnp.int32))
+        if offset is not None:
+            angle = tim.camera_bearing(angle, dist, offset)
         return np.asarray(tim.candidate(c1.prev_fine, angle, cfg.tim_tokens, yaws, hfov))
 
     # a valid token whose strip moves to another column when the field of view narrows
@@ -127,8 +130,14 @@ def test_tim_strip_follows_the_camera_hfov(tiny):
         c2, _ = step(params, forced, obs[1], instr, hfov)
         want = tim.update(c1.tim, strip(token, cfg.hfov if hfov is None else hfov), jnp.asarray(0.9))
         np.testing.assert_allclose(c2.tim.memory, want.memory, atol=1e-6)
+    offset = np.float32([0.1, -0.1])
+    c2, _ = step(params, forced, obs[1], instr, narrow, offset)
+    want = tim.update(c1.tim, strip(token, narrow, offset), jnp.asarray(0.9))
+    np.testing.assert_allclose(c2.tim.memory, want.memory, atol=1e-6)
     with pytest.raises(ValueError, match="hfov: expected a scalar"):
         policy_lib.policy_step(params, forced, obs[1], instr, np.full(2, narrow))
+    with pytest.raises(ValueError, match=r"offset: expected \[2\]"):
+        policy_lib.policy_step(params, forced, obs[1], instr, narrow, np.zeros(3))
 
 
 def test_policy_step_bad_input(tiny):

@@ -290,3 +290,34 @@ def test_candidate_bad_input():
         tim.candidate(fine, 0.0, 16, jnp.zeros(3))
     with pytest.raises(ValueError, match="hfov"):
         tim.candidate(fine, 0.0, 16, None, 4.0)
+
+
+_angles = st.floats(-math.pi, math.pi, allow_nan=False)
+_offsets = st.tuples(st.floats(-0.3, 0.3), st.floats(-0.3, 0.3))
+
+
+@given(angle=_angles, dist=st.floats(0.05, 8.0))
+def test_camera_bearing_without_offset_is_the_robot_bearing(angle, dist):
+    got = float(tim.camera_bearing(angle, dist, jnp.zeros(2)))
+    assert abs(math.remainder(got - angle, 2 * math.pi)) < 1e-5
+
+
+@given(angle=_angles, dist=st.floats(0.5, 8.0), offset=_offsets)
+def test_camera_bearing_points_from_the_camera_at_the_point(angle, dist, offset):
+    """The ray from the camera centre along the bearing passes through the point; parallax shrinks with d."""
+    b = float(tim.camera_bearing(angle, dist, jnp.asarray(offset)))
+    p = np.array([dist * math.cos(angle), dist * math.sin(angle)])
+    rel = p - np.asarray(offset)
+    r = float(np.hypot(*rel))
+    np.testing.assert_allclose(np.asarray(offset) + r * np.array([math.cos(b), math.sin(b)]), p, atol=1e-4)
+    parallax = math.asin(min(1.0, float(np.hypot(*offset)) / dist))
+    assert abs(math.remainder(b - angle, 2 * math.pi)) <= parallax + 1e-4
+
+
+def test_camera_bearing_batches_and_rejects_a_bad_offset():
+    angles = jnp.array([0.0, 0.5, -1.0])
+    got = tim.camera_bearing(angles, jnp.full(3, 2.0), jnp.zeros((3, 2)).at[:, 0].set(0.1))
+    assert got.shape == (3,) and float(got[0]) == 0.0  # straight ahead stays straight ahead
+    assert float(got[1]) > 0.5 and float(got[2]) < -1.0  # a camera forward of the centre sees wider angles
+    with pytest.raises(ValueError, match=r"offset: expected \[\.\.\., 2\]"):
+        tim.camera_bearing(0.3, 2.0, jnp.zeros(3))

@@ -249,7 +249,12 @@ class TrackVLA(nnx.Module):
     # ---- teacher-forced TIM over a training window
 
     def window_tim(
-        self, fine: jax.Array, labels: jax.Array, frame_mask: jax.Array, hfov: jax.Array | None = None
+        self,
+        fine: jax.Array,
+        labels: jax.Array,
+        frame_mask: jax.Array,
+        hfov: jax.Array | None = None,
+        offset: jax.Array | None = None,
     ) -> tim.TIMState:
         """TIM after the frames of a window, with their label tokens as the reasoning (teacher forcing).
 
@@ -258,6 +263,8 @@ class TrackVLA(nnx.Module):
           labels: int [B, k] their Polar-CoT labels; frame_mask: bool [B, k] (False = before the episode).
           hfov: float [B] each sample's camera field of view in radians (an episode's rig is fixed, so one
             value per window), e.g. from a dataset recorded with camera jitter; None = ``cfg.hfov``.
+          offset: float [B, 2] each sample's camera centre in the robot frame, (forward, left) metres; the
+            label's sector (relative to the robot centre) is then seen at `tim.camera_bearing`; None = 0.
         Returns:
           batched `tim.TIMState` ([B, n_tim, C] memory): `tim.update` applied frame by frame, exactly as
           `policy.policy_step` does at inference, with candidate = `tim.candidate` at the label's bearing and
@@ -267,13 +274,16 @@ class TrackVLA(nnx.Module):
         cfg = self.cfg
         b = np.shape(labels)[0]
         yaws = tim.default_view_yaws(cfg.num_views)
-        angle, _, valid = decode(cfg.polar, labels)
+        angle, dist, valid = decode(cfg.polar, labels)
         conf = (valid & frame_mask).astype(jnp.float32)
         if hfov is None:
             hfov = jnp.full((b,), cfg.hfov, jnp.float32)
         else:
             _expect("hfov", hfov, (b,), "float [B] radians, one field of view per sample")
             hfov = jnp.asarray(hfov, jnp.float32)
+        if offset is not None:
+            _expect("offset", offset, (b, 2), "float [B, 2] (forward, left) metres, one per sample")
+            angle = tim.camera_bearing(angle, dist, jnp.asarray(offset, jnp.float32)[:, None])
 
         def one(fine_w, angle_w, conf_w, live_w, hfov_w):
             def body(state, xs):
@@ -294,6 +304,7 @@ class TrackVLA(nnx.Module):
         labels: jax.Array,
         instruction: jax.Array,
         hfov: jax.Array | None = None,
+        offset: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """A tracking sample end to end (training). Returns (reasoning logits [B, K] or None, waypoints).
 
@@ -301,8 +312,8 @@ class TrackVLA(nnx.Module):
           frames: uint8 [B, k + 1, N, H, W, 3], frames T-k .. T (the last is the current one).
           frame_mask: bool [B, k + 1]; view_mask: bool [B, N]; labels: int [B, k + 1] Polar-CoT labels of the
             same frames (history labels drive the TIM, the last one is teacher-forced);
-          instruction: int [B, L]; hfov: float [B] per-sample field of view for the TIM candidates (see
-            `window_tim`), None = ``cfg.hfov``.
+          instruction: int [B, L]; hfov: float [B] and offset: float [B, 2], each sample's camera rig for
+            placing the TIM candidates (see `window_tim`); None = ``cfg.hfov`` and no offset.
         """
         cfg = self.cfg
         k = cfg.history
@@ -316,7 +327,7 @@ class TrackVLA(nnx.Module):
         frame_mask = jnp.asarray(frame_mask, bool)
         memory = valid = None
         if cfg.use_tim:
-            state = self.window_tim(fine[:, :k], labels[:, :k], frame_mask[:, :k], hfov)
+            state = self.window_tim(fine[:, :k], labels[:, :k], frame_mask[:, :k], hfov, offset)
             memory, valid = state.memory, state.initialized
         embeds, mask = self.prefix(
             memory, valid, coarse[:, :k], frame_mask[:, :k], fine[:, k], view_mask, instruction

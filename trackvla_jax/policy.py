@@ -30,7 +30,7 @@ from trackvla_jax.tokenizer import PAD_ID
 __all__ = [
     "PolicyCarry",
     "PolicyOutput",
-    "episode_hfov",
+    "episode_rig",
     "init_carry",
     "policy_step",
     "rollout",
@@ -119,39 +119,51 @@ def _check_inputs(cfg: ModelConfig, obs, instruction) -> jax.Array:
     return jnp.pad(instruction.astype(jnp.int32), (0, pad), constant_values=PAD_ID)
 
 
-def _tim_step(cfg: ModelConfig, carry: PolicyCarry, hfov) -> tim.TIMState:
-    """Step 1: M_T from (M_{T-1}, f_{T-1}, C_{T-1}); nothing happens at T = 0 (there is no T - 1)."""
-    angle, _, _ = polar_cot.decode(cfg.polar, carry.prev_token)
+def _tim_step(cfg: ModelConfig, carry: PolicyCarry, hfov=None, offset=None) -> tim.TIMState:
+    """Step 1: M_T from (M_{T-1}, f_{T-1}, C_{T-1}); nothing happens at T = 0 (there is no T - 1).
+
+    hfov: float [] (None = ``cfg.hfov``), offset: float [2] or None: the cameras' rig (`policy_step`).
+    """
+    hfov = cfg.hfov if hfov is None else hfov
+    angle, dist, _ = polar_cot.decode(cfg.polar, carry.prev_token)
+    if offset is not None:  # the sector is relative to the robot centre; the cameras sit at `offset`
+        angle = tim.camera_bearing(angle, dist, offset)
     cand = tim.candidate(carry.prev_fine, angle, cfg.tim_tokens, tim.default_view_yaws(cfg.num_views), hfov)
     new = tim.update(carry.tim, cand, carry.prev_confidence)
     return jax.tree.map(lambda n, o: jnp.where(carry.t > 0, n, o), new, carry.tim)
 
 
-def _check_hfov(cfg: ModelConfig, hfov) -> jax.Array:
+def _check_rig(cfg: ModelConfig, hfov, offset) -> tuple[jax.Array, jax.Array | None]:
     if hfov is None:
-        return jnp.float32(cfg.hfov)
-    if np.shape(hfov) != ():
+        hfov = cfg.hfov
+    elif np.shape(hfov) != ():
         raise ValueError(
             f"hfov: expected a scalar field of view in radians (one robot; vmap for batches), "
             f"got shape {np.shape(hfov)}"
         )
-    return jnp.asarray(hfov, jnp.float32)
+    if offset is not None and np.shape(offset) != (2,):
+        raise ValueError(
+            f"offset: expected [2] (forward, left) metres, the cameras' centre in the robot frame "
+            f"(one robot; vmap for batches), got shape {np.shape(offset)}"
+        )
+    return jnp.asarray(hfov, jnp.float32), None if offset is None else jnp.asarray(offset, jnp.float32)
 
 
-def episode_hfov(state) -> jax.Array:
-    """float32 [...]: the field of view of an MJX-EVT state's camera rig (``info["camera"]``).
+def episode_rig(state) -> tuple[jax.Array, jax.Array]:
+    """(hfov float32 [...], offset float32 [..., 2]): an MJX-EVT state's camera rig (``info["camera"]``).
 
-    The rig is the camera's calibration, as a real robot knows its own intrinsics; it is the only entry of
-    ``info`` the model's policy reads (to place its TIM strips, Eq. 3). With camera jitter off it is the
-    environment's static hfov.
+    The rig is the cameras' calibration, as a real robot knows its own; it is the only entry of ``info``
+    the model's policy reads (to place its TIM strips, Eq. 3). With camera jitter off it is the
+    environment's static rig (its hfov, no offset).
     """
     from trackvla_jax.sim.camera import CameraParams
 
-    return CameraParams.from_vector(state.info["camera"]).hfov
+    rig = CameraParams.from_vector(state.info["camera"])
+    return rig.hfov, rig.offset
 
 
 def policy_step(
-    params: nnx.State, carry: PolicyCarry, obs, instruction, hfov=None
+    params: nnx.State, carry: PolicyCarry, obs, instruction, hfov=None, offset=None
 ) -> tuple[PolicyCarry, PolicyOutput]:
     """One control step of the TrackVLA++ policy (module docstring: the six stages).
 
@@ -160,18 +172,20 @@ def policy_step(
         ``cfg.compute_dtype`` here.
       carry: `PolicyCarry` from `init_carry` or the previous step (its ``cfg`` selects the model).
       obs: uint8 [N, H, W, 3] the current views. instruction: int [L <= instruction_len] word ids.
-      hfov: float [] the cameras' horizontal field of view in radians, used to place the TIM candidate
-        strip (may be traced, e.g. a camera-jittered episode's rig: `episode_hfov`); None = ``cfg.hfov``.
+      hfov, offset: the cameras' rig, used to place the TIM candidate strip (may be traced, e.g. a
+        camera-jittered episode's: `episode_rig`): hfov float [] the horizontal field of view in radians
+        (None = ``cfg.hfov``); offset float [2] their centre in the robot frame, (forward, left) metres
+        (None = at the robot centre).
     Returns:
       (the next carry, `PolicyOutput`). Pure and jit/vmap-able.
     """
     cfg = carry.cfg
     instruction = _check_inputs(cfg, obs, instruction)
-    hfov = _check_hfov(cfg, hfov)
+    hfov, offset = _check_rig(cfg, hfov, offset)
     model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
     memory = carry.tim
     if cfg.use_tim:
-        memory = _tim_step(cfg, carry, hfov)
+        memory = _tim_step(cfg, carry, hfov, offset)
     fine, coarse = model.encode(jnp.asarray(obs)[None])  # [1, N, 8, 8, C], [1, N, c, c, C]
     embeds, mask = model.prefix(
         memory.memory[None] if cfg.use_tim else None,
@@ -223,7 +237,7 @@ def policy_step(
 def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla", command_horizon: int = 1):
     """The model as an MJX-EVT `Policy` (for `sim.evaluate.run_episodes`, `sim.video.record_episode`).
 
-    It reads only ``state.obs``, ``state.instruction`` and the camera calibration (`episode_hfov`), and
+    It reads only ``state.obs``, ``state.instruction`` and the camera calibration (`episode_rig`), and
     drives towards its waypoint number ``command_horizon`` (`sim.robot.waypoints_to_command`).
     """
     from trackvla_jax.sim.policies import Policy
@@ -236,7 +250,7 @@ def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla", comm
 
     def act(carry, state, key):
         del key
-        carry, out = policy_step(params, carry, state.obs, state.instruction, episode_hfov(state))
+        carry, out = policy_step(params, carry, state.obs, state.instruction, *episode_rig(state))
         return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
 
     return Policy(name=name, init=init, act=act)
@@ -265,7 +279,7 @@ def rollout(params: nnx.State, cfg: ModelConfig, env, states, steps: int):
     carries = jax.vmap(lambda _: init_carry(cfg))(jnp.arange(n_worlds))
 
     def one(carry, state):
-        carry, out = policy_step(params, carry, state.obs, state.instruction, episode_hfov(state))
+        carry, out = policy_step(params, carry, state.obs, state.instruction, *episode_rig(state))
         state = env.step(state, waypoints_to_command(env.cfg.robot, out.waypoints))
         return carry, state, out
 

@@ -28,6 +28,7 @@ from trackvla_jax.polar_cot import wrap_angle
 __all__ = [
     "SUPPORTED_TOKENS",
     "TIMState",
+    "camera_bearing",
     "candidate",
     "default_view_yaws",
     "gate_weight",
@@ -161,6 +162,28 @@ def default_view_yaws(num_views: int) -> jax.Array:
     return jnp.arange(num_views, dtype=jnp.float32) * (2.0 * math.pi / num_views)
 
 
+def camera_bearing(angle: jax.Array, distance: jax.Array, offset: jax.Array) -> jax.Array:
+    """The bearing at which a camera displaced from the robot centre sees a point given from the robot.
+
+    Args:
+      angle, distance: float [...] the point's polar position from the robot centre (radians CCW, metres),
+        e.g. a Polar-CoT sector centre from `polar_cot.decode`.
+      offset: float [..., 2] the camera centre in the robot frame, (forward, left) metres; the cameras' axes
+        are parallel to the robot's (every view shares the centre, only its yaw differs).
+    Returns:
+      float32 [...]: atan2(d sin a - left, d cos a - forward), to be passed to `candidate` as its ``angle``.
+      With a zero offset and d > 0 it equals ``angle`` (wrapped to [-pi, pi)).
+    """
+    angle = jnp.asarray(angle, jnp.float32)
+    distance = jnp.asarray(distance, jnp.float32)
+    offset = jnp.asarray(offset, jnp.float32)
+    if np.shape(offset)[-1:] != (2,):
+        raise ValueError(f"offset: expected [..., 2] (forward, left) metres, got shape {np.shape(offset)}")
+    x = distance * jnp.cos(angle) - offset[..., 0]
+    y = distance * jnp.sin(angle) - offset[..., 1]
+    return wrap_angle(jnp.arctan2(y, x))
+
+
 def candidate(
     fine: jax.Array,
     angle: jax.Array,
@@ -172,7 +195,8 @@ def candidate(
 
     Args:
       fine: [N_views, 8, 8, C] fine (8x8 pooled) features of the frame the reasoning token describes.
-      angle: float [] predicted bearing (radians, robot frame, CCW positive), e.g. from `polar_cot.decode`.
+      angle: float [] predicted bearing (radians, robot frame, CCW positive), e.g. from `polar_cot.decode`;
+        for cameras displaced from the robot centre, the bearing from the camera (`camera_bearing`).
       n_tokens: 16 keeps the 8 rows x 2 columns of the strip (row-major); 4 averages row pairs
         (0-1, 2-3, 4-5, 6-7) over both columns.
       view_yaws: [N_views] camera yaws; default `default_view_yaws(N_views)`.

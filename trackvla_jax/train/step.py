@@ -79,17 +79,19 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
 
     Tracking batch (see `trackvla_jax.train.data`): frames uint8 [B, k+1, N, H, W, 3], frame_mask bool
     [B, k+1], view_mask bool [B, N], label int32 [B, k+1], instruction int32 [B, L], waypoints f32 [B, M, 3],
-    camera f32 [B, 4] (height, hfov, offset x, offset y; optional: its hfov places the TIM candidates).
+    camera f32 [B, 4] (height, hfov, offset forward, offset left; optional: its hfov and offset place the
+    TIM candidates).
     QA batch: frames uint8 [B', N, H, W, 3], view_mask bool [B', N], tokens int32 [B', T],
     answer_mask bool [B', T].
     """
     mcfg, tcfg = cfg.model, cfg.train
     model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
     tr = batch["track"]
-    # recorded datasets carry each sample's camera rig (jittered or nominal): its hfov places the TIM strips
-    hfov = CameraParams.from_vector(tr["camera"]).hfov if "camera" in tr else None
+    # recorded datasets carry each sample's camera rig (jittered or nominal): it places the TIM strips
+    rig = CameraParams.from_vector(tr["camera"]) if "camera" in tr else None
+    hfov, offset = (None, None) if rig is None else (rig.hfov, rig.offset)
     logits, waypoints = model.forward_tracking(
-        tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov
+        tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov, offset
     )
     l_traj = losses.trajectory_loss(waypoints, tr["waypoints"])
     total = l_traj
