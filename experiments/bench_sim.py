@@ -33,6 +33,22 @@ from trackvla_jax.sim.env import EnvConfig, make_env
 
 STEPS = 20
 
+# Candidates read off the profile tables; none of them is measured yet.
+SPEEDUPS = """
+## What would speed it up (candidates, not yet measured)
+
+- Rendering is now most of a step. These rows test every prism in every view (`CameraConfig.cull_budget`
+  None, the default, exact for any scene); the caster's per-view frustum culling (`cull_budget=n`) cuts
+  the per-column candidate work by about the number of views wherever n prisms per view suffice.
+- The select that freezes finished episodes reads and writes the whole state every step (a fifth of a
+  step at 4096 worlds x 4 views): an auto-reset wrapper that replaces finished worlds in place, or a
+  select over only the leaves a step changes, would remove most of it.
+- The int32 segmentation is over half of the rgb + segmentation bytes of the state; its ids (-1 .. 8)
+  fit in int8, which would shrink the state and that select with it.
+- MJX physics runs 5 substeps with contacts for a planar base; fewer substeps, or contacts only against
+  the geoms near the robot, would shorten it.
+"""
+
 
 def _timed(fn, *args, repeats=3):
     out = jax.block_until_ready(fn(*args))  # compile + warm-up
@@ -152,13 +168,17 @@ def device_section(kind: str, platform: str, jax_version: str, rows: list[dict])
         "physics-only world-steps/s | step ms | render ms | physics ms | compile s |",
         "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
+    notes = sorted({r["note"] for r in rows if r.get("note")})
+    mark = lambda r: " " + "*" * (notes.index(r["note"]) + 1) if r.get("note") else ""
     for r in rows:
         lines.append(
-            f"| {r['worlds']} | {r['views']} | {r['size']} | {r['world_steps_per_s']:,.0f} | "
+            f"| {r['worlds']}{mark(r)} | {r['views']} | {r['size']} | {r['world_steps_per_s']:,.0f} | "
             f"{r['frames_per_s']:,.0f} | "
             f"{r['render_frames_per_s']:,.0f} | {r['physics_world_steps_per_s']:,.0f} | {r['step_ms']:.1f} | "
             f"{r['render_ms']:.1f} | {r['physics_ms']:.1f} | {r['step_compile_s']:.0f} |"
         )
+    if notes:
+        lines += [""] + [f"{'*' * (i + 1)} {n}." for i, n in enumerate(notes)]
     lines += ["", "Where a step's time goes (each part timed alone, as a share of the whole step):", ""]
     for r in rows:
         ren, phy = r["render_ms"] / r["step_ms"], r["physics_ms"] / r["step_ms"]
@@ -168,7 +188,7 @@ def device_section(kind: str, platform: str, jax_version: str, rows: list[dict])
             else "timed alone the two add up to more than the fused step"
         )
         lines.append(
-            f"- {r['worlds']} worlds x {r['views']} views x {r['size']} px: rendering {ren:.0%}, "
+            f"- {r['worlds']}{mark(r)} worlds x {r['views']} views x {r['size']} px: rendering {ren:.0%}, "
             f"MJX physics {phy:.0%}, {rest}"
         )
     r0 = rows[0]
@@ -185,12 +205,19 @@ def device_section(kind: str, platform: str, jax_version: str, rows: list[dict])
 
 def write_summary(out: Path) -> Path:
     """``sim.md``: every device's section from the ``sim_*.json`` files in ``out``, CPU first."""
-    files = sorted(out.glob("sim_*.json"), key=lambda f: (not f.stem.startswith("sim_cpu"), f.stem))
+    files = [f for f in out.glob("sim_*.json") if not f.stem.startswith("sim_profile_")]
+    files = sorted(files, key=lambda f: (not f.stem.startswith("sim_cpu"), f.stem))
     sections = []
     for f in files:
         d = json.loads(f.read_text())
         platform = "cpu" if f.stem.startswith("sim_cpu") else "gpu"
         sections.append(device_section(d["device"], platform, d["jax"], d["rows"]))
+    profiles = []
+    for f in sorted(out.glob("sim_profile_*.json")):
+        from profile_sim import table as profile_table
+
+        d = json.loads(f.read_text())
+        profiles.append(profile_table(d["device"], d))
     text = (
         "# MJX-EVT throughput\n\n"
         "`experiments/bench_sim.py`: the whole environment step (MJX physics with contacts, walking humans, "
@@ -198,6 +225,12 @@ def write_summary(out: Path) -> Path:
         "worlds; DT split. Each device's rows come from its own run (`sim_<device>.json`).\n\n"
         + "\n".join(sections)
     )
+    if profiles:
+        text += (
+            "\n# Where the time goes\n\n"
+            "`experiments/profile_sim.py`: every stage of `Env.step` compiled and timed alone on the same "
+            "batch (`sim_profile_<device>.json`).\n\n" + "\n".join(profiles) + SPEEDUPS
+        )
     path = out / "sim.md"
     path.write_text(text)
     return path

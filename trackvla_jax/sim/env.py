@@ -156,6 +156,10 @@ class Env:
         # Jitter off: the static (constant-table) renderer, whatever the state holds.
         params = None if cfg.camera_jitter is None else rig
         rgb, seg, _ = camera.render(sim.scene, parts, pose, self._cam, params)
+        # Keep XLA from re-running the per-pixel row resolution inside the label reductions below (it
+        # duplicates cheap producers into every consumer fusion): on a GPU that more than doubled the cost
+        # of a 4-view observation. An identity; XLA:CPU drops it (no such duplication measured there).
+        rgb, seg = jax.lax.optimization_barrier((rgb, seg))
         n_px = cfg.image_size * cfg.image_size
         target_px = jnp.sum(seg == 1, axis=(1, 2)).astype(jnp.int32)
         txy = sim.humans.xy[0]
