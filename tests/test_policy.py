@@ -76,12 +76,16 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
     assert bool(jnp.all(carries.history_mask))  # 5 steps fill the 3 history slots
 
 
+def _frames(n: int, seed: int):
+    """n random 1-view 64 px observations (uint8 [n, 1, 64, 64, 3]) and a 10-word instruction."""
+    obs = np.random.default_rng(seed).integers(0, 256, (n, 1, 64, 64, 3), dtype=np.uint8)
+    return obs, np.arange(2, 12, dtype=np.int32)
+
+
 def test_carry_semantics(tiny):
     """History ring shifts oldest-out; the TIM stays null at T=0 and only confident tokens initialise it."""
     cfg, params = tiny
-    rng = np.random.default_rng(0)
-    obs = rng.integers(0, 256, (5, 1, 64, 64, 3), dtype=np.uint8)
-    instr = np.arange(2, 12, dtype=np.int32)
+    obs, instr = _frames(5, seed=0)
     step = jax.jit(policy_lib.policy_step)
     c0 = policy_lib.init_carry(cfg)
     c1, _ = step(params, c0, obs[0], instr)
@@ -102,14 +106,12 @@ def test_carry_semantics(tiny):
     np.testing.assert_array_equal(c4.tim.memory, c3.tim.memory)
 
 
-def test_tim_strip_follows_the_camera_hfov(tiny):
+def test_tim_strip_follows_the_camera_rig(tiny):
     """policy_step places the TIM strip with the given rig (hfov, offset), else cfg.hfov at the centre."""
     from trackvla_jax import polar_cot, tim
 
     cfg, params = tiny
-    rng = np.random.default_rng(1)
-    obs = rng.integers(0, 256, (2, 1, 64, 64, 3), dtype=np.uint8)
-    instr = np.arange(2, 12, dtype=np.int32)
+    obs, instr = _frames(2, seed=1)
     step = jax.jit(policy_lib.policy_step)
     c1, _ = step(params, policy_lib.init_carry(cfg), obs[0], instr)
     yaws = tim.default_view_yaws(cfg.num_views)
