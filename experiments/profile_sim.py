@@ -11,6 +11,8 @@ and the whole step, once as one jitted call and once per step of a 20-step ``lax
     python experiments/profile_sim.py --out results --worlds 4096 --views 4 --size 64
 
 Writes ``sim_profile_<device>.md`` / ``.json`` into ``--out``; prints the table last.
+``python experiments/bench_sim.py --out results --summary-only`` then folds every ``sim_profile_*.json``
+into ``sim.md``.
 """
 
 from __future__ import annotations
