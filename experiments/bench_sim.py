@@ -60,16 +60,10 @@ def _timed(fn, *args, repeats=3):
     return best, out
 
 
-def bench_config(worlds: int, views: int, size: int, split: str = "DT", reference_worlds: int = 0) -> dict:
-    env = make_env(EnvConfig(split=split, num_views=views, image_size=size))
-    t0 = time.perf_counter()
-    states = jax.block_until_ready(
-        jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
-    )
-    reset_first_s = time.perf_counter() - t0
+def random_rollout(env, worlds: int):
+    """(states [worlds], key) -> states after `STEPS` steps of uniform random commands, one ``lax.scan``."""
     lim = jnp.asarray(env.cfg.robot.limits)
 
-    @jax.jit
     def rollout(s, key):
         def body(s, k):
             a = jax.random.uniform(k, (worlds, 3), minval=-lim, maxval=lim)
@@ -77,6 +71,27 @@ def bench_config(worlds: int, views: int, size: int, split: str = "DT", referenc
 
         return jax.lax.scan(body, s, jax.random.split(key, STEPS))[0]
 
+    return rollout
+
+
+def device_kind() -> tuple[str, str]:
+    """(kind, file tag) of JAX's first device: the card's name on a GPU, 'cpu, N cores' on a CPU."""
+    dev = jax.devices()[0]
+    kind = (
+        getattr(dev, "device_kind", dev.platform) if dev.platform == "gpu" else f"cpu, {os.cpu_count()} cores"
+    )
+    tag = "".join(ch if ch.isalnum() else "_" for ch in kind.split(",")[0]).strip("_").lower()
+    return kind, tag
+
+
+def bench_config(worlds: int, views: int, size: int, split: str = "DT", reference_worlds: int = 0) -> dict:
+    env = make_env(EnvConfig(split=split, num_views=views, image_size=size))
+    t0 = time.perf_counter()
+    states = jax.block_until_ready(
+        jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
+    )
+    reset_first_s = time.perf_counter() - t0
+    rollout = jax.jit(random_rollout(env, worlds))
     t0 = time.perf_counter()
     jax.block_until_ready(rollout(states, jax.random.PRNGKey(1)))
     compile_s = time.perf_counter() - t0
@@ -132,7 +147,7 @@ def main(argv=None):
         return
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
-    kind = getattr(dev, "device_kind", dev.platform) if gpu else f"cpu, {os.cpu_count()} cores"
+    kind, tag = device_kind()
     if args.configs:
         configs = [tuple(int(v) for v in c.split(":")) for c in args.configs.split(",")]
     elif gpu:
@@ -143,7 +158,6 @@ def main(argv=None):
     rows = []
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = "".join(ch if ch.isalnum() else "_" for ch in kind.split(",")[0]).strip("_").lower()
     for i, (w, v, s) in enumerate(configs):
         ref = (64 if gpu else 4) if i == 0 else 0
         row = bench_config(w, v, s, reference_worlds=ref)

@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -29,22 +27,13 @@ import jax.numpy as jnp
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bench_sim import STEPS, _timed, device_kind, random_rollout
 
 from trackvla_jax.sim import camera, physics
 from trackvla_jax.sim import humans as hu
 from trackvla_jax.sim.env import EnvConfig, make_env
-
-STEPS = 20
-
-
-def _best_ms(fn, *args, repeats: int = 5) -> float:
-    jax.block_until_ready(fn(*args))  # compile
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t)
-    return 1e3 * best
 
 
 def profile(worlds: int, views: int, size: int) -> dict:
@@ -66,19 +55,12 @@ def profile(worlds: int, views: int, size: int) -> dict:
         return jax.vmap(one)(sim, a)
 
     def render_stage(sim):
-        poses = jax.vmap(lambda d: physics.robot_pose(d))(sim.data)
+        poses = jax.vmap(physics.robot_pose)(sim.data)
         parts = jax.vmap(hu.human_prisms)(sim.humans)
         return jax.vmap(lambda sc, p, q: camera.render(sc, p, q, cam)[:2])(sim.scene, parts, poses)
 
     def freeze_stage(old, new):  # as at the end of `Env.step`, one world at a time
         return jax.vmap(lambda o, n: jax.tree.map(lambda x, y: jnp.where(o.done, x, y), o, n))(old, new)
-
-    def scanned(s, key):
-        def body(s, k):
-            a = jax.random.uniform(k, (worlds, 3), minval=-lim, maxval=lim)
-            return jax.vmap(env.step)(s, a), None
-
-        return jax.lax.scan(body, s, jax.random.split(key, STEPS))[0]
 
     step = jax.jit(jax.vmap(env.step))
     moved = jax.block_until_ready(step(states, action))
@@ -93,11 +75,15 @@ def profile(worlds: int, views: int, size: int) -> dict:
         "observe": (jax.jit(jax.vmap(env.observe)), (sim,), 5),
         "freeze": (jax.jit(freeze_stage), (states, moved), 5),
         "step (one call)": (step, (states, action), 5),
-        "step (in a 20-step scan)": (jax.jit(scanned), (states, jax.random.PRNGKey(2)), 3),
+        "step (in a 20-step scan)": (
+            jax.jit(random_rollout(env, worlds)),
+            (states, jax.random.PRNGKey(2)),
+            3,
+        ),
     }
     ms = {}
     for name, (fn, args, repeats) in stages.items():
-        ms[name] = _best_ms(fn, *args, repeats=repeats) / (STEPS if "scan" in name else 1)
+        ms[name] = 1e3 * _timed(fn, *args, repeats=repeats)[0] / (STEPS if "scan" in name else 1)
         print(f"  {name}: {ms[name]:.2f} ms", flush=True)
     state_mb = sum(x.nbytes for x in jax.tree_util.tree_leaves(states)) / 2**20
     obs_mb = (states.obs.nbytes + states.info["seg"].nbytes) / 2**20
@@ -142,16 +128,13 @@ def main(argv=None):
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--size", type=int, default=64)
     args = ap.parse_args(argv)
-    dev = jax.devices()[0]
-    gpu = dev.platform == "gpu"
-    kind = getattr(dev, "device_kind", dev.platform) if gpu else f"cpu, {os.cpu_count()} cores"
-    worlds = args.worlds or (4096 if gpu else 16)
+    kind, tag = device_kind()
+    worlds = args.worlds or (4096 if jax.devices()[0].platform == "gpu" else 16)
     print(f"device: {kind}; {worlds} worlds x {args.views} views x {args.size} px", flush=True)
     r = profile(worlds, args.views, args.size)
     print(json.dumps(r), flush=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    tag = "".join(ch if ch.isalnum() else "_" for ch in kind.split(",")[0]).strip("_").lower()
     (out / f"sim_profile_{tag}.json").write_text(
         json.dumps({"device": kind, "jax": jax.__version__, **r}, indent=1)
     )
