@@ -133,10 +133,9 @@ def _tim_step(cfg: ModelConfig, carry: PolicyCarry, hfov=None, offset=None) -> t
     return jax.tree.map(lambda n, o: jnp.where(carry.t > 0, n, o), new, carry.tim)
 
 
-def _check_rig(cfg: ModelConfig, hfov, offset) -> tuple[jax.Array, jax.Array | None]:
-    if hfov is None:
-        hfov = cfg.hfov
-    elif np.shape(hfov) != ():
+def _check_rig(hfov, offset) -> tuple[jax.Array | None, jax.Array | None]:
+    """float32 arrays of the rig `policy_step` was given (None stays None: `_tim_step` fills the default)."""
+    if hfov is not None and np.shape(hfov) != ():
         raise ValueError(
             f"hfov: expected a scalar field of view in radians (one robot; vmap for batches), "
             f"got shape {np.shape(hfov)}"
@@ -146,7 +145,8 @@ def _check_rig(cfg: ModelConfig, hfov, offset) -> tuple[jax.Array, jax.Array | N
             f"offset: expected [2] (forward, left) metres, the cameras' centre in the robot frame "
             f"(one robot; vmap for batches), got shape {np.shape(offset)}"
         )
-    return jnp.asarray(hfov, jnp.float32), None if offset is None else jnp.asarray(offset, jnp.float32)
+    as_f32 = lambda x: None if x is None else jnp.asarray(x, jnp.float32)
+    return as_f32(hfov), as_f32(offset)
 
 
 def episode_rig(state) -> tuple[jax.Array, jax.Array]:
@@ -181,7 +181,7 @@ def policy_step(
     """
     cfg = carry.cfg
     instruction = _check_inputs(cfg, obs, instruction)
-    hfov, offset = _check_rig(cfg, hfov, offset)
+    hfov, offset = _check_rig(hfov, offset)
     model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
     memory = carry.tim
     if cfg.use_tim:
