@@ -63,9 +63,14 @@ def bench_qwen2(
     repeats: int = 5,
     seed: int = 0,
     scan_unroll: int | bool = 1,
+    attn_impl: str = "xla",
+    compiler_options: dict | None = None,
+    hlo_dir: Path | None = None,
 ) -> dict:
     """Time prefill (``seq_len`` tokens into a ``cache_len`` cache) and single-token decode steps.
 
+    ``compiler_options`` (XLA debug options, e.g. ``{"xla_gpu_enable_dynamic_slice_fusion": True}``)
+    go to both compilations; with ``hlo_dir`` the optimised HLO of each is written there.
     Returns a dict of seconds (compile times, medians of ``repeats`` runs), the achieved prefill
     TFLOP/s, the decode weight-read bandwidth in GB/s and the device used.
     """
@@ -73,7 +78,9 @@ def bench_qwen2(
         raise ValueError(
             f"cache_len: {cache_len} cannot hold seq_len {seq_len} plus {repeats + 1} decode steps"
         )
-    cfg = dataclasses.replace(cfg, dtype=dtype, param_dtype=dtype, scan_unroll=scan_unroll)
+    cfg = dataclasses.replace(
+        cfg, dtype=dtype, param_dtype=dtype, scan_unroll=scan_unroll, attn_impl=attn_impl
+    )
     graphdef = nnx.graphdef(nnx.eval_shape(lambda: Qwen2(cfg, rngs=nnx.Rngs(seed))))
 
     # the rbg generator compiles much faster than threefry (and the values only need to be non-degenerate)
@@ -93,7 +100,7 @@ def bench_qwen2(
 
     cache = jax.block_until_ready(new_cache())
     t0 = time.perf_counter()
-    prefill = step.lower(state, prompt, cache).compile()
+    prefill = step.lower(state, prompt, cache).compile(compiler_options)
     prefill_compile_s = time.perf_counter() - t0
     prefill_times = []
     for _ in range(repeats + 1):  # the first run is a warm-up
@@ -102,8 +109,12 @@ def bench_qwen2(
         prefill_times.append(dt)
 
     t0 = time.perf_counter()
-    decode = step.lower(state, token, cache).compile()
+    decode = step.lower(state, token, cache).compile(compiler_options)
     decode_compile_s = time.perf_counter() - t0
+    if hlo_dir is not None:
+        hlo_dir.mkdir(parents=True, exist_ok=True)
+        (hlo_dir / "prefill.hlo.txt").write_text(prefill.as_text())
+        (hlo_dir / "decode.hlo.txt").write_text(decode.as_text())
     decode_times = []
     for _ in range(repeats + 1):
         (_, cache), dt = _timed(decode, state, token, cache)
@@ -124,6 +135,8 @@ def bench_qwen2(
         "device": str(jax.devices()[0]),
         "dtype": jnp.dtype(dtype).name,
         "scan_unroll": scan_unroll,
+        "attn_impl": attn_impl,
+        "compiler_options": compiler_options or {},
         "params": n_params,
         "batch": batch,
         "seq_len": seq_len,

@@ -94,6 +94,7 @@ def bench_vision(
     warmup: int = 3,
     attn_impl: str = "xla",
     remat: bool = False,
+    compiler_options: dict | None = None,
 ) -> dict:
     """Time the forward pass of a named tower (a key of `siglip.CONFIGS`, `dinov2.CONFIGS` or ``TINY``, or
     a config object) on ``batch`` random ``image x image`` (or ``(H, W)``) inputs, parameters in ``dtype``.
@@ -101,6 +102,7 @@ def bench_vision(
     Returns:
       dict with ``compile_s``, ``median_ms``, ``min_ms``, ``images_per_s``, ``tflops`` (analytic FLOPs /
       median time), ``gflop`` (per forward), ``params``, ``device`` and the inputs.
+      ``compiler_options``: XLA options for the compilation (e.g. `trackvla_jax.nn.compiler_options()`).
     """
     cfg = _config(name)
     h, w = (image, image) if isinstance(image, int) else tuple(image)
@@ -110,7 +112,7 @@ def bench_vision(
     images = jax.random.normal(jax.random.key(1), (batch, h, w, cfg.num_channels), jnp.float32)
 
     t0 = time.perf_counter()
-    compiled = fwd.lower(state, images).compile()
+    compiled = fwd.lower(state, images).compile(compiler_options)
     compile_s = time.perf_counter() - t0
 
     for _ in range(warmup):
@@ -130,6 +132,7 @@ def bench_vision(
         "dtype": jnp.dtype(dtype).name,
         "attn_impl": attn_impl,
         "remat": remat,
+        "compiler_options": compiler_options or {},
         "device": str(jax.devices()[0]),
         "params": int(n_params),
         "compile_s": round(compile_s, 3),

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from trackvla_jax.nn import GPU_COMPILER_OPTIONS, compiler_options
 from trackvla_jax.nn import qwen2 as q
 from trackvla_jax.nn.loading import CheckpointError, KeyMismatchError, write_safetensors
 
@@ -381,8 +382,9 @@ def test_save_load_round_trip(tmp_path):
     ids = ids_for(TINY, (1, 4))
     np.testing.assert_array_equal(np.asarray(_logits(model, ids)), np.asarray(_logits(loaded, ids)))
     assert json.loads((path / "config.json").read_text())["head_dim"] == 6
-    bf = q.from_pretrained(path, jnp.bfloat16)
+    bf = q.from_pretrained(path, jnp.bfloat16, attn_impl="cudnn")
     assert bf.embed_tokens[...].dtype == jnp.bfloat16 and bf.config.dtype == jnp.bfloat16
+    assert bf.config.attn_impl == "cudnn" and loaded.config.attn_impl == "xla"
 
 
 def test_key_mismatch_lists_every_problem(tmp_path):
@@ -449,6 +451,37 @@ def test_bad_inputs_name_the_argument():
         model.logits(jnp.zeros((2, 5)))
 
 
+def test_attention_impl_choice():
+    with pytest.raises(ValueError, match="attn_impl"):
+        dataclasses.replace(TINY, attn_impl="flash")
+    # one query keeps the einsum path whatever the choice (cuDNN's kernel is for T > 1; none on a CPU)
+    rng = np.random.default_rng(0)
+    qy = jnp.asarray(rng.normal(size=(2, 1, 6, 8)), jnp.float32)
+    k, v = (jnp.asarray(rng.normal(size=(2, 5, 2, 8)), jnp.float32) for _ in range(2))
+    allowed = jnp.asarray(rng.random((2, 1, 5)) < 0.7).at[:, :, 0].set(True)
+    np.testing.assert_array_equal(
+        np.asarray(q._attention(qy, k, v, allowed, "cudnn")), np.asarray(q._attention(qy, k, v, allowed))
+    )
+
+
+def test_gpu_compiler_options_are_valid_and_change_nothing_numerically():
+    assert compiler_options("gpu") == GPU_COMPILER_OPTIONS and compiler_options("cpu") == {}
+    assert compiler_options("cuda") is not GPU_COMPILER_OPTIONS  # a copy: callers may edit it
+    with pytest.raises(ValueError, match="backend"):
+        compiler_options(3)
+    # the GPU options are real XLA options (an unknown name is refused at compile time on any backend)
+    # and leave this backend's result unchanged
+    model = random_model(TINY, seed=21)
+    graphdef, state = nnx.split(model)
+    ids = ids_for(TINY, (2, 5), seed=22)
+    fn = lambda s, x: nnx.merge(graphdef, s)(x)
+    ref = jax.jit(fn)(state, ids)
+    tuned = jax.jit(fn, compiler_options=compiler_options("gpu"))(state, ids)
+    np.testing.assert_allclose(np.asarray(tuned), np.asarray(ref), rtol=0, atol=1e-6)
+    with pytest.raises(Exception, match="xla_gpu_no_such_option"):
+        jax.jit(fn, compiler_options={"xla_gpu_no_such_option": True})(state, ids)
+
+
 # --------------------------------------------------------------------------------------------------
 # Benchmark script
 
@@ -458,8 +491,11 @@ def test_bench_runs_with_tiny_config():
     spec = importlib.util.spec_from_file_location("_bench_qwen2", file)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    out = bench.bench_qwen2(bench.TINY, 8, jnp.float32, cache_len=16, repeats=2)
+    out = bench.bench_qwen2(
+        bench.TINY, 8, jnp.float32, cache_len=16, repeats=2, compiler_options=compiler_options("gpu")
+    )
     assert out["params"] == q.count_params(bench.TINY)
+    assert out["compiler_options"] == GPU_COMPILER_OPTIONS
     for key in ("prefill_s", "decode_s", "prefill_tflops", "decode_weight_gbps", "prefill_compile_s"):
         assert out[key] > 0, key
 

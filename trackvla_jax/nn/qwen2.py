@@ -57,6 +57,7 @@ from trackvla_jax.nn.loading import (
     transpose,
     write_safetensors,
 )
+from trackvla_jax.nn.vit import ATTENTION_IMPLS
 
 __all__ = [
     "CONFIGS",
@@ -98,6 +99,8 @@ class Qwen2Config:
       remat: recompute each layer in the backward pass (``jax.checkpoint`` on the scanned body).
       scan_unroll: layers per iteration of the layer scan (``True``: all of them). Unrolling lets XLA
         see static per-layer weight slices, at the price of compiling every layer.
+      attn_impl: ``"xla"`` (explicit einsums, float32 scores) or ``"cudnn"`` (cuDNN's fused attention
+        through `jax.nn.dot_product_attention`: NVIDIA GPUs, float16/bfloat16). Not part of a checkpoint.
       dtype: compute dtype. param_dtype: storage dtype of the parameters.
     """
 
@@ -114,6 +117,7 @@ class Qwen2Config:
     max_position_embeddings: int = 32768
     remat: bool = False
     scan_unroll: int | bool = 1
+    attn_impl: str = "xla"
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
 
@@ -144,6 +148,8 @@ class Qwen2Config:
             )
         if not isinstance(self.scan_unroll, bool):
             check_positive_int("scan_unroll", self.scan_unroll)
+        if self.attn_impl not in ATTENTION_IMPLS:
+            raise ValueError(f"attn_impl: expected one of {ATTENTION_IMPLS}, got {self.attn_impl!r}")
         if not self.rope_theta > 0:
             raise ValueError(f"rope_theta: expected a positive base, got {self.rope_theta}")
         if not self.rms_norm_eps >= 0:
@@ -386,13 +392,20 @@ def _rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
     return x * cos[:, :, None, :] + rotated * sin[:, :, None, :]
 
 
-def _attention(q: jax.Array, k: jax.Array, v: jax.Array, allowed: jax.Array) -> jax.Array:
+def _attention(q: jax.Array, k: jax.Array, v: jax.Array, allowed: jax.Array, impl: str = "xla") -> jax.Array:
     """Grouped-query attention.
 
-    Args: q [B, T, H, hd]; k, v [B, S, Kv, hd]; allowed bool [B, T, S].
-    Returns: [B, T, H*hd]. Scores and softmax in float32; a row with nothing allowed averages the values.
+    Args: q [B, T, H, hd]; k, v [B, S, Kv, hd]; allowed bool [B, T, S]; impl as `Qwen2Config.attn_impl`.
+    Returns: [B, T, H*hd]. ``"xla"``: scores and softmax in float32; a row with nothing allowed averages
+    the values. ``"cudnn"``: the fused kernel, the mask applied as a large negative bias; a single query
+    (one-token decoding, scores of only [H, S]) keeps the einsum path.
     """
     b, t, h, hd = q.shape
+    if impl == "cudnn" and t > 1:
+        out = jax.nn.dot_product_attention(
+            q, k, v, mask=allowed[:, None], scale=hd**-0.5, implementation="cudnn"
+        )
+        return out.reshape(b, t, h * hd)
     kv = k.shape[2]
     q = q.reshape(b, t, kv, h // kv, hd)
     scores = jnp.einsum("btkgd,bskd->bkgts", q, k, preferred_element_type=jnp.float32) * (hd**-0.5)
@@ -422,7 +435,7 @@ def _layer(config: Qwen2Config, p: dict, h: jax.Array, rope, allowed: jax.Array,
         k = jax.lax.dynamic_index_in_dim(k_all, layer, 0, keepdims=False).astype(h.dtype)
         v = jax.lax.dynamic_index_in_dim(v_all, layer, 0, keepdims=False).astype(h.dtype)
         kv = (k_all, v_all)
-    h = h + _attention(q, k, v, allowed) @ p["o_kernel"]
+    h = h + _attention(q, k, v, allowed, config.attn_impl) @ p["o_kernel"]
     x = _rms_norm(h, p["mlp_norm"], eps)
     h = h + (jax.nn.silu(x @ p["gate_kernel"]) * (x @ p["up_kernel"])) @ p["down_kernel"]
     return h, kv
@@ -662,18 +675,27 @@ def hf_rules(config: Qwen2Config) -> list[Rule]:
 
 
 def from_pretrained(
-    path: str | os.PathLike, dtype=jnp.float32, *, param_dtype=None, remat: bool = False
+    path: str | os.PathLike,
+    dtype=jnp.float32,
+    *,
+    param_dtype=None,
+    remat: bool = False,
+    attn_impl: str = "xla",
 ) -> Qwen2:
     """Load a HF Qwen2 folder (``config.json`` + ``model.safetensors`` or a sharded index).
 
     The module is built abstractly (``nnx.eval_shape``) and filled one tensor at a time, so no second
     copy of the weights is made. ``dtype`` is the compute dtype and, unless ``param_dtype`` is given,
     the storage dtype. A tied checkpoint may carry ``lm_head.weight``; it is skipped (the embedding
-    is the head, as in HF). Raises `KeyMismatchError` for missing/unexpected/mis-shaped keys and
-    `CheckpointError` for unreadable files.
+    is the head, as in HF). ``attn_impl``: see `Qwen2Config` (``"cudnn"`` on NVIDIA GPUs). Raises
+    `KeyMismatchError` for missing/unexpected/mis-shaped keys and `CheckpointError` for unreadable files.
     """
     config = Qwen2Config.from_hf_dict(
-        read_config(path), dtype=dtype, param_dtype=dtype if param_dtype is None else param_dtype, remat=remat
+        read_config(path),
+        dtype=dtype,
+        param_dtype=dtype if param_dtype is None else param_dtype,
+        remat=remat,
+        attn_impl=attn_impl,
     )
     reader = SafetensorsFolder(path)
     model = nnx.eval_shape(lambda: Qwen2(config, rngs=nnx.Rngs(0)))
