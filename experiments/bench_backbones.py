@@ -92,7 +92,8 @@ def check_decode_equals_forward() -> float:
 def check_recommended_settings() -> dict:
     """Logit differences of the recommended GPU settings against XLA's defaults, small Qwen2.
 
-    ``float32``: the compiler options alone (cuBLAS in place of Triton); ``bfloat16``: options and cuDNN
+    ``float32`` (highest matmul precision): the compiler options alone (cuBLAS in place of Triton);
+    ``bfloat16``: options and cuDNN
     attention together, against the default bf16 model (the logits' own scale is reported beside it).
     """
     from flax import nnx
@@ -100,8 +101,10 @@ def check_recommended_settings() -> dict:
     out = {}
     ids = jax.random.randint(jax.random.key(3), (2, 40), 0, 512)
     graphdef, state = _small_qwen2(jnp.float32)
-    ref = jax.jit(lambda s, i: nnx.merge(graphdef, s)(i))(state, ids)
-    tuned = jax.jit(lambda s, i: nnx.merge(graphdef, s)(i), compiler_options=compiler_options())(state, ids)
+    fn = lambda s, i: nnx.merge(graphdef, s)(i)
+    with jax.default_matmul_precision("highest"):  # not TF32, which the two paths round differently
+        ref = jax.jit(fn)(state, ids)
+        tuned = jax.jit(fn, compiler_options=compiler_options())(state, ids)
     out["float32, cuBLAS options vs defaults, max |diff|"] = float(jnp.max(jnp.abs(tuned - ref)))
     graphdef, state = _small_qwen2(jnp.bfloat16)
     ref = jax.jit(lambda s, i: nnx.merge(graphdef, s)(i))(state, ids)

@@ -218,7 +218,8 @@ def _table(results: dict[str, dict]) -> list[str]:
         cells += [f"{k}: {v}" for k, v in r.items() if k.endswith("_error")]
         if cells:
             lines.append(f"{key} ({r.get('weight_gb', 0):.1f} GB of weights): " + ", ".join(cells))
-    a = results.get("attention", {})
+    skip = ("piece", "device", "jax", "wall_s")
+    a = {k: v for k, v in results.get("attention", {}).items() if k not in skip}
     if a:
         lines.append(
             "attention x28: "
