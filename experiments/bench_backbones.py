@@ -51,7 +51,11 @@ def card_ceilings(n: int = 8192, nbytes: int = 1 << 31) -> dict:
     t_mm = _median_time(jax.jit(lambda x, y: x @ y), a, b)
     buf = jnp.ones((nbytes // 2,), jnp.bfloat16)
     t_cp = _median_time(jax.jit(lambda x: x + jnp.bfloat16(1)), buf)
-    t_rd = _median_time(jax.jit(lambda x: jnp.sum(x, dtype=jnp.float32)), buf)
+    # read-only: the faster of a sum to one scalar and a sum of every 8192-element row
+    t_rd = min(
+        _median_time(jax.jit(lambda x: jnp.sum(x, dtype=jnp.float32)), buf),
+        _median_time(jax.jit(lambda x: jnp.sum(x.reshape(-1, 8192), axis=1, dtype=jnp.float32)), buf),
+    )
     return {
         "matmul_tflops": 2 * n**3 / t_mm / 1e12,
         "copy_tbps": 2 * buf.nbytes / t_cp / 1e12,
