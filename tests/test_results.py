@@ -1,0 +1,33 @@
+"""The tables in results/ are generated: rebuilding them from the committed JSON gives the same text."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "results"
+
+
+@pytest.mark.parametrize(
+    ("script", "table", "patterns"),
+    [
+        ("bench_backbones.py", "backbones.md", ("backbones_*.json", "qwen2_profile_*.json")),
+        ("bench_sim.py", "sim.md", ("sim_*.json",)),
+    ],
+)
+def test_summary_tables_rebuild_from_their_json(tmp_path, script, table, patterns):
+    for pattern in patterns:
+        for f in RESULTS.glob(pattern):
+            shutil.copy(f, tmp_path / f.name)
+    subprocess.run(
+        [sys.executable, str(ROOT / "experiments" / script), "--out", str(tmp_path), "--summary-only"],
+        check=True,
+        capture_output=True,
+        cwd=ROOT,
+    )
+    assert (tmp_path / table).read_text() == (RESULTS / table).read_text()
