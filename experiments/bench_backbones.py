@@ -50,7 +50,11 @@ def card_ceilings(n: int = 8192, nbytes: int = 1 << 31) -> dict:
     b = jax.random.normal(jax.random.key(1), (n, n), jnp.bfloat16)
     t_mm = _median_time(jax.jit(lambda x, y: x @ y), a, b)
     buf = jnp.ones((nbytes // 2,), jnp.bfloat16)
-    t_cp = _median_time(jax.jit(lambda x: x + jnp.bfloat16(1)), buf)
+    # copy: the faster of an add over bf16 elements and over the same bytes as float32
+    t_cp = min(
+        _median_time(jax.jit(lambda x: x + jnp.bfloat16(1)), buf),
+        _median_time(jax.jit(lambda x: x + 1.0), jnp.ones((nbytes // 4,), jnp.float32)),
+    )
     # read-only: the faster of a sum to one scalar and a sum of every 8192-element row
     t_rd = min(
         _median_time(jax.jit(lambda x: jnp.sum(x, dtype=jnp.float32)), buf),
