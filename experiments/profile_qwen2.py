@@ -48,6 +48,9 @@ MODEL_VARIANTS: dict[str, dict] = {
     "cudnn+dsf": {"attn_impl": "cudnn", "compiler_options": DSF},
     "cublas-only": {"compiler_options": CUBLAS},
     "cublas-only+cudnn": {"attn_impl": "cudnn", "compiler_options": CUBLAS},
+    "cublas+cudnn+unroll4": {"attn_impl": "cudnn", "compiler_options": CUBLAS, "scan_unroll": 4},
+    "cublas+cudnn+unroll7": {"attn_impl": "cudnn", "compiler_options": CUBLAS, "scan_unroll": 7},
+    "cublas+cudnn+unrolled": {"attn_impl": "cudnn", "compiler_options": CUBLAS, "scan_unroll": True},
 }
 PIECES = ("ceilings", *MLP_PIECES, "attention", *(f"model:{v}" for v in MODEL_VARIANTS))
 
