@@ -30,7 +30,7 @@ def test_sharded_step_and_cross_mesh_checkpoint():
 
 
 def test_logical_axes_and_mesh_errors():
-    assert sharding.logical_axes("llm/layers/q_kernel", 3) == ("layers", "embed", "heads")
+    assert sharding.logical_axes("llm/layers/qkv_kernel", 3) == ("layers", "embed", "heads")
     assert sharding.logical_axes("llm/embed_tokens", 2) == ("vocab", "embed")
     assert sharding.logical_axes("dinov2/layers/attn/o/kernel", 3) == ("layers", "mlp", "embed")
     assert sharding.logical_axes("llm/norm", 1) == (None,)

@@ -8,7 +8,7 @@
 Mesh axes: ``data`` (pure data parallelism: parameters replicated along it) and ``fsdp`` (fully sharded data
 parallelism: the batch is split over it too, and every large parameter is split along one dimension). Each
 parameter gets logical axis names from `PARAM_RULES` (first matching regex on its path, e.g.
-``llm/layers/q_kernel`` -> ``("layers", "embed", "heads")``), and `LOGICAL_RULES` maps logical names to mesh
+``llm/layers/qkv_kernel`` -> ``("layers", "embed", "heads")``), and `LOGICAL_RULES` maps logical names to mesh
 axes (``embed`` -> ``fsdp``; ``batch`` -> ``("data", "fsdp")``). A dimension whose size does not divide by its
 mesh axis stays replicated. Optimizer moments follow their parameter (same path suffix and shape). XLA's
 SPMD partitioner inserts the all-gathers and reduce-scatters; nothing here is hand-written communication.
@@ -62,9 +62,9 @@ LOGICAL_RULES: dict[str, str | tuple[str, ...] | None] = {
 #: (regex on the "/"-joined parameter path, logical axes of its dimensions); first match wins
 PARAM_RULES: tuple[tuple[str, tuple[str, ...]], ...] = (
     (r"llm/(embed_tokens|lm_head)$", ("vocab", "embed")),
-    (r"llm/layers/(q|k|v)_kernel$", ("layers", "embed", "heads")),
+    (r"llm/layers/qkv_kernel$", ("layers", "embed", "heads")),
     (r"llm/layers/o_kernel$", ("layers", "heads", "embed")),
-    (r"llm/layers/(gate|up)_kernel$", ("layers", "embed", "mlp")),
+    (r"llm/layers/gate_up_kernel$", ("layers", "embed", "mlp")),
     (r"llm/layers/down_kernel$", ("layers", "mlp", "embed")),
     (r"(siglip|dinov2)/layers/(attn/(q|k|v)|mlp/(fc1|w1|w2|weights_in))/kernel$", ("layers", "embed", "mlp")),
     (r"(siglip|dinov2)/layers/(attn/o|mlp/(fc2|w3|weights_out))/kernel$", ("layers", "mlp", "embed")),

@@ -148,3 +148,40 @@ def test_reads_files_written_by_the_safetensors_library(tmp_path):
     back = st.load_file(str(tmp_path / "ours.safetensors"))
     for k, v in t.items():
         np.testing.assert_array_equal(back[k], v)
+
+
+class Fused(nnx.Module):
+    def __init__(self):
+        self.qkv = nnx.Param(jnp.zeros((2, 3, 7)))  # 2 layers; q (4 wide) and k (3 wide) side by side
+
+
+FUSED = [Rule("qkv", ("l.{i}.q", "l.{i}.k"), transpose, concat_axis=-1)]
+
+
+def test_fused_rule_joins_its_parts_and_names_them_in_errors(tmp_path):
+    rng = np.random.default_rng(3)
+    widths = {"q": 4, "k": 3}
+    t = {f"l.{i}.{n}": rng.standard_normal((w, 3)) for i in range(2) for n, w in widths.items()}
+    t = {k: v.astype(np.float32) for k, v in t.items()}
+    write_safetensors(tmp_path / "model.safetensors", t)
+    m = load_into(nnx.eval_shape(Fused), SafetensorsFolder(tmp_path), FUSED)
+    for i in range(2):
+        np.testing.assert_array_equal(m.qkv[...][i], np.concatenate([t[f"l.{i}.q"].T, t[f"l.{i}.k"].T], -1))
+    # a part of the wrong width: one mis-shaped entry naming both parts of that layer
+    bad = dict(t, **{"l.1.k": np.zeros((2, 3), np.float32)})
+    write_safetensors(tmp_path / "model.safetensors", bad)
+    with pytest.raises(KeyMismatchError) as err:
+        load_into(nnx.eval_shape(Fused), SafetensorsFolder(tmp_path), FUSED)
+    (entry,) = err.value.misshaped
+    assert "l.1.q" in entry and "l.1.k" in entry
+    # parts that cannot be joined at all (different inner sizes) are reported, not raised as a crash
+    bad = dict(t, **{"l.0.k": np.zeros((3, 2), np.float32)})
+    write_safetensors(tmp_path / "model.safetensors", bad)
+    with pytest.raises(KeyMismatchError, match="not joinable"):
+        load_into(nnx.eval_shape(Fused), SafetensorsFolder(tmp_path), FUSED)
+    # one part absent: that key is missing, its sibling is not "unexpected"
+    del t["l.0.k"]
+    write_safetensors(tmp_path / "model.safetensors", t)
+    with pytest.raises(KeyMismatchError) as err:
+        load_into(nnx.eval_shape(Fused), SafetensorsFolder(tmp_path), FUSED)
+    assert err.value.missing == ["l.0.k"] and err.value.unexpected == []

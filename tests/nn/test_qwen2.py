@@ -287,7 +287,7 @@ def test_bf16_close_to_float32():
     ids = ids_for(cfg, (2, 16), seed=11)
     ref = np.asarray(_logits(model, ids))
     out = np.asarray(_logits(bf_model, ids))
-    assert out.dtype == np.float32 and bf_model.layers.q_kernel[...].dtype == jnp.bfloat16
+    assert out.dtype == np.float32 and bf_model.layers.qkv_kernel[...].dtype == jnp.bfloat16
     err = np.abs(out - ref) / ref.std()
     assert ref.std() > 0.5
     assert err.max() <= BF16_MAX_REL and err.mean() <= BF16_MEAN_REL, (err.max(), err.mean())
@@ -358,7 +358,7 @@ def test_logit_rows_and_resize_vocab(tied):
     np.testing.assert_allclose(new[..., :61], full, atol=1e-6)
     assert np.abs(new[..., 61:]).max() > 0
     np.testing.assert_array_equal(
-        np.asarray(grown.layers.q_kernel[...]), np.asarray(model.layers.q_kernel[...])
+        np.asarray(grown.layers.qkv_kernel[...]), np.asarray(model.layers.qkv_kernel[...])
     )
     if not tied:  # the added head rows are drawn independently of the added embedding rows
         assert not np.allclose(grown.lm_head[...][61:], grown.embed_tokens[...][61:])

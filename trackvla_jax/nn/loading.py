@@ -206,20 +206,43 @@ class Rule:
 
     Attributes:
       target: path of the parameter in the module's NNX state, dotted (``"layers.attn.q.kernel"``).
-      source: HF key; ``{i}`` marks a stacked parameter whose leading axis is the layer index.
+      source: HF key; ``{i}`` marks a stacked parameter whose leading axis is the layer index. A tuple of
+        keys fills one fused parameter: each tensor goes through ``hook``, then they are concatenated
+        along ``concat_axis`` in the order given (e.g. q, k and v projections into one kernel).
       hook: reshape/transpose applied to the HF tensor (written with array methods or ``jnp`` so that it
         also runs under ``jax.eval_shape`` for the dry shape check).
       optional: a missing source key is not an error (the target keeps its initial value).
+      concat_axis: the axis (of the hooked tensors) along which a tuple of sources is joined.
     """
 
     target: str
-    source: str
+    source: str | tuple[str, ...]
     hook: Hook | None = None
     optional: bool = False
+    concat_axis: int = -1
+
+    @property
+    def parts(self) -> tuple[str, ...]:
+        return (self.source,) if isinstance(self.source, str) else tuple(self.source)
 
     @property
     def stacked(self) -> bool:
-        return "{i}" in self.source
+        return any("{i}" in s for s in self.parts)
+
+    def keys(self, n_layers: int) -> list[tuple[str, ...]]:
+        """The checkpoint keys of each layer (one entry when not stacked), each a tuple of parts."""
+        if not self.stacked:
+            return [self.parts]
+        return [tuple(s.format(i=i) for s in self.parts) for i in range(n_layers)]
+
+    def join(self, xs: Sequence[jax.Array]) -> jax.Array:
+        """The target's value (one layer of it, when stacked) from the tensors of its parts, in order."""
+        if self.hook:
+            xs = [self.hook(x) for x in xs]
+        if len(xs) == 1:
+            return xs[0]
+        host = all(isinstance(x, np.ndarray) for x in xs)  # read from disk: join on the host
+        return (np if host else jnp).concatenate(xs, axis=self.concat_axis)
 
 
 def transpose(x):
@@ -265,26 +288,30 @@ def load_into(
             raise ValueError(f"rules: target {rule.target!r} is not a parameter of {type(module).__name__}")
         covered.add(rule.target)
         want = tuple(params[rule.target].get_value().shape)
-        n_layers = want[0] if rule.stacked else 1
         per_layer = want[1:] if rule.stacked else want
-        sources = [rule.source.format(i=i) for i in range(n_layers)] if rule.stacked else [rule.source]
-        absent = [s for s in sources if s not in reader]
+        layers = rule.keys(want[0] if rule.stacked else 1)
+        absent = [k for keys in layers for k in keys if k not in reader]
         if absent:
             abstract = isinstance(params[rule.target].get_value(), jax.ShapeDtypeStruct)
             if not rule.optional or abstract:
                 # an abstract parameter has no initial value to fall back on
                 missing.extend(absent)
-            if len(absent) == len(sources):
+            if len(absent) == sum(len(keys) for keys in layers):
                 continue
-        for s in sources:
-            if s not in reader:
+        for keys in layers:
+            if any(k not in reader for k in keys):
+                consumed.update(k for k in keys if k in reader)  # expected, only their sibling is missing
                 continue
-            spec = jax.ShapeDtypeStruct(reader.shape(s), reader.dtype(s))
-            got = tuple(jax.eval_shape(rule.hook, spec).shape) if rule.hook else spec.shape
+            specs = [jax.ShapeDtypeStruct(reader.shape(k), reader.dtype(k)) for k in keys]
+            try:
+                got = tuple(jax.eval_shape(lambda *xs, r=rule: r.join(xs), *specs).shape)
+            except (TypeError, ValueError) as e:  # parts that cannot be joined
+                got = f"not joinable ({str(e).splitlines()[0][:80]})"
             if got != per_layer:
-                misshaped.append(f"{s}: {spec.shape} -> {got}, expected {per_layer} for {rule.target}")
-            consumed.add(s)
-        plan.append((rule, sources))
+                shapes = ", ".join(f"{k}: {sp.shape}" for k, sp in zip(keys, specs, strict=True))
+                misshaped.append(f"{shapes} -> {got}, expected {per_layer} for {rule.target}")
+            consumed.update(keys)
+        plan.append((rule, layers))
     patterns = [re.compile(p) for p in ignore]
     unexpected = sorted(k for k in reader.keys() - consumed if not any(p.search(k) for p in patterns))
     uncovered = [
@@ -296,26 +323,24 @@ def load_into(
         raise KeyMismatchError(sorted(missing) + uncovered, unexpected, misshaped)
 
     np_dtype = np.dtype(jnp.dtype(dtype))
-    for rule, sources in plan:
+    for rule, layers in plan:
         var = params[rule.target]
         shape = tuple(var.get_value().shape)
         buf = np.empty(shape, np_dtype) if rule.stacked else None
-        for i, s in enumerate(sources):
-            if s not in reader:
+        present = [all(k in reader for k in keys) for keys in layers]
+        for i, keys in enumerate(layers):
+            if not present[i]:
                 continue
-            x = reader.get(s)
-            if rule.hook:
-                x = rule.hook(x)
-            x = np.asarray(x).astype(np_dtype, copy=False)
+            x = np.asarray(rule.join([reader.get(k) for k in keys])).astype(np_dtype, copy=False)
             if rule.stacked:
                 buf[i] = x
             else:
                 buf = x
-        if rule.stacked and any(s not in reader for s in sources):
+        if rule.stacked and not all(present):
             # optional stacked rule partly present: keep the initial values of the absent layers
             init = np.asarray(var.get_value()).astype(np_dtype)
-            for i, s in enumerate(sources):
-                if s not in reader:
+            for i, ok in enumerate(present):
+                if not ok:
                     buf[i] = init[i]
         var.set_value(jax.device_put(np.ascontiguousarray(buf)))
         del buf

@@ -9,10 +9,12 @@ The computation follows transformers' ``Qwen2ForCausalLM`` with eager attention:
     x      = RMSNorm(h);  h += (silu(x Wg) * (x Wu)) Wd
     out    = RMSNorm(h);  logits = out W^T           (W = E when the head is tied)
 
-Layout. The per-layer parameters are stacked along a leading layer axis (``layers.q_kernel`` is
-[L, D, H*hd], ...) and the layers run under ``jax.lax.scan``, so one layer is traced and compiled
+Layout. The per-layer parameters are stacked along a leading layer axis (``layers.o_kernel`` is
+[L, H*hd, D], ...) and the layers run under ``jax.lax.scan``, so one layer is traced and compiled
 whatever the depth. ``Qwen2Config.remat`` wraps the scanned body in ``jax.checkpoint``. Kernels are
-stored [in, out]; the LM head (when untied) is stored like the embedding, [V, D].
+stored [in, out]; Wq, Wk, Wv (and their biases) are stored side by side as one ``qkv_kernel``, Wg and
+Wu as one ``gate_up_kernel`` (`DecoderStack`); the key map splits and joins them for HF checkpoints.
+The LM head (when untied) is stored like the embedding, [V, D].
 
 Precision. Parameters live in ``param_dtype`` and are cast one layer at a time to the compute
 ``dtype``. RMSNorm statistics, RoPE angles, attention scores and the softmax are float32 (the
@@ -311,21 +313,26 @@ def init_cache(config: Qwen2Config, batch: int, max_len: int, dtype=None) -> KVC
 # --------------------------------------------------------------------------------------------------
 # Parameters
 
-# (stacked parameter, HF key under model.layers.{i}., HF tensor is a torch Linear weight [out, in])
-_LAYER_PARAMS: tuple[tuple[str, str, bool], ...] = (
-    ("attn_norm", "input_layernorm.weight", False),
-    ("q_kernel", "self_attn.q_proj.weight", True),
-    ("q_bias", "self_attn.q_proj.bias", False),
-    ("k_kernel", "self_attn.k_proj.weight", True),
-    ("k_bias", "self_attn.k_proj.bias", False),
-    ("v_kernel", "self_attn.v_proj.weight", True),
-    ("v_bias", "self_attn.v_proj.bias", False),
-    ("o_kernel", "self_attn.o_proj.weight", True),
-    ("mlp_norm", "post_attention_layernorm.weight", False),
-    ("gate_kernel", "mlp.gate_proj.weight", True),
-    ("up_kernel", "mlp.up_proj.weight", True),
-    ("down_kernel", "mlp.down_proj.weight", True),
+# (stacked parameter, the HF keys under model.layers.{i}. that fill it, joined along the last axis in this
+# order; whether they are torch Linear weights [out, in]). q/k/v and gate/up are fused: one matmul each.
+_LAYER_PARAMS: tuple[tuple[str, tuple[str, ...], bool], ...] = (
+    ("attn_norm", ("input_layernorm.weight",), False),
+    ("qkv_kernel", ("self_attn.q_proj.weight", "self_attn.k_proj.weight", "self_attn.v_proj.weight"), True),
+    ("qkv_bias", ("self_attn.q_proj.bias", "self_attn.k_proj.bias", "self_attn.v_proj.bias"), False),
+    ("o_kernel", ("self_attn.o_proj.weight",), True),
+    ("mlp_norm", ("post_attention_layernorm.weight",), False),
+    ("gate_up_kernel", ("mlp.gate_proj.weight", "mlp.up_proj.weight"), True),
+    ("down_kernel", ("mlp.down_proj.weight",), True),
 )
+
+
+def _part_sizes(config: Qwen2Config, name: str) -> list[int]:
+    """Sizes along the last axis of the HF tensors fused into stacked parameter ``name``."""
+    if name.startswith("qkv_"):
+        return [config.q_dim, config.kv_dim, config.kv_dim]
+    if name == "gate_up_kernel":
+        return [config.intermediate_size, config.intermediate_size]
+    return []
 
 
 def _normal(rngs: nnx.Rngs, shape: tuple[int, ...], dtype) -> nnx.Param:
@@ -335,9 +342,10 @@ def _normal(rngs: nnx.Rngs, shape: tuple[int, ...], dtype) -> nnx.Param:
 class DecoderStack(nnx.Module):
     """All decoder layers, each parameter stacked on a leading axis of size L.
 
-    Shapes: attn_norm, mlp_norm [L, D]; q_kernel [L, D, H*hd], q_bias [L, H*hd]; k/v_kernel
-    [L, D, Kv*hd], k/v_bias [L, Kv*hd]; o_kernel [L, H*hd, D]; gate/up_kernel [L, D, F];
-    down_kernel [L, F, D].
+    Shapes: attn_norm, mlp_norm [L, D]; qkv_kernel [L, D, (H + 2 Kv) hd] and qkv_bias [L, (H + 2 Kv) hd]
+    (the q, k and v projections side by side, in that order); o_kernel [L, H*hd, D]; gate_up_kernel
+    [L, D, 2F] (gate, then up); down_kernel [L, F, D]. Fusing the projections makes one matmul of each
+    group, which matters most when decoding one token (every matmul is a weight-streaming pass).
     """
 
     def __init__(self, config: Qwen2Config, *, rngs: nnx.Rngs):
@@ -349,16 +357,11 @@ class DecoderStack(nnx.Module):
         )
         q, kv = config.q_dim, config.kv_dim
         self.attn_norm = nnx.Param(jnp.ones((n, d), pd))
-        self.q_kernel = _normal(rngs, (n, d, q), pd)
-        self.q_bias = nnx.Param(jnp.zeros((n, q), pd))
-        self.k_kernel = _normal(rngs, (n, d, kv), pd)
-        self.k_bias = nnx.Param(jnp.zeros((n, kv), pd))
-        self.v_kernel = _normal(rngs, (n, d, kv), pd)
-        self.v_bias = nnx.Param(jnp.zeros((n, kv), pd))
+        self.qkv_kernel = _normal(rngs, (n, d, q + 2 * kv), pd)
+        self.qkv_bias = nnx.Param(jnp.zeros((n, q + 2 * kv), pd))
         self.o_kernel = _normal(rngs, (n, q, d), pd)
         self.mlp_norm = nnx.Param(jnp.ones((n, d), pd))
-        self.gate_kernel = _normal(rngs, (n, d, f), pd)
-        self.up_kernel = _normal(rngs, (n, d, f), pd)
+        self.gate_up_kernel = _normal(rngs, (n, d, 2 * f), pd)
         self.down_kernel = _normal(rngs, (n, f, d), pd)
 
     def arrays(self) -> dict[str, jax.Array]:
@@ -423,9 +426,11 @@ def _layer(config: Qwen2Config, p: dict, h: jax.Array, rope, allowed: jax.Array,
     b, t, _ = h.shape
     eps, hd = config.rms_norm_eps, config.head_dim
     x = _rms_norm(h, p["attn_norm"], eps)
-    q = (x @ p["q_kernel"] + p["q_bias"]).reshape(b, t, config.num_attention_heads, hd)
-    k = (x @ p["k_kernel"] + p["k_bias"]).reshape(b, t, config.num_key_value_heads, hd)
-    v = (x @ p["v_kernel"] + p["v_bias"]).reshape(b, t, config.num_key_value_heads, hd)
+    qkv = x @ p["qkv_kernel"] + p["qkv_bias"]
+    nq, nkv = config.q_dim, config.kv_dim
+    q = qkv[..., :nq].reshape(b, t, config.num_attention_heads, hd)
+    k = qkv[..., nq : nq + nkv].reshape(b, t, config.num_key_value_heads, hd)
+    v = qkv[..., nq + nkv :].reshape(b, t, config.num_key_value_heads, hd)
     q, k = _rope(q, *rope), _rope(k, *rope)
     if kv is not None:
         k_all, v_all, layer, start = kv
@@ -437,7 +442,8 @@ def _layer(config: Qwen2Config, p: dict, h: jax.Array, rope, allowed: jax.Array,
         kv = (k_all, v_all)
     h = h + _attention(q, k, v, allowed, config.attn_impl) @ p["o_kernel"]
     x = _rms_norm(h, p["mlp_norm"], eps)
-    h = h + (jax.nn.silu(x @ p["gate_kernel"]) * (x @ p["up_kernel"])) @ p["down_kernel"]
+    gate, up = jnp.split(x @ p["gate_up_kernel"], 2, axis=-1)
+    h = h + (jax.nn.silu(gate) * up) @ p["down_kernel"]
     return h, kv
 
 
@@ -666,8 +672,9 @@ _IGNORED_KEYS = (r"rotary_emb\.inv_freq$",)
 def hf_rules(config: Qwen2Config) -> list[Rule]:
     """The key map from a HF ``Qwen2ForCausalLM`` checkpoint to this module's parameters."""
     rules = [Rule("embed_tokens", "model.embed_tokens.weight")]
-    for name, key, is_linear in _LAYER_PARAMS:
-        rules.append(Rule(f"layers.{name}", f"model.layers.{{i}}.{key}", transpose if is_linear else None))
+    for name, keys, is_linear in _LAYER_PARAMS:
+        source = tuple(f"model.layers.{{i}}.{k}" for k in keys)
+        rules.append(Rule(f"layers.{name}", source, transpose if is_linear else None, concat_axis=-1))
     rules.append(Rule("norm", "model.norm.weight"))
     if not config.tie_word_embeddings:
         rules.append(Rule("lm_head", "lm_head.weight"))
@@ -706,10 +713,12 @@ def from_pretrained(
 def hf_state_dict(model: Qwen2) -> dict[str, np.ndarray]:
     """The model's parameters under HF names and layouts (host numpy arrays)."""
     out = {"model.embed_tokens.weight": np.asarray(model.embed_tokens[...])}
-    for name, key, is_linear in _LAYER_PARAMS:
+    for name, keys, is_linear in _LAYER_PARAMS:
         stacked = np.asarray(getattr(model.layers, name)[...])
+        cuts = np.cumsum(_part_sizes(model.config, name))[:-1]
         for i, w in enumerate(stacked):
-            out[f"model.layers.{i}.{key}"] = np.ascontiguousarray(w.T if is_linear else w)
+            for key, part in zip(keys, np.split(w, cuts, axis=-1), strict=True):
+                out[f"model.layers.{i}.{key}"] = np.ascontiguousarray(part.T if is_linear else part)
     out["model.norm.weight"] = np.asarray(model.norm[...])
     if model.lm_head is not None:
         out["lm_head.weight"] = np.asarray(model.lm_head[...])
