@@ -160,7 +160,8 @@ def render_profile(p: dict) -> list[str]:
         "matmuls as multiply-and-sum, `separate` gives every layer its own arrays (nothing to slice).",
         "`dsf`: XLA's dynamic-slice fusion enabled. `attention x28`: one layer's attention at 800 queries",
         "x 1024 slots, times 28. Model variants: `dsf` as above, `unrollN` layers per scan iteration,",
-        "`cudnn` attention, `cublas-only` = `xla_gpu_enable_triton_gemm=False`.",
+        "`cudnn` attention, `cublas-only` = `xla_gpu_enable_triton_gemm=False`. The script updates the",
+        "pieces it reruns, so the lines above and the table may come from different runs on this card.",
         "",
         *_table(p),
     ]

@@ -8,8 +8,8 @@ __all__ = ["GPU_COMPILER_OPTIONS", "compiler_options"]
 
 # Every matmul to cuBLAS rather than XLA's Triton GEMM fusions. At the backbones' inference shapes
 # the Triton fusions, which take the layer-scan's weight slices into their kernels, are the slower
-# choice: Qwen2-7B in bfloat16 on one H200, 800-token prefill 30.1 -> 24.4 ms and one-token decode
-# 11.9 -> 7.5 ms (experiments/profile_qwen2.py, results/qwen2_profile_nvidia_h200.json).
+# choice: Qwen2-7B in bfloat16 on one H200, 800-token prefill 29.5 -> 24.8 ms and one-token decode
+# 11.1 -> 6.8 ms (experiments/profile_qwen2.py, results/qwen2_profile_nvidia_h200.json).
 GPU_COMPILER_OPTIONS: dict[str, bool] = {"xla_gpu_enable_triton_gemm": False}
 
 
