@@ -674,7 +674,7 @@ def hf_rules(config: Qwen2Config) -> list[Rule]:
     rules = [Rule("embed_tokens", "model.embed_tokens.weight")]
     for name, keys, is_linear in _LAYER_PARAMS:
         source = tuple(f"model.layers.{{i}}.{k}" for k in keys)
-        rules.append(Rule(f"layers.{name}", source, transpose if is_linear else None, concat_axis=-1))
+        rules.append(Rule(f"layers.{name}", source, transpose if is_linear else None))
     rules.append(Rule("norm", "model.norm.weight"))
     if not config.tie_word_embeddings:
         rules.append(Rule("lm_head", "lm_head.weight"))
