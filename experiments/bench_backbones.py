@@ -26,6 +26,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+from flax import nnx
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -68,8 +69,6 @@ def card_ceilings(n: int = 8192, nbytes: int = 1 << 31) -> dict:
 
 
 def _small_qwen2(dtype, attn_impl="xla"):
-    from flax import nnx
-
     cfg = qwen2.Qwen2Config(
         vocab_size=512, hidden_size=256, intermediate_size=512, num_hidden_layers=3,
         num_attention_heads=4, num_key_value_heads=2, rope_theta=1e6, dtype=dtype, param_dtype=dtype,
@@ -80,8 +79,6 @@ def _small_qwen2(dtype, attn_impl="xla"):
 
 def check_decode_equals_forward() -> float:
     """Max |logits(full forward) - logits(prefill + 1-token decodes)| for a small float32 Qwen2 on device."""
-    from flax import nnx
-
     graphdef, state = _small_qwen2(jnp.float32)
     model = nnx.merge(graphdef, state)
     ids = jax.random.randint(jax.random.key(2), (2, 24), 0, model.config.vocab_size)
@@ -101,23 +98,23 @@ def check_recommended_settings() -> dict:
     """Logit differences of the recommended GPU settings against XLA's defaults, small Qwen2.
 
     ``float32`` (highest matmul precision): the compiler options alone (cuBLAS in place of Triton);
-    ``bfloat16``: options and cuDNN
-    attention together, against the default bf16 model (the logits' own scale is reported beside it).
+    ``bfloat16``: options and cuDNN attention together, against the default bf16 model (the logits' own
+    scale is reported beside it).
     """
-    from flax import nnx
-
     out = {}
     ids = jax.random.randint(jax.random.key(3), (2, 40), 0, 512)
+
+    def logits(graphdef, state, options=None):
+        return jax.jit(lambda s, i: nnx.merge(graphdef, s)(i), compiler_options=options)(state, ids)
+
     graphdef, state = _small_qwen2(jnp.float32)
-    fn = lambda s, i: nnx.merge(graphdef, s)(i)
     with jax.default_matmul_precision("highest"):  # not TF32, which the two paths round differently
-        ref = jax.jit(fn)(state, ids)
-        tuned = jax.jit(fn, compiler_options=compiler_options())(state, ids)
+        ref = logits(graphdef, state)
+        tuned = logits(graphdef, state, compiler_options())
     out["float32, cuBLAS options vs defaults, max |diff|"] = float(jnp.max(jnp.abs(tuned - ref)))
     graphdef, state = _small_qwen2(jnp.bfloat16)
-    ref = jax.jit(lambda s, i: nnx.merge(graphdef, s)(i))(state, ids)
-    graphdef_c, _ = _small_qwen2(jnp.bfloat16, "cudnn")
-    fast = jax.jit(lambda s, i: nnx.merge(graphdef_c, s)(i), compiler_options=compiler_options())(state, ids)
+    ref = logits(graphdef, state)
+    fast = logits(_small_qwen2(jnp.bfloat16, "cudnn")[0], state, compiler_options())
     out["bfloat16, cuBLAS + cuDNN vs defaults, max |diff|"] = float(jnp.max(jnp.abs(fast - ref)))
     out["bfloat16 logits, max |value|"] = float(jnp.max(jnp.abs(ref)))
     return out
@@ -151,6 +148,7 @@ def render_profile(p: dict) -> list[str]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from profile_qwen2 import _table
 
+    # model pieces measured before run_piece named the card carry bench_qwen2's "cuda:0" instead
     card = next((r["device"] for r in p.values() if "device" in r and ":" not in r["device"]), "unknown")
     return [
         f"### Where the Qwen2-7B time goes ({card}, `experiments/profile_qwen2.py`)",

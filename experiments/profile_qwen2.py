@@ -18,8 +18,8 @@ on random bf16 weights:
     python experiments/profile_qwen2.py [--out results] [--only mlp,model:scan]
 
 Writes ``qwen2_profile_<card>.json`` into ``--out`` (updating the pieces it ran, when the file exists)
-and prints a table last. ``--tiny`` runs every piece
-on a small config (a CPU smoke run; compiler options that a backend lacks are reported as errors).
+and prints a table last. ``--tiny`` runs every piece on a small config (a CPU smoke run; compiler
+options that a backend lacks are reported as errors).
 """
 
 from __future__ import annotations
@@ -33,6 +33,7 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))  # bench_backbones and _bench_qwen2 sit beside this file
 DSF = {"xla_gpu_enable_dynamic_slice_fusion": True}
 CUBLAS = {"xla_gpu_enable_triton_gemm": False}
 MLP_PIECES = {"mlp": None, "mlp_dsf": DSF, "mlp_cublas": CUBLAS}  # name -> compiler options
@@ -169,8 +170,6 @@ def piece_attention(tiny: bool) -> dict:
 
 def piece_model(tiny: bool, variant: str, out_dir: Path) -> dict:
     import jax.numpy as jnp
-
-    sys.path.insert(0, str(HERE))
     from _bench_qwen2 import TINY, bench_qwen2
 
     from trackvla_jax.nn.qwen2 import QWEN2_7B
@@ -187,19 +186,19 @@ def piece_model(tiny: bool, variant: str, out_dir: Path) -> dict:
 def run_piece(name: str, tiny: bool, out_dir: Path) -> dict:
     import jax
 
-    dev = jax.devices()[0]
-    result = {"piece": name, "device": getattr(dev, "device_kind", str(dev)), "jax": jax.__version__}
     if name == "ceilings":
-        result.update(piece_ceilings(tiny))
+        result = piece_ceilings(tiny)
     elif name in MLP_PIECES:
-        result.update(piece_mlp(tiny, MLP_PIECES[name]))
+        result = piece_mlp(tiny, MLP_PIECES[name])
     elif name == "attention":
-        result.update(piece_attention(tiny))
+        result = piece_attention(tiny)
     elif name.startswith("model:"):
-        result.update(piece_model(tiny, name.split(":", 1)[1], out_dir))
+        result = piece_model(tiny, name.split(":", 1)[1], out_dir)
     else:
         raise ValueError(f"piece: expected one of {PIECES}, got {name!r}")
-    return result
+    dev = jax.devices()[0]
+    # last, so that the card's name replaces the device string a piece may report (bench_qwen2's "cuda:0")
+    return {**result, "piece": name, "device": getattr(dev, "device_kind", str(dev)), "jax": jax.__version__}
 
 
 def _last_error_line(text: str) -> str:
@@ -259,7 +258,7 @@ def main(argv=None) -> dict:
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
     if args.piece:
-        sys.path[:0] = [str(HERE.parent), str(HERE)]
+        sys.path.insert(0, str(HERE.parent))
         Path(args.json).write_text(json.dumps(run_piece(args.piece, args.tiny, out_dir)))
         return {}
 
@@ -287,9 +286,10 @@ def main(argv=None) -> dict:
         tmp.unlink(missing_ok=True)
         results[name]["wall_s"] = time.perf_counter() - t0
         print(f"[{name}] {json.dumps(results[name])}", flush=True)
+    from bench_backbones import _slug
+
     card = next((r["device"] for r in results.values() if "device" in r), "unknown")
-    slug = "".join(ch if ch.isalnum() else "_" for ch in card.lower()).strip("_")
-    path = out_dir / f"qwen2_profile_{slug}.json"
+    path = out_dir / f"qwen2_profile_{_slug(card)}.json"
     if path.exists():  # pieces run now replace their earlier results; the others are kept
         results = {**json.loads(path.read_text()), **results}
     path.write_text(json.dumps(results, indent=1))
