@@ -117,8 +117,14 @@ def _train(args: argparse.Namespace) -> int:
     from trackvla_jax.train.loop import fit
 
     _setup_logging()
-    mesh = _mesh(args)
     cfg = get_config(args.config, args.set)
+    if args.data is None:  # online: DAgger rounds in MJX-EVT on this device
+        from trackvla_jax.train.dagger import fit_online
+
+        state = fit_online(cfg, args.workdir, time_budget_s=args.time_budget)
+        print(f"trained {cfg.name} online to step {int(state.step)} of {cfg.train.steps} in {args.workdir}")
+        return 0
+    mesh = _mesh(args)
     state = fit(cfg, data_lib.Dataset(args.data), args.workdir, mesh=mesh)
     print(f"trained {cfg.name} to step {int(state.step)}; parameters in {args.workdir}/params")
     return 0
@@ -212,10 +218,16 @@ def build_parser() -> argparse.ArgumentParser:
     gd.add_argument("--out", required=True)
     gd.set_defaults(func=_gen_data)
 
-    tr = sub.add_parser("train", help="train a config on generated data (resumes from its checkpoints)")
+    tr = sub.add_parser(
+        "train",
+        help="train a config: online DAgger in MJX-EVT, or on generated data with --data (both resume)",
+    )
     _add_config_args(tr)
-    tr.add_argument("--data", required=True)
+    tr.add_argument("--data", default=None, help="a gen-data folder (behaviour cloning); omit to train online")
     tr.add_argument("--workdir", required=True)
+    tr.add_argument(
+        "--time-budget", type=float, default=None, help="online: end on a round checkpoint within SECONDS"
+    )
     _add_mesh_args(tr)
     tr.set_defaults(func=_train)
 

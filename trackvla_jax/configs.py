@@ -1,4 +1,5 @@
-"""Named configurations: ``tiny`` (CPU, minutes), ``small`` (one GPU) and ``paper-7b`` (the paper's model).
+"""Named configurations: ``tiny`` (CPU, minutes), ``scratch64`` (64 px, trained from scratch online on one GPU
+in minutes), ``small`` (one GPU) and ``paper-7b`` (the paper's model).
 
 A `RunConfig` bundles the model, the training recipe and the data to train on; every field is reachable from
 the command line as a dotted override::
@@ -26,7 +27,9 @@ from trackvla_jax.nn.siglip import SiglipVisionConfig
 from trackvla_jax.polar_cot import PolarCoTConfig
 from trackvla_jax.tokenizer import VOCAB
 
-__all__ = ["CONFIGS", "DataConfig", "ModelConfig", "RunConfig", "TrainConfig", "get_config", "override"]
+__all__ = [
+    "CONFIGS", "DaggerConfig", "DataConfig", "ModelConfig", "RunConfig", "TrainConfig", "get_config", "override",
+]  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,11 +215,46 @@ class DataConfig:
 
 
 @dataclasses.dataclass(frozen=True)
+class DaggerConfig:
+    """Online training in MJX-EVT (`trackvla_jax.train.dagger`): DAgger rounds with DART noise.
+
+    Round r collects ``worlds`` episodes (``data.steps`` steps each, ``data.split``) with the mixture policy:
+    the expert's command (plus Gaussian noise of std ``noise`` x the robot's limits) with probability
+    beta_r = max(``beta_decay`` ** r, ``beta_min``), else the learner's; every visited state is labelled with
+    the expert's waypoints from it. The newest ``buffer_rounds`` rounds stay on the device; the
+    ``train.steps`` updates are spread evenly over the ``rounds``.
+    """
+
+    rounds: int = 4
+    worlds: int = 32
+    buffer_rounds: int = 4
+    beta_decay: float = 0.5
+    beta_min: float = 0.0
+    noise: float = 0.1
+
+    def __post_init__(self):
+        for name in ("rounds", "worlds", "buffer_rounds"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ValueError(f"dagger.{name}: expected an int >= 1, got {v!r}")
+        for name in ("beta_decay", "beta_min"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"dagger.{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
+        if not self.noise >= 0.0:
+            raise ValueError(f"dagger.noise: expected >= 0, got {self.noise!r}")
+
+    def beta(self, round_index: int) -> float:
+        """Probability that the expert drives in round ``round_index`` (0-based)."""
+        return max(self.beta_decay**round_index, self.beta_min)
+
+
+@dataclasses.dataclass(frozen=True)
 class RunConfig:
     name: str
     model: ModelConfig
     train: TrainConfig = TrainConfig()
     data: DataConfig = DataConfig()
+    dagger: DaggerConfig = DaggerConfig()
 
 
 def _text_llm(base: Qwen2Config, **kw) -> Qwen2Config:
@@ -242,6 +280,30 @@ _TINY = RunConfig(
     ),
     train=TrainConfig(steps=400, batch_size=8, qa_batch_size=8, lr=2e-3, warmup_steps=30, save_every=100),
     data=DataConfig(episodes=64, worlds=32, shard_episodes=32),
+)  # fmt: skip
+
+_SCRATCH64 = RunConfig(
+    name="scratch64",
+    model=ModelConfig(
+        siglip=SiglipVisionConfig(
+            hidden_size=128, intermediate_size=256, num_hidden_layers=4, num_attention_heads=4,
+            image_size=64, patch_size=8, use_head=False,
+        ),
+        dinov2=Dinov2Config(
+            hidden_size=128, num_hidden_layers=4, num_attention_heads=4, mlp_ratio=2, image_size=64,
+            patch_size=8, use_mask_token=False,
+        ),
+        llm=Qwen2Config(
+            vocab_size=len(VOCAB), hidden_size=256, intermediate_size=768, num_hidden_layers=4,
+            num_attention_heads=4, num_key_value_heads=2, rope_theta=10000.0,
+        ),
+        num_views=1, image_size=64, history=16,
+    ),
+    train=TrainConfig(
+        steps=5000, batch_size=64, qa_batch_size=0, lr=1e-3, warmup_steps=300, save_every=500, log_every=50
+    ),
+    data=DataConfig(steps=300, seed=1),
+    dagger=DaggerConfig(rounds=10, worlds=512, buffer_rounds=10, beta_decay=0.7, noise=0.1),
 )  # fmt: skip
 
 _SMALL = RunConfig(
@@ -275,7 +337,7 @@ _PAPER_7B = RunConfig(
     data=DataConfig(episodes=100_000, worlds=2048, shard_episodes=256),
 )  # fmt: skip
 
-CONFIGS: dict[str, RunConfig] = {c.name: c for c in (_TINY, _SMALL, _PAPER_7B)}
+CONFIGS: dict[str, RunConfig] = {c.name: c for c in (_TINY, _SCRATCH64, _SMALL, _PAPER_7B)}
 
 
 def get_config(name: str, overrides: list[str] | tuple[str, ...] = ()) -> RunConfig:

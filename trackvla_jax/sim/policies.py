@@ -15,6 +15,9 @@ sees: `state.obs` and `state.instruction`.
   centroid's bearing to 0 and its apparent height to the height of a person at 2 m, and turns towards the
   side it last saw the target when the mask is empty.
 * `random`: uniform commands within the limits. `stationary`: zeros.
+* `mixture`: the DAgger / DART data policy: per step the expert's command (with noise) with probability
+  beta, else the learner's; both carries advance every step, so the expert can relabel any visited state.
+* `replay`: recorded commands played open loop (re-simulates an episode from its reset key).
 """
 
 from __future__ import annotations
@@ -32,7 +35,9 @@ from trackvla_jax.sim import humans as hu
 from trackvla_jax.sim.robot import RobotConfig
 from trackvla_jax.tokenizer import COLOR_NAMES, WordTokenizer
 
-__all__ = ["POLICIES", "Policy", "color_servo", "expert", "random_policy", "stationary"]
+__all__ = [
+    "POLICIES", "Policy", "color_servo", "expert", "mixture", "random_policy", "replay", "stationary",
+]  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -220,6 +225,52 @@ def stationary() -> Policy:
         return carry, jnp.zeros((3,))
 
     return Policy("stationary", init, act)
+
+
+def mixture(learner: Policy, teacher: Policy, beta, noise=0.0, robot: RobotConfig | None = None) -> Policy:
+    """DAgger's mixture policy (carry: (learner carry, teacher carry)).
+
+    Each step both policies act on the state (so the teacher's carry, e.g. the expert's route progress,
+    follows the visited states); the teacher's command is executed with probability ``beta`` and then
+    perturbed by Gaussian noise of std ``noise`` times the robot's limits (DART), else the learner's is.
+    ``beta`` and ``noise`` may be traced (one compiled collection serves every round of a schedule).
+    """
+    robot = robot or RobotConfig()
+    lim = jnp.asarray(robot.limits, jnp.float32)
+
+    def init(state):
+        return (learner.init(state), teacher.init(state))
+
+    def act(carry, state, key):
+        k_learner, k_teacher, k_pick, k_noise = jax.random.split(key, 4)
+        c_learner, a_learner = learner.act(carry[0], state, k_learner)
+        c_teacher, a_teacher = teacher.act(carry[1], state, k_teacher)
+        a_teacher = a_teacher + noise * lim * jax.random.normal(k_noise, (3,))
+        pick = jax.random.uniform(k_pick) < beta
+        action = jnp.where(pick, a_teacher, jnp.asarray(a_learner, jnp.float32))
+        return (c_learner, c_teacher), action
+
+    return Policy(f"mixture({learner.name}, {teacher.name})", init, act)
+
+
+def replay(actions) -> Policy:
+    """Recorded commands ``actions`` float [T, 3] played open loop (carry: the step index).
+
+    Replaying an episode's executed commands from its reset key reproduces the episode (the simulator is
+    deterministic), so (reset key, commands) is all an episode needs to be re-simulated and re-rendered.
+    """
+    actions = jnp.asarray(actions, jnp.float32)
+    if actions.ndim != 2 or actions.shape[-1] != 3:
+        raise ValueError(f"actions: expected float [T, 3] commands (vx, vy, wz), got {actions.shape}")
+
+    def init(state):
+        return jnp.zeros((), jnp.int32)
+
+    def act(t, state, key):
+        del state, key
+        return t + 1, actions[jnp.minimum(t, actions.shape[0] - 1)]
+
+    return Policy("replay", init, act)
 
 
 POLICIES = {"expert": expert, "color_servo": color_servo, "random": random_policy, "stationary": stationary}

@@ -9,8 +9,8 @@
 Generation (`generate`)
 -----------------------
 The privileged expert (`trackvla_jax.sim.policies.expert`) plays whole episodes. A batch of ``num_worlds``
-episodes is one jitted function: ``vmap(env.reset)`` and one ``lax.scan`` over ``steps`` control steps of
-vmapped (expert.act, env.step). Episode i is reset from `episode_keys` (key, i), a ``fold_in`` of the
+episodes is one jitted function: ``vmap(env.reset)`` and `sim.rollout.rollout` over ``steps`` control
+steps, vmapped over worlds. Episode i is reset from `episode_keys` (key, i), a ``fold_in`` of the
 generation key, so its contents do not depend on ``num_worlds``, the shard size or on resuming. Only one
 batch is in flight; it is pulled to numpy and shards are written as they fill.
 
@@ -91,6 +91,7 @@ from trackvla_jax.sim import metrics
 from trackvla_jax.sim.env import EnvConfig, make_env
 from trackvla_jax.sim.policies import expert
 from trackvla_jax.sim.robot import poses_to_waypoints
+from trackvla_jax.sim.rollout import rollout
 from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, WordTokenizer
 
 __all__ = [
@@ -245,20 +246,16 @@ def _batch_runner(env_cfg: EnvConfig, num_worlds: int, steps: int):
             rec["camera"] = jnp.asarray(info["camera"], jnp.float32)
         return rec
 
+    def one(state, key):
+        record = lambda s, c, a, s_next: frame_record(s)
+        final, _, recs = rollout(env, policy, state, policy.init(state), key, steps, record)
+        return final, recs
+
     def run(reset_keys, act_keys):
         states = jax.vmap(env.reset)(reset_keys)
-        carry = jax.vmap(policy.init)(states)
-
-        def body(c, t):
-            s, pc = c
-            rec = jax.vmap(frame_record)(s)
-            ks = jax.vmap(lambda k: jax.random.fold_in(k, t))(act_keys)
-            pc, action = jax.vmap(policy.act)(pc, s, ks)
-            return (jax.vmap(env.step)(s, action), pc), rec
-
-        (final, _), recs = jax.lax.scan(body, (states, carry), jnp.arange(steps))
+        final, recs = jax.vmap(one)(states, act_keys)  # recs [W, steps, ...]
         last = jax.vmap(frame_record)(final)
-        recs = jax.tree.map(lambda a, b: jnp.swapaxes(jnp.concatenate([a, b[None]]), 0, 1), recs, last)
+        recs = jax.tree.map(lambda a, b: jnp.concatenate([a, b[:, None]], axis=1), recs, last)
         done = recs.pop("done")  # [W, T]
         recs["alive"] = ~done & (jnp.arange(steps + 1) < steps)[None]
         record = jax.vmap(lambda m: metrics.record(protocol, m))(final.metrics)

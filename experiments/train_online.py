@@ -1,0 +1,221 @@
+"""Online DAgger training on one GPU, its input-pipeline figure, and the evaluation of the trained policy.
+
+    python experiments/train_online.py bench --config scratch64 --out results          # timings only
+    python experiments/train_online.py train --config scratch64 --workdir runs/s64 --time-budget 500
+    python experiments/train_online.py eval  --config scratch64 --workdir runs/s64 --episodes 2048 --out results
+
+``train`` resumes from the workdir (run it again after a time-limited job ends). ``bench`` times one
+collection round (the learner, the expert relabel and MJX-EVT, vmapped over worlds) and the training step
+with its batch drawn on the device against the same step on a batch already there (the input pipeline's
+cost, as a ratio). ``eval`` plays the trained policy, the expert and the colour servo on the same banked
+episodes of each split (EVT-Bench protocol, nominal camera rig, a bank no training round drew from).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from trackvla_jax.configs import get_config
+from trackvla_jax.train import dagger
+
+log = logging.getLogger("train_online")
+EVAL_KEY = 424_242  # evaluation banks: jax.random.PRNGKey(EVAL_KEY + split index), never a training key
+
+
+def _card() -> str:
+    d = jax.devices()[0]
+    return getattr(d, "device_kind", d.platform)
+
+
+def _slug(text: str) -> str:
+    return "".join(c if c.isalnum() else "_" for c in text.lower()).strip("_")
+
+
+def _timed(fn, *args, reps: int = 5):
+    out = jax.block_until_ready(fn(*args))
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        out = jax.block_until_ready(fn(*args))
+    return (time.perf_counter() - t0) / reps, out
+
+
+def bench(cfg, out_dir: Path) -> dict:
+    """Collection-round time and the training step with the device sampler vs a resident batch."""
+    from trackvla_jax.train.step import init_train_state, step_fn
+
+    state = init_train_state(cfg)
+    t0 = time.perf_counter()
+    rows, _, episodes = jax.block_until_ready(dagger.collect(cfg, state.params, 1))
+    t_round = time.perf_counter() - t0  # includes compiling, unless this process already collected
+    buffer = dagger.insert(cfg, dagger.init_buffer(cfg), rows, 0)
+    m, t = cfg.model, cfg.train
+    online = dagger.online_step(cfg)
+    key = jax.random.PRNGKey(0)
+    fixed = {
+        "track": jax.device_put(
+            dagger.sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id)
+        )
+    }
+    resident = jax.jit(step_fn(cfg), donate_argnums=0)
+    times = {}
+    for name, fn in (("device_sampler", lambda s: online(s, buffer, key)), ("resident", lambda s: resident(s, fixed))):
+        state, _ = fn(state)  # compile
+        jax.block_until_ready(state)
+        ts = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            for _ in range(20):
+                state, metrics = fn(state)
+            jax.block_until_ready(metrics)
+            ts.append((time.perf_counter() - t0) / 20)
+        times[name] = min(ts)
+    world_steps = cfg.dagger.worlds * cfg.data.steps
+    res = {
+        "config": cfg.name,
+        "card": _card(),
+        "worlds": cfg.dagger.worlds,
+        "steps": cfg.data.steps,
+        "collect_round_s": t_round,
+        "step_device_sampler_ms": 1e3 * times["device_sampler"],
+        "step_resident_batch_ms": 1e3 * times["resident"],
+        "pipeline_ratio": times["device_sampler"] / times["resident"],
+        "batch": t.batch_size,
+    }
+    _write(out_dir / f"online_bench_{cfg.name}_{_slug(_card())}.json", res)
+    return res
+
+
+def oracle(horizon: int):
+    """The expert's relabel plan (`sim.rollout.plan_waypoints`) driven through the waypoint controller: the
+    best a policy that predicts the labels exactly can do with ``command_horizon = horizon``."""
+    from trackvla_jax.sim import policies
+    from trackvla_jax.sim.robot import RobotConfig, waypoints_to_command
+    from trackvla_jax.sim.rollout import plan_waypoints
+
+    expert, robot = policies.expert(), RobotConfig()
+
+    def make(env):
+        def act(carry, state, key):
+            wp = plan_waypoints(env, expert, state, carry, 8)
+            carry, _ = expert.act(carry, state, key)
+            return carry, waypoints_to_command(robot, wp, horizon)
+
+        return policies.Policy(f"oracle_h{horizon}", expert.init, act, privileged=True)
+
+    return make
+
+
+def evaluate_policy(
+    cfg, workdir: Path | None, episodes: int, worlds: int, splits, out_dir: Path, horizons=(1,), oracles=False
+) -> dict:
+    """The trained policy of ``workdir`` (None: the reference rows only) beside the expert and the colour
+    servo (and, with ``oracles``, the expert's plan through the waypoint controller) on each split's bank."""
+    from trackvla_jax import policy as policy_lib
+    from trackvla_jax.sim import evaluate, metrics, policies
+    from trackvla_jax.sim.env import EnvConfig, make_env
+    from trackvla_jax.train.loop import load_policy_params
+
+    if workdir is None:
+        params, source = None, "reference rows only"
+    elif (workdir / "params").is_dir():
+        params, source = load_policy_params(workdir, cfg), "params"
+    else:  # a run stopped on its time budget: the newest round checkpoint
+        from trackvla_jax.train.checkpoint import Checkpointer
+        from trackvla_jax.train.step import init_train_state
+
+        ckpt = Checkpointer(workdir / "checkpoints", save_every=1)
+        state, _ = ckpt.restore(ckpt.latest_step(), target=init_train_state(cfg))
+        params, source = state.params, f"checkpoint at step {int(state.step)} of {cfg.train.steps}"
+        ckpt.close()
+    log.info("evaluating %s (%s)", cfg.name, source)
+    rows = {}
+    for i, split in enumerate(splits):
+        env = make_env(EnvConfig(split=split, num_views=cfg.model.num_views, image_size=cfg.model.image_size))
+        w = min(worlds, episodes)
+        per = -(-episodes // w)
+        bank = evaluate.episode_bank(env, jax.random.PRNGKey(EVAL_KEY + i), w, per)
+        pols = [
+            policy_lib.sim_policy(params, cfg.model, name=f"{cfg.name}_h{h}", command_horizon=h)
+            for h in (horizons if params is not None else ())
+        ]
+        pols += [policies.expert(), policies.color_servo()]
+        if oracles:
+            pols += [oracle(h)(env) for h in horizons]
+        for pol in pols:
+            t0 = time.perf_counter()
+            recs, timing = evaluate.run_episodes(
+                env, pol, jax.random.PRNGKey(0), episodes, w, bank=bank, progress=False
+            )
+            s = metrics.summarize(recs)
+            rows[f"{split}/{pol.name}"] = {
+                "summary": s,
+                "success": recs["success"].astype(int).tolist(),
+                "wall_s": time.perf_counter() - t0,
+            }
+            log.info(
+                "%s %-12s SR %.1f%% [%.1f, %.1f]  TR %.1f%%  CR %.1f%%  (%d episodes, %.0f s)",
+                split, pol.name, 100 * s["success"]["mean"], 100 * s["success"]["lo"], 100 * s["success"]["hi"],
+                100 * s["tracking_rate"]["mean"], 100 * s["collision"]["mean"], s["success"]["n"],
+                time.perf_counter() - t0,
+            )  # fmt: skip
+    res = {"config": cfg.name, "card": _card(), "episodes": episodes, "params": source, "rows": rows}
+    tag = "reference" if params is None else cfg.name
+    _write(out_dir / f"online_eval_{tag}_{_slug(_card())}.json", res)
+    return res
+
+
+def _write(path: Path, obj) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
+    log.info("wrote %s", path)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("modes", nargs="+", choices=["train", "eval", "bench"], help="run in this order")
+    p.add_argument("--config", default="scratch64")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
+    p.add_argument("--workdir", default="runs/scratch64")
+    p.add_argument("--out", default="results")
+    p.add_argument("--time-budget", type=float, default=None, help="train: stop on a checkpoint before this")
+    p.add_argument("--episodes", type=int, default=2048)
+    p.add_argument("--worlds", type=int, default=1024)
+    p.add_argument("--splits", nargs="*", default=["STT", "DT"])
+    p.add_argument("--horizons", nargs="*", type=int, default=[1], help="eval: command horizons")
+    p.add_argument("--oracles", action="store_true", help="eval: also the expert plan through the controller")
+    p.add_argument("--reference-only", action="store_true", help="eval: no trained policy, reference rows")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    for noisy in ("absl", "jax._src.xla_bridge"):
+        logging.getLogger(noisy).setLevel(logging.WARNING)
+    cfg = get_config(args.config, args.set)
+    out = Path(args.out)
+    for mode in args.modes:
+        if mode == "train":
+            state = dagger.fit_online(cfg, args.workdir, time_budget_s=args.time_budget)
+            print(f"{cfg.name}: step {int(state.step)} of {cfg.train.steps}")
+        elif mode == "eval":
+            evaluate_policy(
+                cfg, None if args.reference_only else Path(args.workdir), args.episodes, args.worlds, args.splits, out, args.horizons,
+                args.oracles,
+            )  # fmt: skip
+        else:
+            print(json.dumps(bench(cfg, out), indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,156 @@
+"""Online DAgger training: the expert relabel, the mixture policy, the device buffer, re-simulation, resume."""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from trackvla_jax import model as model_lib
+from trackvla_jax.configs import DaggerConfig, get_config
+from trackvla_jax.sim import policies
+from trackvla_jax.sim.env import make_env
+from trackvla_jax.sim.robot import poses_to_waypoints
+from trackvla_jax.sim.rollout import plan_waypoints, rollout
+from trackvla_jax.train import dagger
+from trackvla_jax.train.loop import load_policy_params
+
+OVERRIDES = [
+    "dagger.worlds=2", "dagger.rounds=2", "dagger.buffer_rounds=2", "dagger.noise=0.2", "data.steps=12",
+    "train.steps=4", "train.batch_size=2", "train.log_every=2", "train.warmup_steps=1",
+]  # fmt: skip
+CFG = get_config("tiny", OVERRIDES)
+
+
+def test_dagger_config_checks_and_schedule():
+    d = DaggerConfig(beta_decay=0.5, beta_min=0.1)
+    assert [d.beta(r) for r in range(5)] == [1.0, 0.5, 0.25, 0.125, 0.1]
+    for bad in ({"worlds": 0}, {"beta_decay": 1.5}, {"noise": -0.1}, {"rounds": True}):
+        with pytest.raises(ValueError, match="dagger\\."):
+            DaggerConfig(**bad)
+
+
+def test_relabel_equals_a_separate_expert_rollout():
+    env = make_env(dagger.env_config(CFG))
+    expert = policies.expert(env.cfg.robot)
+    key = jax.random.PRNGKey(5)
+    s0 = jax.jit(env.reset)(key)
+    pose = lambda s, c, a, s2: s2.info["robot_pose"]
+    run = jax.jit(lambda s, n: rollout(env, expert, s, expert.init(s), key, n, pose), static_argnums=1)
+    _, _, poses = run(s0, 14)  # poses after commands 1..14 of one expert rollout
+    t = 5
+    s_t, c_t, _ = run(s0, t)  # a second rollout, stopped at step t: the state and carry there
+    plan = jax.jit(lambda s, c: plan_waypoints(env, expert, s, c, 8))(s_t, c_t)
+    want = poses_to_waypoints(poses[t - 1], poses[t : t + 8])
+    np.testing.assert_allclose(np.asarray(plan), np.asarray(want), atol=1e-5)
+    assert float(jnp.abs(plan[-1, :2]).max()) > 0.05  # the expert moved: the check compares something
+
+
+def test_mixture_executes_teacher_or_learner():
+    env = make_env(dagger.env_config(CFG))
+    state = jax.jit(env.reset)(jax.random.PRNGKey(1))
+    learner, teacher = policies.stationary(), policies.random_policy()
+    key = jax.random.PRNGKey(9)
+    k_teacher = jax.random.split(key, 4)[1]
+    _, a_teacher = teacher.act(teacher.init(state), state, k_teacher)
+    for beta, want in ((1.0, a_teacher), (0.0, jnp.zeros(3))):
+        mix = policies.mixture(learner, teacher, beta, noise=0.0)
+        _, action = mix.act(mix.init(state), state, key)
+        np.testing.assert_array_equal(np.asarray(action), np.asarray(want))
+    noisy = policies.mixture(learner, teacher, 1.0, noise=0.3)
+    _, action = noisy.act(noisy.init(state), state, key)
+    assert not np.allclose(np.asarray(action), np.asarray(a_teacher))
+
+
+def _buffer(lengths, t=6, views=2, size=4):
+    e = len(lengths)
+    obs = np.zeros((e, t, views, size, size, 3), np.uint8)
+    obs[..., 0] = (np.arange(e)[:, None, None, None, None] * 16 + np.arange(t)[None, :, None, None, None])
+    obs[..., 1] = 1 + np.arange(views)[None, None, :, None, None]
+    alive = np.arange(t)[None] < np.asarray(lengths)[:, None]
+    return dagger.Buffer(
+        obs=jnp.asarray(obs),
+        label=jnp.asarray(np.arange(e * t, dtype=np.int32).reshape(e, t)),
+        camera=jnp.asarray(np.random.default_rng(0).normal(size=(e, t, 4)), jnp.float32),
+        waypoints=jnp.asarray(np.arange(e * t * 8 * 3, dtype=np.float32).reshape(e, t, 8, 3)),
+        alive=jnp.asarray(alive),
+        instruction=jnp.asarray(np.arange(e)[:, None] + np.zeros((1, 16), np.int32), jnp.int32),
+        length=jnp.asarray(lengths, jnp.int32),
+    )
+
+
+def test_sample_batch_draws_alive_frames_with_their_history():
+    buf = _buffer([5, 0, 3])
+    b = dagger.sample_batch(buf, jax.random.PRNGKey(0), 256, history=2, view_dropout=0.5, invalid_id=999)
+    b = jax.tree.map(np.asarray, b)
+    ep = b["instruction"][:, 0]
+    t = b["frames"][:, -1, 0, 0, 0, 0] - 16 * ep
+    assert set(np.unique(ep)) == {0, 2}  # the empty row is never drawn
+    assert np.all(t < np.asarray(buf.length)[ep])
+    assert 0.55 < np.mean(ep == 0) < 0.8  # rows in proportion to their alive frames (5 : 3)
+    assert np.all(b["view_mask"][:, 0]) and 0.3 < b["view_mask"][:, 1].mean() < 0.7
+    for i in range(len(ep)):
+        for j, dt in enumerate((-2, -1, 0)):
+            tt = t[i] + dt
+            assert b["frame_mask"][i, j] == (tt >= 0)
+            want = np.asarray(buf.obs)[ep[i], max(tt, 0)] * (tt >= 0)
+            kept = b["view_mask"][i][:, None, None, None]
+            np.testing.assert_array_equal(b["frames"][i, j], np.where(kept, want, 0))
+            assert b["label"][i, j] == (np.asarray(buf.label)[ep[i], tt] if tt >= 0 else 999)
+        np.testing.assert_array_equal(b["waypoints"][i], np.asarray(buf.waypoints)[ep[i], t[i]])
+        np.testing.assert_array_equal(b["camera"][i], np.asarray(buf.camera)[ep[i], t[i]])
+
+
+@pytest.fixture(scope="module")
+def collected():
+    params = model_lib.init_params(CFG.model, 0)
+    return params, dagger.collect(CFG, params, 1)  # round 1: beta 0.5, learner and noisy expert mixed
+
+
+def test_collected_round_is_reproduced_from_its_commands(collected):
+    params, (rows, actions, episodes) = collected
+    assert rows.obs.shape == (2, 12, 1, 64, 64, 3) and actions.shape == (2, 12, 3)
+    assert set(episodes) >= {"success", "tracking_rate"}
+    again, actions2, _ = dagger.collect(CFG, None, 1, actions=np.asarray(actions))
+    for field in dataclasses.fields(dagger.Buffer):
+        a, b = np.asarray(getattr(rows, field.name)), np.asarray(getattr(again, field.name))
+        np.testing.assert_array_equal(a, b, err_msg=field.name)  # every frame byte for byte
+    np.testing.assert_array_equal(np.asarray(actions), np.asarray(actions2))
+    with pytest.raises(ValueError, match="actions"):
+        dagger.collect(CFG, None, 1, actions=np.zeros((2, 5, 3)))
+
+
+def test_insert_fills_the_ring_slot(collected):
+    _, (rows, _, _) = collected
+    buf = dagger.insert(CFG, dagger.init_buffer(CFG), rows, 3)  # round 3 -> slot 1 of 2
+    length = np.asarray(buf.length)
+    assert np.all(length[:2] == 0) and np.all(length[2:] == np.asarray(rows.length))
+    np.testing.assert_array_equal(np.asarray(buf.obs)[2:], np.asarray(rows.obs))
+
+
+def test_fit_online_resumes_to_the_same_parameters(tmp_path):
+    whole = dagger.fit_online(CFG, tmp_path / "whole", progress=False)
+    dagger.fit_online(CFG, tmp_path / "cut", progress=False, stop_at_round=1)  # "killed" after round 1
+    assert not (tmp_path / "cut" / "params").exists()
+    resumed = dagger.fit_online(CFG, tmp_path / "cut", progress=False)
+    assert int(resumed.step) == int(whole.step) == CFG.train.steps
+    for a, b in zip(jax.tree.leaves(whole.params), jax.tree.leaves(resumed.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert sorted(p.name for p in (tmp_path / "cut" / "rounds").iterdir()) == [
+        "round-00000.npz", "round-00001.npz",
+    ]  # fmt: skip
+    exported = load_policy_params(tmp_path / "whole", CFG)
+    np.testing.assert_array_equal(
+        np.asarray(jax.tree.leaves(exported)[0]), np.asarray(jax.tree.leaves(whole.params)[0])
+    )
+    with pytest.raises(ValueError, match="different config"):
+        dagger.fit_online(get_config("tiny", ["dagger.worlds=2"]), tmp_path / "whole", progress=False)
+
+
+def test_cli_train_without_data_trains_online(tmp_path, capsys):
+    from trackvla_jax.cli import main
+
+    assert main(["train", "--config", "tiny", "--workdir", str(tmp_path), "--set", *OVERRIDES]) == 0
+    assert "online to step 4 of 4" in capsys.readouterr().out
+    assert (tmp_path / "params").is_dir() and len(list((tmp_path / "rounds").iterdir())) == 2

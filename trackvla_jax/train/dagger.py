@@ -1,0 +1,352 @@
+"""Online training in MJX-EVT: DAgger rounds with DART noise, the data never leaving the device.
+
+    state = fit_online(get_config("scratch64"), "runs/scratch64")    # resumes where a killed run stopped
+
+Round r (`configs.DaggerConfig`):
+  1. collect ``dagger.worlds`` episodes with `sim.policies.mixture` of the learner (`policy.sim_policy` at
+     the current parameters) and the privileged expert: one jitted `sim.rollout.rollout`, vmapped over
+     worlds. Each step keeps the observation, the Polar-CoT label, the camera rig, the executed command
+     and the expert's waypoints from that very state (`sim.rollout.plan_waypoints`, the DAgger relabel);
+  2. put the episodes into the device-resident ring `Buffer` of the newest ``buffer_rounds`` rounds;
+  3. run this round's share of ``train.steps`` updates; each draws its batch inside the jitted step
+     (`sample_batch`), so no batch is built on or copied from the host.
+
+Files: an episode is fully determined by its reset key (derived from the run's seed, the round and the
+world) and its executed commands, so ``rounds/round-00000.npz`` (commands [W, T, 3], 3.6 KB per
+300-step episode) is all that is written of the data, atomically, before training on it. A resumed run
+restores the newest checkpoint (one per round) and re-simulates the buffer's rounds from these files
+(`sim.policies.replay` through the same collection code), then goes on.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from trackvla_jax import policy as policy_lib
+from trackvla_jax.configs import RunConfig
+from trackvla_jax.sim import camera, metrics, policies
+from trackvla_jax.sim.env import EnvConfig, make_env
+from trackvla_jax.sim.rollout import plan_waypoints, rollout
+
+__all__ = [
+    "Buffer",
+    "collect",
+    "env_config",
+    "fit_online",
+    "init_buffer",
+    "insert",
+    "online_step",
+    "round_keys",
+    "sample_batch",
+]
+
+log = logging.getLogger(__name__)
+ROUND_FILE = "round-{:05d}.npz"
+
+
+@struct.dataclass
+class Buffer:
+    """Recorded episodes on the device (E = ``buffer_rounds * worlds`` rows, T = ``data.steps`` frames).
+
+    Frame t of a row is the state the command t was chosen in. obs uint8 [E, T, N, H, W, 3]; label int32
+    [E, T] (Polar-CoT token); camera float32 [E, T, 4] (the rig); waypoints float32 [E, T, M, 3] (the
+    expert's plan from that state); alive bool [E, T] (a prefix); instruction int32 [E, L]; length int32
+    [E] alive frames (0 = an empty row, never sampled).
+    """
+
+    obs: jax.Array
+    label: jax.Array
+    camera: jax.Array
+    waypoints: jax.Array
+    alive: jax.Array
+    instruction: jax.Array
+    length: jax.Array
+
+
+def env_config(cfg: RunConfig) -> EnvConfig:
+    """The training environment of ``cfg``: ``data.split``, the model's views and image size, and camera
+    randomisation when ``data.camera_jitter``."""
+    m, d = cfg.model, cfg.data
+    kw = {"camera_jitter": camera.CameraJitter()} if d.camera_jitter else {}
+    return EnvConfig(split=d.split, num_views=m.num_views, image_size=m.image_size, **kw)
+
+
+def round_keys(cfg: RunConfig, round_index: int):
+    """(reset keys [W], act keys [W]) of round ``round_index``: a function of ``data.seed`` and the round."""
+    from trackvla_jax.train.data import episode_keys
+
+    base = jax.random.fold_in(jax.random.PRNGKey(cfg.data.seed), round_index)
+    return episode_keys(base, np.arange(cfg.dagger.worlds))
+
+
+def init_buffer(cfg: RunConfig) -> Buffer:
+    """An empty buffer for ``cfg`` (zeros; every row's length 0)."""
+    m, d = cfg.model, cfg.data
+    e, t, s = cfg.dagger.buffer_rounds * cfg.dagger.worlds, d.steps, m.image_size
+    return Buffer(
+        obs=jnp.zeros((e, t, m.num_views, s, s, 3), jnp.uint8),
+        label=jnp.zeros((e, t), jnp.int32),
+        camera=jnp.zeros((e, t, 4), jnp.float32),
+        waypoints=jnp.zeros((e, t, m.num_waypoints, 3), jnp.float32),
+        alive=jnp.zeros((e, t), bool),
+        instruction=jnp.zeros((e, m.instruction_len), jnp.int32),
+        length=jnp.zeros((e,), jnp.int32),
+    )
+
+
+@functools.lru_cache(maxsize=8)
+def _collector(cfg: RunConfig):
+    """jit((params, reset keys, act keys, beta, noise, actions | None) -> (Buffer rows, episode records))."""
+    env_cfg = env_config(cfg)
+    env = make_env(env_cfg)
+    expert = policies.expert(env_cfg.robot)
+    protocol = env_cfg.eval_protocol
+    horizon, steps = cfg.model.num_waypoints, cfg.data.steps
+
+    def record(s, c, a, s_next):
+        del s_next
+        return {
+            "obs": s.obs,
+            "label": s.info["label"].astype(jnp.int32),
+            "camera": s.info["camera"].astype(jnp.float32),
+            "alive": ~s.done,
+            "waypoints": plan_waypoints(env, expert, s, c[1], horizon),
+            "action": jnp.asarray(a, jnp.float32),
+        }
+
+    def one(params, state, key, beta, noise, actions):
+        learner = (
+            policy_lib.sim_policy(params, cfg.model) if actions is None else policies.replay(actions)
+        )
+        pol = policies.mixture(learner, expert, beta, noise, env_cfg.robot)
+        final, _, recs = rollout(env, pol, state, pol.init(state), key, steps, record)
+        return recs, metrics.record(protocol, final.metrics)
+
+    def run(params, reset_keys, act_keys, beta, noise, actions):
+        states = jax.vmap(env.reset)(reset_keys)
+        fn = lambda s, k, a: one(params, s, k, beta, noise, a)
+        recs, episodes = jax.vmap(fn)(states, act_keys, actions)
+        rows = Buffer(
+            obs=recs["obs"], label=recs["label"], camera=recs["camera"], waypoints=recs["waypoints"],
+            alive=recs["alive"], instruction=states.instruction.astype(jnp.int32),
+            length=jnp.sum(recs["alive"], axis=1, dtype=jnp.int32),
+        )  # fmt: skip
+        return rows, recs["action"], episodes
+
+    return jax.jit(run)
+
+
+def collect(cfg: RunConfig, params, round_index: int, actions=None):
+    """Round ``round_index``'s episodes: (`Buffer` rows [W], executed commands [W, T, 3], records [W]).
+
+    With ``actions`` (a round's saved commands) the learner is replaced by their open-loop replay and
+    ``params`` is not used: the same episodes come back, re-simulated.
+    """
+    d = cfg.dagger
+    reset_keys, act_keys = round_keys(cfg, round_index)
+    beta = jnp.float32(0.0 if actions is not None else d.beta(round_index))
+    noise = jnp.float32(d.noise)
+    if actions is not None:
+        want = (d.worlds, cfg.data.steps, 3)
+        if tuple(np.shape(actions)) != want:
+            raise ValueError(f"actions: expected {want} (worlds, steps, 3), got {np.shape(actions)}")
+        actions = jnp.asarray(actions, jnp.float32)
+    return _collector(cfg)(params, reset_keys, act_keys, beta, noise, actions)
+
+
+@functools.partial(jax.jit, donate_argnums=0, static_argnums=2)
+def _insert(buffer: Buffer, rows: Buffer, worlds: int, slot):
+    start = slot * worlds
+    return jax.tree.map(
+        lambda b, r: jax.lax.dynamic_update_slice_in_dim(b, r.astype(b.dtype), start, axis=0), buffer, rows
+    )
+
+
+def insert(cfg: RunConfig, buffer: Buffer, rows: Buffer, round_index: int) -> Buffer:
+    """``buffer`` with round ``round_index``'s rows in its ring slot (the buffer is donated)."""
+    slot = jnp.int32(round_index % cfg.dagger.buffer_rounds)
+    return _insert(buffer, rows, cfg.dagger.worlds, slot)
+
+
+def sample_batch(buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int) -> dict:
+    """A tracking batch drawn on the device (the layout of `train.data.Dataset.tracking_batch`).
+
+    Episodes are drawn in proportion to their alive frames and the frame uniformly among them (so every
+    alive frame is equally likely); frames before the episode start are masked and zero, dropped views
+    (view 0 always kept) zero. Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask, view_mask, label,
+    instruction, waypoints [B, M, 3] and camera [B, 4].
+    """
+    k_ep, k_t, k_view = jax.random.split(key, 3)
+    length = buffer.length.astype(jnp.float32)
+    ep = jax.random.categorical(k_ep, jnp.log(length), shape=(batch,))
+    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length[ep]).astype(jnp.int32)
+    t = jnp.clip(t, 0, buffer.length[ep] - 1)
+    tt = t[:, None] + jnp.arange(-history, 1)[None]
+    frame_mask = tt >= 0
+    tc = jnp.maximum(tt, 0)
+    n_views = buffer.obs.shape[2]
+    view_mask = jax.random.uniform(k_view, (batch, n_views)) >= view_dropout
+    view_mask = view_mask.at[:, 0].set(True)
+    keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(jnp.uint8)
+    return {
+        "frames": buffer.obs[ep[:, None], tc] * keep[..., None, None, None],
+        "frame_mask": frame_mask,
+        "view_mask": view_mask,
+        "label": jnp.where(frame_mask, buffer.label[ep[:, None], tc], invalid_id).astype(jnp.int32),
+        "instruction": buffer.instruction[ep],
+        "waypoints": buffer.waypoints[ep, t],
+        "camera": buffer.camera[ep, t],
+    }
+
+
+@functools.lru_cache(maxsize=8)
+def online_step(cfg: RunConfig):
+    """jit((TrainState, Buffer, key) -> (TrainState, metrics)): `sample_batch` then `train.step.step_fn`;
+    the state is donated."""
+    from trackvla_jax.train.step import step_fn
+
+    step = step_fn(cfg)
+    m, t = cfg.model, cfg.train
+
+    def run(state, buffer, key):
+        track = sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id)
+        return step(state, {"track": track})
+
+    return jax.jit(run, donate_argnums=0)
+
+
+def _save_round(path: Path, actions) -> None:
+    from trackvla_jax.train.data import _atomic_write
+
+    arr = np.asarray(actions, np.float32)
+    _atomic_write(path, lambda f: np.savez(f, actions=arr))
+
+
+def _load_round(path: Path, cfg: RunConfig) -> np.ndarray:
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            actions = z["actions"]
+    except Exception as e:
+        raise ValueError(
+            f"workdir: round file {path} could not be read ({type(e).__name__}: {e}); delete it to "
+            "collect that round again"
+        ) from e
+    want = (cfg.dagger.worlds, cfg.data.steps, 3)
+    if actions.shape != want:
+        raise ValueError(f"workdir: round file {path} holds commands {actions.shape}, expected {want}")
+    return actions
+
+
+def _round_rows(cfg: RunConfig, params, round_dir: Path, r: int):
+    """Round r's rows: re-simulated from its file when there is one, else collected (and the file written)."""
+    path = round_dir / ROUND_FILE.format(r)
+    if path.is_file():
+        rows, _, episodes = collect(cfg, params, r, actions=_load_round(path, cfg))
+        return rows, episodes, True
+    rows, actions, episodes = collect(cfg, params, r)
+    _save_round(path, jax.device_get(actions))
+    return rows, episodes, False
+
+
+def fit_online(
+    cfg: RunConfig,
+    workdir,
+    *,
+    progress: bool = True,
+    stop_at_round: int | None = None,
+    time_budget_s: float | None = None,
+):
+    """Train ``cfg`` online (module docstring) in ``workdir``; returns the final `train.step.TrainState`.
+
+    ``workdir`` gets ``rounds/`` (the commands of every round), ``checkpoints/`` (one per round),
+    ``logs/`` (TensorBoard and ``metrics.jsonl``), ``config.json`` and, at the end, ``params/`` for
+    inference (`train.loop.load_policy_params`). ``stop_at_round`` ends after that many rounds, as a kill
+    would (for tests); ``time_budget_s`` stops after the last round that is expected to end within that
+    many seconds of the call (each round is assumed to take as long as the previous one), so a run split
+    over several time-limited jobs ends each one on a checkpoint.
+    """
+    from trackvla_jax.train.checkpoint import Checkpointer, export_params
+    from trackvla_jax.train.logs import MetricsLogger
+    from trackvla_jax.train.loop import config_json
+    from trackvla_jax.train.step import init_train_state
+
+    workdir = Path(workdir)
+    round_dir = workdir / "rounds"
+    round_dir.mkdir(parents=True, exist_ok=True)
+    d, t = cfg.dagger, cfg.train
+    meta = {"config": config_json(cfg)}
+    state = init_train_state(cfg)
+    ckpt = Checkpointer(workdir / "checkpoints", save_every=1, max_to_keep=t.keep_checkpoints)
+    start = 0
+    if ckpt.latest_step() is not None:
+        state, saved = ckpt.restore(ckpt.latest_step(), target=state)
+        if saved.get("config") != meta["config"]:
+            raise ValueError(f"workdir: {workdir} holds checkpoints of a different config; use a fresh one")
+        start = int(saved["round"]) + 1
+        log.info("resumed after round %d (step %d) in %s", start - 1, int(state.step), workdir)
+    (workdir / "config.json").write_text(__import__("json").dumps(meta["config"], indent=1))
+    per_round = math.ceil(t.steps / d.rounds)
+    end = d.rounds if stop_at_round is None else min(stop_at_round, d.rounds)
+    buffer = init_buffer(cfg)
+    for r in range(max(0, start - d.buffer_rounds), start):  # the buffer as it was after round start - 1
+        rows, _, _ = _round_rows(cfg, state.params, round_dir, r)
+        buffer = insert(cfg, buffer, rows, r)
+    train = online_step(cfg)
+    key = jax.random.PRNGKey(t.seed)
+    t_call, last_round, done_round = time.perf_counter(), 0.0, start - 1
+    with MetricsLogger(workdir / "logs") as logger:
+        for r in range(start, end):
+            t0 = time.perf_counter()
+            if time_budget_s is not None and t0 - t_call + last_round > time_budget_s:
+                log.info("time budget reached after round %d; run again to resume", r)
+                break
+            rows, episodes, replayed = _round_rows(cfg, state.params, round_dir, r)
+            buffer = insert(cfg, buffer, rows, r)
+            sr, tr = (float(np.mean(jax.device_get(episodes[k]))) for k in ("success", "tracking_rate"))
+            t_collect = time.perf_counter() - t0
+            log.info(
+                "round %d/%d: %s %d episodes (beta %.2f) in %.1f s: SR %.1f%%, TR %.1f%%",
+                r + 1, d.rounds, "re-simulated" if replayed else "collected", d.worlds, d.beta(r),
+                t_collect, 100 * sr, 100 * tr,
+            )  # fmt: skip
+            steps = range(r * per_round, min((r + 1) * per_round, t.steps))
+            bar = None
+            if progress and len(steps):
+                from tqdm.auto import tqdm
+
+                bar = tqdm(total=len(steps), desc=f"round {r + 1}/{d.rounds}", unit="step", leave=False)
+            t1 = time.perf_counter()
+            for s in steps:
+                state, m = train(state, buffer, jax.random.fold_in(key, s))
+                if (s + 1) % t.log_every == 0 or s + 1 == steps[-1] + 1:
+                    values = {k: float(v) for k, v in m.items()}
+                    logger.scalars(s + 1, values)
+                    if bar is not None:
+                        bar.set_postfix(loss=f"{values['loss/total']:.3f}")
+                if bar is not None:
+                    bar.update(1)
+            if bar is not None:
+                bar.close()
+            t_train = time.perf_counter() - t1
+            logger.scalars(
+                int(state.step),
+                {
+                    "dagger/beta": d.beta(r), "dagger/collect_sr": sr, "dagger/collect_tr": tr,
+                    "perf/collect_s": t_collect, "perf/train_steps_per_s": len(steps) / max(t_train, 1e-9),
+                },
+            )  # fmt: skip
+            ckpt.save(int(state.step), state, {**meta, "round": r})
+            last_round, done_round = time.perf_counter() - t0, r
+    ckpt.close()
+    if done_round == d.rounds - 1:
+        export_params(workdir / "params", state.params, meta, overwrite=True)
+    return state
