@@ -16,9 +16,9 @@ def _example(args: argparse.Namespace) -> int:
 def _env_config(args):
     from trackvla_jax.sim.env import EnvConfig
 
-    return EnvConfig(
-        split=args.split, num_views=args.views, image_size=args.image_size, protocol=args.protocol
-    )
+    views = 1 if args.views is None else args.views
+    size = 64 if args.image_size is None else args.image_size
+    return EnvConfig(split=args.split, num_views=views, image_size=size, protocol=args.protocol)
 
 
 def _policy(name: str, args=None):
@@ -32,20 +32,35 @@ def _policy(name: str, args=None):
 
 
 def _trained_policy(args):
+    """The trained policy of ``--checkpoint`` with the config it was trained with (``--set`` on top)."""
+    from pathlib import Path
+
     from trackvla_jax import policy as policy_lib
-    from trackvla_jax.configs import get_config
-    from trackvla_jax.train.loop import load_policy_params
+    from trackvla_jax.configs import from_json, override
+    from trackvla_jax.train.checkpoint import load_export_meta
+    from trackvla_jax.train.loop import export_dir, load_policy_params
 
     if not getattr(args, "checkpoint", None):
         raise SystemExit("--policy trackvla needs --checkpoint (a training workdir or its params folder)")
-    cfg = get_config(args.config, args.set)
-    if (cfg.model.num_views, cfg.model.image_size) != (args.views, args.image_size):
+    path = Path(args.checkpoint)
+    params_dir = export_dir(path)
+    try:
+        cfg = from_json(load_export_meta(params_dir).get("config"))
+    except (OSError, ValueError) as e:
+        raise SystemExit(f"--checkpoint: {path} holds no exported parameters with their config ({e})") from None
+    if args.config is not None and args.config != cfg.name:
+        raise SystemExit(f"--config: the checkpoint was trained with {cfg.name!r}, not {args.config!r}")
+    for item in args.set:
+        cfg = override(cfg, item)
+    m = cfg.model
+    args.views = m.num_views if args.views is None else args.views
+    args.image_size = m.image_size if args.image_size is None else args.image_size
+    if (m.num_views, m.image_size) != (args.views, args.image_size):
         raise SystemExit(
-            f"--views/--image-size: the model expects {cfg.model.num_views} view(s) "
-            f"at {cfg.model.image_size} px"
+            f"--views/--image-size: the model expects {m.num_views} view(s) at {m.image_size} px"
         )
-    params = load_policy_params(args.checkpoint, cfg)
-    return policy_lib.sim_policy(params, cfg.model)
+    params = load_policy_params(params_dir, cfg)
+    return policy_lib.sim_policy(params, m, name=f"trackvla ({cfg.name})")
 
 
 def _mesh(args):
@@ -138,11 +153,11 @@ def _eval(args: argparse.Namespace) -> int:
     from trackvla_jax.sim import evaluate, metrics
     from trackvla_jax.sim.env import make_env
 
-    env = make_env(_env_config(args))
     policy = _policy(args.policy, args)
+    env = make_env(_env_config(args))
     print(
         f"evaluating {policy.name} on {args.split}: {args.episodes} episodes, {args.worlds} worlds, "
-        f"{args.views} view(s) at {args.image_size} px, {jax.devices()[0].platform}",
+        f"{env.cfg.num_views} view(s) at {env.cfg.image_size} px, {jax.devices()[0].platform}",
         flush=True,
     )
     recs, timing = evaluate.run_episodes(
@@ -170,9 +185,9 @@ def _video(args: argparse.Namespace) -> int:
     from trackvla_jax.sim import video
     from trackvla_jax.sim.env import make_env
 
+    policy = _policy(args.policy, args)
     env = make_env(_env_config(args))
     print(f"recording one {args.split} episode of {args.policy} ...", flush=True)
-    policy = _policy(args.policy, args)
     token_fn = (lambda carry: carry.prev_token) if args.policy == "trackvla" else None
     traj = video.record_episode(
         env, policy, jax.random.PRNGKey(args.seed), steps=args.steps, token_fn=token_fn
@@ -184,17 +199,20 @@ def _video(args: argparse.Namespace) -> int:
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="STT", choices=["STT", "DT", "AT"])
-    p.add_argument("--views", type=int, default=1, help="cameras (1 or 4; default 1)")
-    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--views", type=int, default=None, help="cameras (default: the model's, else 1)")
+    p.add_argument("--image-size", type=int, default=None, help="pixels (default: the model's, else 64)")
     p.add_argument("--protocol", default="evt-bench", choices=["evt-bench", "unrealcv"])
     p.add_argument("--policy", default="expert", help="expert, color_servo, random, stationary or trackvla")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--checkpoint", default=None, help="trackvla: a training workdir or its params folder")
-    _add_config_args(p)
+    p.add_argument(
+        "--checkpoint", default=None, help="trackvla: a training workdir or its params folder (its config is used)"
+    )
+    _add_config_args(p, default=None)
 
 
-def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--config", default="tiny", help="named config: tiny, small or paper-7b (default tiny)")
+def _add_config_args(p: argparse.ArgumentParser, default: str | None = "tiny") -> None:
+    what = "default tiny" if default else "default: the checkpoint's"
+    p.add_argument("--config", default=default, help=f"named config: tiny, scratch64, small or paper-7b ({what})")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="overrides, e.g. train.steps=400 model.use_tim=false")  # fmt: skip
 

@@ -28,7 +28,8 @@ from trackvla_jax.polar_cot import PolarCoTConfig
 from trackvla_jax.tokenizer import VOCAB
 
 __all__ = [
-    "CONFIGS", "DaggerConfig", "DataConfig", "ModelConfig", "RunConfig", "TrainConfig", "get_config", "override",
+    "CONFIGS", "DaggerConfig", "DataConfig", "ModelConfig", "RunConfig", "TrainConfig", "from_json", "get_config",
+    "override",
 ]  # fmt: skip
 
 
@@ -348,6 +349,35 @@ def get_config(name: str, overrides: list[str] | tuple[str, ...] = ()) -> RunCon
     for item in overrides:
         cfg = override(cfg, item)
     return cfg
+
+
+def from_json(saved: dict) -> RunConfig:
+    """The `RunConfig` a run saved (``train.loop.config_json``: ``config.json`` / checkpoint meta).
+
+    Starts from the named config the run was made from and puts back every saved field, so a field added
+    since then keeps its default; a saved field the config does not have is an error naming it.
+    """
+    if not isinstance(saved, dict) or saved.get("name") not in CONFIGS:
+        got = saved.get("name") if isinstance(saved, dict) else type(saved).__name__
+        raise ValueError(f"config: expected a saved run config naming one of {sorted(CONFIGS)}, got {got!r}")
+
+    def merge(obj, d: dict, where: str):
+        fields = {f.name for f in dataclasses.fields(obj)}
+        unknown = sorted(set(d) - fields)
+        if unknown:
+            raise ValueError(f"config: {where or 'the run config'} has no field(s) {unknown}")
+        changes = {}
+        for name, value in d.items():
+            current, path = getattr(obj, name), f"{where}.{name}".lstrip(".")
+            if dataclasses.is_dataclass(current):
+                changes[name] = merge(current, value, path)
+            elif isinstance(current, tuple):
+                changes[name] = tuple(value)
+            else:
+                changes[name] = value
+        return dataclasses.replace(obj, **changes)
+
+    return merge(CONFIGS[saved["name"]], saved, "")
 
 
 def _parse(path: str, text: str, current: Any) -> Any:

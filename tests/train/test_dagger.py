@@ -154,3 +154,10 @@ def test_cli_train_without_data_trains_online(tmp_path, capsys):
     assert main(["train", "--config", "tiny", "--workdir", str(tmp_path), "--set", *OVERRIDES]) == 0
     assert "online to step 4 of 4" in capsys.readouterr().out
     assert (tmp_path / "params").is_dir() and len(list((tmp_path / "rounds").iterdir())) == 2
+    # eval reads the config saved with the parameters: no --config, the workdir or its params folder
+    for where in (tmp_path, tmp_path / "params"):
+        argv = ["eval", "--policy", "trackvla", "--checkpoint", str(where), "--episodes", "1", "--worlds", "1"]
+        assert main(argv) == 0
+        assert "evaluating trackvla (tiny) on STT: 1 episodes, 1 worlds, 1 view(s) at 64 px" in capsys.readouterr().out
+    with pytest.raises(SystemExit, match="trained with 'tiny', not 'small'"):
+        main(["eval", "--policy", "trackvla", "--checkpoint", str(tmp_path), "--config", "small"])

@@ -26,7 +26,7 @@ from trackvla_jax.train.checkpoint import Checkpointer, export_params, load_para
 from trackvla_jax.train.logs import MetricsLogger
 from trackvla_jax.train.step import TrainState, init_train_state, make_train_step
 
-__all__ = ["batch_for_step", "config_json", "fit", "load_policy_params"]
+__all__ = ["batch_for_step", "config_json", "export_dir", "fit", "load_policy_params"]
 
 log = logging.getLogger(__name__)
 
@@ -145,9 +145,14 @@ def fit(
     return state
 
 
+def export_dir(workdir_or_params) -> Path:
+    """The parameter export of a training workdir (``workdir/params``), or the export folder itself."""
+    path = Path(workdir_or_params)
+    # an export holds the items params/, meta/ and layout/; a workdir holds the export as params/
+    return path if (path / "layout").is_dir() else path / "params"
+
+
 def load_policy_params(workdir_or_params, cfg: RunConfig):
     """Parameters exported by `fit` (``workdir/params`` or that folder), restored onto ``cfg``'s model."""
-    path = Path(workdir_or_params)
-    if (path / "params").is_dir():
-        path = path / "params"
+    path = export_dir(workdir_or_params)
     return load_params(path, target=model_lib.abstract_params(cfg.model))
