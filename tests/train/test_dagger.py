@@ -36,7 +36,7 @@ def test_relabel_equals_a_separate_expert_rollout():
     expert = policies.expert(env.cfg.robot)
     key = jax.random.PRNGKey(5)
     s0 = jax.jit(env.reset)(key)
-    pose = lambda s, c, a, s2: s2.info["robot_pose"]
+    pose = lambda tr: tr.next_state.info["robot_pose"]
     run = jax.jit(lambda s, n: rollout(env, expert, s, expert.init(s), key, n, pose), static_argnums=1)
     _, _, poses = run(s0, 14)  # poses after commands 1..14 of one expert rollout
     t = 5

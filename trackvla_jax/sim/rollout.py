@@ -4,20 +4,32 @@
     recs = jax.vmap(lambda s, c, k: rollout(env, policy, s, c, k, 300, record)[2])(states, carries, keys)
 
 Step t gives the policy the key ``fold_in(key, t)`` (so a world's draws depend only on its key and the step),
-and ``record(state, carry, action, next_state)`` keeps what a caller needs of each step: the state the
-action was chosen in, the policy's carry there, the action, and the state it led to. A finished episode is
+and ``record(Transition)`` keeps what a caller needs of each step: the state the action was chosen in, the
+policy's carry there, the action, the state it led to and the carry after it. A finished episode is
 frozen by the environment, so every step after ``done`` repeats it. Data generation, DAgger collection,
 the expert's relabelling plan (`plan_waypoints`) and videos all run through this function.
 """
 
 from __future__ import annotations
 
+from typing import Any, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
 from trackvla_jax.sim.robot import poses_to_waypoints
 
-__all__ = ["plan_waypoints", "rollout"]
+__all__ = ["Transition", "plan_waypoints", "rollout"]
+
+
+class Transition(NamedTuple):
+    """One step of a rollout, as ``record`` sees it (one world)."""
+
+    state: Any  # `sim.env.State` the action was chosen in
+    carry: Any  # the policy's carry there
+    action: jax.Array  # float [3] the command, before the environment's clipping
+    next_state: Any  # the state it led to
+    next_carry: Any  # the policy's carry after acting
 
 
 def rollout(env, policy, state, carry, key, steps: int, record=None):
@@ -26,7 +38,7 @@ def rollout(env, policy, state, carry, key, steps: int, record=None):
     Args:
       env: a `sim.env.Env`; policy: a `sim.policies.Policy`; state: a `sim.env.State` (one world);
       carry: the policy's carry for ``state``; key: PRNG key of this world's rollout; steps: int >= 1.
-      record: ``record(state, carry, action, next_state) -> pytree`` (None keeps nothing).
+      record: ``record(Transition) -> pytree`` (None keeps nothing).
     Returns:
       (final state, final carry, records with a leading axis [steps] (None without ``record``)).
     """
@@ -37,7 +49,7 @@ def rollout(env, policy, state, carry, key, steps: int, record=None):
         s, pc = c
         pc_next, action = policy.act(pc, s, jax.random.fold_in(key, t))
         s_next = env.step(s, action)
-        rec = None if record is None else record(s, pc, action, s_next)
+        rec = None if record is None else record(Transition(s, pc, action, s_next, pc_next))
         return (s_next, pc_next), rec
 
     (state, carry), recs = jax.lax.scan(body, (state, carry), jnp.arange(steps))
@@ -54,7 +66,7 @@ def plan_waypoints(env, policy, state, carry, horizon: int) -> jax.Array:
     """
     pose = lambda s: s.info["robot_pose"]
     _, _, poses = rollout(
-        env, policy, state, carry, jax.random.key(0), horizon, lambda s, c, a, s2: pose(s2)
+        env, policy, state, carry, jax.random.key(0), horizon, lambda tr: pose(tr.next_state)
     )
     return poses_to_waypoints(pose(state), poses)
 

@@ -1,6 +1,6 @@
 """Episode videos: camera views beside a top-down map with the Polar-CoT sector (as in the paper's figure).
 
-`record_episode` plays one episode (one jitted scan) and keeps what a viewer needs; `write_video` draws
+`record_episode` plays one episode (one jitted `sim.rollout.rollout`) and keeps what a viewer needs; `write_video` draws
 each step with matplotlib: left, the N camera views (front first) with the target's mask outlined; right,
 the apartment's occupancy map, the humans (target red), the robot's path and heading, and the Polar-CoT
 sector around the robot: the predicted token's (angle, distance) bin when a policy provides one, else the
@@ -20,6 +20,7 @@ import numpy as np
 from trackvla_jax.polar_cot import sector_bounds
 from trackvla_jax.sim.env import Env
 from trackvla_jax.sim.policies import Policy
+from trackvla_jax.sim.rollout import rollout
 
 __all__ = ["record_episode", "write_video"]
 
@@ -33,23 +34,18 @@ def record_episode(env: Env, policy: Policy, key, steps: int | None = None, toke
     steps = steps or env.cfg.eval_protocol.max_steps
     k_reset, k_run = jax.random.split(key)
     state = jax.jit(env.reset)(k_reset)
-    carry = policy.init(state)
 
-    def body(c, k):
-        s, cr = c
-        cr, a = policy.act(cr, s, k)
-        s2 = env.step(s, a)
-        tok = token_fn(cr) if token_fn is not None else s2.info["label"]
-        out = {
+    def record(tr):
+        s2 = tr.next_state
+        tok = token_fn(tr.next_carry) if token_fn is not None else s2.info["label"]
+        return {
             "obs": s2.obs, "seg": s2.info["seg"], "robot": s2.info["robot_pose"], "humans": s2.sim.humans.xy,
             "token": tok, "label": s2.info["label"], "done": s2.done, "dist": s2.info["target_rel"][1],
             "following": s2.metrics.following,
         }  # fmt: skip
-        return (s2, cr), out
 
-    (_, _), traj = jax.jit(lambda c, ks: jax.lax.scan(body, c, ks))(
-        (state, carry), jax.random.split(k_run, steps)
-    )
+    run = lambda s: rollout(env, policy, s, policy.init(s), k_run, steps, record)[2]
+    traj = jax.jit(run)(state)
     traj = jax.tree.map(np.asarray, traj)
     done = traj["done"]
     t_end = int(np.argmax(done)) + 1 if done.any() else steps

@@ -112,15 +112,15 @@ def _collector(cfg: RunConfig):
     protocol = env_cfg.eval_protocol
     horizon, steps = cfg.model.num_waypoints, cfg.data.steps
 
-    def record(s, c, a, s_next):
-        del s_next
+    def record(tr):
+        s = tr.state
         return {
             "obs": s.obs,
             "label": s.info["label"].astype(jnp.int32),
             "camera": s.info["camera"].astype(jnp.float32),
             "alive": ~s.done,
-            "waypoints": plan_waypoints(env, expert, s, c[1], horizon),
-            "action": jnp.asarray(a, jnp.float32),
+            "waypoints": plan_waypoints(env, expert, s, tr.carry[1], horizon),  # the teacher's carry at s
+            "action": jnp.asarray(tr.action, jnp.float32),
         }
 
     def one(params, state, key, beta, noise, actions):

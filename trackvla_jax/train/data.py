@@ -247,7 +247,7 @@ def _batch_runner(env_cfg: EnvConfig, num_worlds: int, steps: int):
         return rec
 
     def one(state, key):
-        record = lambda s, c, a, s_next: frame_record(s)
+        record = lambda tr: frame_record(tr.state)
         final, _, recs = rollout(env, policy, state, policy.init(state), key, steps, record)
         return final, recs
 

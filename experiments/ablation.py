@@ -1,0 +1,153 @@
+"""The paper's ablation table on MJX-EVT: full TrackVLA++, w/o TIM, w/o Polar-CoT and TIM, TIM with 16 tokens.
+
+    python experiments/ablation.py train  --config scratch64 --workdir runs/ablation --time-budget 540
+    python experiments/ablation.py eval   --config scratch64 --workdir runs/ablation --episodes 2048
+    python experiments/ablation.py report --out results
+
+Every row is trained online (`train.dagger.fit_online`) with the same recipe and budget, only the
+ablation switch differs (``ROWS``); ``train`` resumes the first unfinished row and may be run again until
+all are done. ``eval`` plays every row, the expert and the colour servo on one bank of DT episodes (and the
+full model on STT and AT), so the rows are paired episode by episode; ``report`` writes
+``ablation.md`` (from ``ablation_<card>.json``) with SR / TR / CR, 95% intervals and the paired differences full minus
+each ablation. The banks come from `train_online.EVAL_KEY`, which no training round draws from.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from train_online import EVAL_KEY, _card, _slug, _write  # noqa: E402
+
+from trackvla_jax.configs import get_config  # noqa: E402
+from trackvla_jax.demo import paired_difference  # noqa: E402
+from trackvla_jax.train import dagger  # noqa: E402
+
+log = logging.getLogger("ablation")
+ROWS = {
+    "full": (),
+    "no_tim": ("model.use_tim=false",),
+    "no_cot_no_tim": ("model.use_tim=false", "model.use_cot=false"),
+    "tim16": ("model.tim_tokens=16",),
+}
+SPLITS = ("STT", "DT", "AT")
+RECORDS = ("success", "tracking_rate", "collision")
+
+
+def row_config(name: str, base: str, overrides):
+    return get_config(base, (*overrides, *ROWS[name]))
+
+
+def train(args) -> None:
+    t0 = time.perf_counter()
+    for name in ROWS:
+        left = None if args.time_budget is None else args.time_budget - (time.perf_counter() - t0)
+        if left is not None and left <= 0:
+            log.info("time budget spent before row %s; run again to continue", name)
+            return
+        cfg = row_config(name, args.config, args.set)
+        if (Path(args.workdir) / name / "params").is_dir():
+            continue
+        log.info("training row %s", name)
+        dagger.fit_online(cfg, Path(args.workdir) / name, time_budget_s=left)
+        if not (Path(args.workdir) / name / "params").is_dir():
+            return  # stopped on the budget
+
+
+def evaluate_rows(args) -> dict:
+    from trackvla_jax import policy as policy_lib
+    from trackvla_jax.sim import evaluate, policies
+    from trackvla_jax.sim.env import EnvConfig, make_env
+    from trackvla_jax.train.loop import load_policy_params
+
+    out = {"config": args.config, "card": _card(), "episodes": args.episodes, "rows": {}}
+    for split in SPLITS:
+        names = list(ROWS) if split == "DT" else ["full"]
+        base = row_config("full", args.config, args.set).model
+        env = make_env(EnvConfig(split=split, num_views=base.num_views, image_size=base.image_size))
+        worlds = min(args.worlds, args.episodes)
+        per = -(-args.episodes // worlds)
+        bank = evaluate.episode_bank(env, jax.random.PRNGKey(EVAL_KEY + SPLITS.index(split)), worlds, per)
+        pols = []
+        for name in names:
+            cfg = row_config(name, args.config, args.set)
+            params = load_policy_params(Path(args.workdir) / name, cfg)
+            pols.append(policy_lib.sim_policy(params, cfg.model, name=name))
+        for pol in (*pols, policies.expert(), policies.color_servo()):
+            recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank)
+            out["rows"][f"{split}/{pol.name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+            log.info("%s %-14s SR %.1f%%", split, pol.name, 100 * np.mean(recs["success"]))
+    _write(Path(args.out) / f"ablation_{_slug(_card())}.json", out)
+    return out
+
+
+def _pct(x) -> str:
+    from trackvla_jax.sim import metrics
+
+    s = metrics.summarize({**{k: np.asarray(v) for k, v in x.items()}, "lost": np.zeros(len(x["success"])),
+                           "length": np.zeros(len(x["success"]))})  # fmt: skip
+    cell = lambda k: f"{100 * s[k]['mean']:.1f} [{100 * s[k]['lo']:.1f}, {100 * s[k]['hi']:.1f}]"
+    return " | ".join(cell(k) for k in RECORDS)
+
+
+def report(args) -> str:
+    files = sorted(Path(args.out).glob("ablation_*.json"))
+    if not files:
+        raise SystemExit(f"--out: no ablation_*.json in {args.out}; run eval first")
+    lines = ["# Ablation on MJX-EVT (`experiments/ablation.py`)", ""]
+    for f in files:
+        r = json.loads(f.read_text())
+        rows = r["rows"]
+        lines += [f"## {r['card']}, config `{r['config']}`, {r['episodes']} episodes per cell", "",
+                  "| split / policy | SR % | TR % | CR % |", "|---|---|---|---|"]  # fmt: skip
+        lines += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
+        lines += ["", "Paired differences on DT, full minus each row (95% intervals, percentage points):", "",
+                  "| row | SR | TR |", "|---|---|---|"]  # fmt: skip
+        full = rows["DT/full"]
+        for name in ROWS:
+            if name == "full" or f"DT/{name}" not in rows:
+                continue
+            d = {k: paired_difference(full[k], rows[f"DT/{name}"][k]) for k in ("success", "tracking_rate")}
+            cell = lambda x: f"{100 * x['mean']:+.1f} [{100 * x['lo']:+.1f}, {100 * x['hi']:+.1f}]"
+            lines.append(f"| full - {name} | {cell(d['success'])} | {cell(d['tracking_rate'])} |")
+        lines.append("")
+    text = "\n".join(lines)
+    (Path(args.out) / "ablation.md").write_text(text)
+    return text
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("modes", nargs="+", choices=["train", "eval", "report"], help="run in this order")
+    p.add_argument("--config", default="scratch64")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="overrides for every row")
+    p.add_argument("--workdir", default="runs/ablation")
+    p.add_argument("--out", default="results")
+    p.add_argument("--time-budget", type=float, default=None)
+    p.add_argument("--episodes", type=int, default=2048)
+    p.add_argument("--worlds", type=int, default=1024)
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    logging.getLogger("absl").setLevel(logging.WARNING)
+    for mode in args.modes:
+        if mode == "train":
+            train(args)
+        elif mode == "eval":
+            evaluate_rows(args)
+        else:
+            print(report(args))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,48 @@
+"""The one rollout loop: step keys, what `record` sees, replay, and the episode video built on it."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from trackvla_jax.sim import policies, video
+from trackvla_jax.sim.env import EnvConfig, make_env
+from trackvla_jax.sim.rollout import rollout
+
+ENV = make_env(EnvConfig(split="STT", num_views=1, image_size=32))
+
+
+def test_record_sees_each_transition_and_replay_reproduces_it():
+    state = jax.jit(ENV.reset)(jax.random.PRNGKey(2))
+    rand = policies.random_policy()
+    keep = lambda tr: {
+        "pose": tr.state.info["robot_pose"], "next_pose": tr.next_state.info["robot_pose"],
+        "action": tr.action, "t": tr.next_state.sim.t,
+    }  # fmt: skip
+    run = jax.jit(lambda s, k: rollout(ENV, rand, s, rand.init(s), k, 8, keep))
+    final, _, recs = run(state, jax.random.PRNGKey(4))
+    np.testing.assert_array_equal(np.asarray(recs["t"]), np.arange(1, 9))
+    np.testing.assert_array_equal(np.asarray(recs["pose"][1:]), np.asarray(recs["next_pose"][:-1]))
+    # step t's key is fold_in(key, t): the actions are the policy's draws for those keys
+    want = [rand.act(None, state, jax.random.fold_in(jax.random.PRNGKey(4), t))[1] for t in range(8)]
+    np.testing.assert_allclose(np.asarray(recs["action"]), np.stack(want), rtol=1e-6)
+    rep = policies.replay(recs["action"])
+    final2, _, recs2 = jax.jit(lambda s: rollout(ENV, rep, s, rep.init(s), jax.random.PRNGKey(0), 8, keep))(state)
+    np.testing.assert_array_equal(np.asarray(recs2["next_pose"]), np.asarray(recs["next_pose"]))
+    np.testing.assert_array_equal(np.asarray(final2.obs), np.asarray(final.obs))
+
+
+def test_rollout_and_replay_check_their_arguments():
+    state = jax.jit(ENV.reset)(jax.random.PRNGKey(2))
+    for bad in (0, 2.0, True):
+        with pytest.raises(ValueError, match="steps: expected an int >= 1"):
+            rollout(ENV, policies.stationary(), state, jnp.zeros(()), jax.random.PRNGKey(0), bad)
+    with pytest.raises(ValueError, match=r"actions: expected float \[T, 3\]"):
+        policies.replay(np.zeros((4, 2)))
+
+
+def test_video_records_the_carry_after_each_step():
+    rep = policies.replay(np.tile([[0.3, 0.0, 0.2]], (6, 1)))
+    traj = video.record_episode(ENV, rep, jax.random.PRNGKey(1), steps=6, token_fn=lambda carry: carry)
+    np.testing.assert_array_equal(traj["token"], np.arange(1, 7))  # the replay's step count after acting
+    assert traj["obs"].shape == (6, 1, 32, 32, 3) and traj["robot"].shape == (6, 3)
