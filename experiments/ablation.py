@@ -7,9 +7,9 @@
 Every row is trained online (`train.dagger.fit_online`) with the same recipe and budget, only the
 ablation switch differs (``ROWS``); ``train`` resumes the first unfinished row and may be run again until
 all are done. ``eval`` plays every row, the expert and the colour servo on one bank of DT episodes (and the
-full model on STT and AT), so the rows are paired episode by episode; ``report`` writes
-``ablation.md`` (from ``ablation_<card>.json``) with SR / TR / CR, 95% intervals and the paired differences full minus
-each ablation. The banks come from `train_online.EVAL_KEY`, which no training round draws from.
+full model on STT and AT), so the rows are paired episode by episode; ``report`` writes ``ablation.md``
+(from ``ablation_<card>.json``) with SR / TR / CR, 95% intervals and the paired differences full minus each
+ablation. The banks come from `train_online.EVAL_KEY`, which no training round draws from.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ import numpy as np
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from train_online import EVAL_KEY, _card, _slug, _write  # noqa: E402
+from train_online import EVAL_KEY, _card, _slug, _write
 
-from trackvla_jax.configs import get_config  # noqa: E402
-from trackvla_jax.demo import paired_difference  # noqa: E402
-from trackvla_jax.train import dagger  # noqa: E402
+from trackvla_jax.configs import get_config
+from trackvla_jax.demo import paired_difference
+from trackvla_jax.train import dagger
 
 log = logging.getLogger("ablation")
 ROWS = {

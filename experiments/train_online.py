@@ -2,7 +2,7 @@
 
     python experiments/train_online.py bench --config scratch64 --out results          # timings only
     python experiments/train_online.py train --config scratch64 --workdir runs/s64 --time-budget 500
-    python experiments/train_online.py eval  --config scratch64 --workdir runs/s64 --episodes 2048 --out results
+    python experiments/train_online.py eval --config scratch64 --workdir runs/s64 --episodes 2048
 
 ``train`` resumes from the workdir (run it again after a time-limited job ends). ``bench`` times one
 collection round (the learner, the expert relabel and MJX-EVT, vmapped over worlds) and the training step
@@ -21,7 +21,6 @@ import time
 from pathlib import Path
 
 import jax
-import numpy as np
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -56,7 +55,7 @@ def bench(cfg, out_dir: Path) -> dict:
 
     state = init_train_state(cfg)
     t0 = time.perf_counter()
-    rows, _, episodes = jax.block_until_ready(dagger.collect(cfg, state.params, 1))
+    rows, _, _ = jax.block_until_ready(dagger.collect(cfg, state.params, 1))
     t_round = time.perf_counter() - t0  # includes compiling, unless this process already collected
     buffer = dagger.insert(cfg, dagger.init_buffer(cfg), rows, 0)
     m, t = cfg.model, cfg.train
@@ -69,7 +68,10 @@ def bench(cfg, out_dir: Path) -> dict:
     }
     resident = jax.jit(step_fn(cfg), donate_argnums=0)
     times = {}
-    for name, fn in (("device_sampler", lambda s: online(s, buffer, key)), ("resident", lambda s: resident(s, fixed))):
+    for name, fn in (
+        ("device_sampler", lambda s: online(s, buffer, key)),
+        ("resident", lambda s: resident(s, fixed)),
+    ):
         state, _ = fn(state)  # compile
         jax.block_until_ready(state)
         ts = []
@@ -80,7 +82,6 @@ def bench(cfg, out_dir: Path) -> dict:
             jax.block_until_ready(metrics)
             ts.append((time.perf_counter() - t0) / 20)
         times[name] = min(ts)
-    world_steps = cfg.dagger.worlds * cfg.data.steps
     res = {
         "config": cfg.name,
         "card": _card(),
@@ -154,7 +155,7 @@ def evaluate_policy(
             pols += [oracle(h)(env) for h in horizons]
         for pol in pols:
             t0 = time.perf_counter()
-            recs, timing = evaluate.run_episodes(
+            recs, _ = evaluate.run_episodes(
                 env, pol, jax.random.PRNGKey(0), episodes, w, bank=bank, progress=False
             )
             s = metrics.summarize(recs)
@@ -165,9 +166,9 @@ def evaluate_policy(
             }
             log.info(
                 "%s %-12s SR %.1f%% [%.1f, %.1f]  TR %.1f%%  CR %.1f%%  (%d episodes, %.0f s)",
-                split, pol.name, 100 * s["success"]["mean"], 100 * s["success"]["lo"], 100 * s["success"]["hi"],
-                100 * s["tracking_rate"]["mean"], 100 * s["collision"]["mean"], s["success"]["n"],
-                time.perf_counter() - t0,
+                split, pol.name, 100 * s["success"]["mean"], 100 * s["success"]["lo"],
+                100 * s["success"]["hi"], 100 * s["tracking_rate"]["mean"], 100 * s["collision"]["mean"],
+                s["success"]["n"], time.perf_counter() - t0,
             )  # fmt: skip
     res = {"config": cfg.name, "card": _card(), "episodes": episodes, "params": source, "rows": rows}
     tag = "reference" if params is None else cfg.name
@@ -209,7 +210,8 @@ def main(argv=None) -> int:
             print(f"{cfg.name}: step {int(state.step)} of {cfg.train.steps}")
         elif mode == "eval":
             evaluate_policy(
-                cfg, None if args.reference_only else Path(args.workdir), args.episodes, args.worlds, args.splits, out, args.horizons,
+                cfg, None if args.reference_only else Path(args.workdir), args.episodes, args.worlds,
+                args.splits, out, args.horizons,
                 args.oracles,
             )  # fmt: skip
         else:

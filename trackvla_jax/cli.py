@@ -47,7 +47,9 @@ def _trained_policy(args):
     try:
         cfg = from_json(load_export_meta(params_dir).get("config"))
     except (OSError, ValueError) as e:
-        raise SystemExit(f"--checkpoint: {path} holds no exported parameters with their config ({e})") from None
+        raise SystemExit(
+            f"--checkpoint: {path} holds no exported parameters with their config ({e})"
+        ) from None
     if args.config is not None and args.config != cfg.name:
         raise SystemExit(f"--config: the checkpoint was trained with {cfg.name!r}, not {args.config!r}")
     for item in args.set:
@@ -205,14 +207,18 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--policy", default="expert", help="expert, color_servo, random, stationary or trackvla")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
-        "--checkpoint", default=None, help="trackvla: a training workdir or its params folder (its config is used)"
+        "--checkpoint",
+        default=None,
+        help="trackvla: a training workdir or its params folder (its config is used)",
     )
     _add_config_args(p, default=None)
 
 
 def _add_config_args(p: argparse.ArgumentParser, default: str | None = "tiny") -> None:
     what = "default tiny" if default else "default: the checkpoint's"
-    p.add_argument("--config", default=default, help=f"named config: tiny, scratch64, small or paper-7b ({what})")
+    p.add_argument(
+        "--config", default=default, help=f"named config: tiny, scratch64, small or paper-7b ({what})"
+    )
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
                    help="overrides, e.g. train.steps=400 model.use_tim=false")  # fmt: skip
 
@@ -241,7 +247,9 @@ def build_parser() -> argparse.ArgumentParser:
         help="train a config: online DAgger in MJX-EVT, or on generated data with --data (both resume)",
     )
     _add_config_args(tr)
-    tr.add_argument("--data", default=None, help="a gen-data folder (behaviour cloning); omit to train online")
+    tr.add_argument(
+        "--data", default=None, help="a gen-data folder (behaviour cloning); omit to train online"
+    )
     tr.add_argument("--workdir", required=True)
     tr.add_argument(
         "--time-budget", type=float, default=None, help="online: end on a round checkpoint within SECONDS"

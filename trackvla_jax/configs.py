@@ -28,8 +28,8 @@ from trackvla_jax.polar_cot import PolarCoTConfig
 from trackvla_jax.tokenizer import VOCAB
 
 __all__ = [
-    "CONFIGS", "DaggerConfig", "DataConfig", "ModelConfig", "RunConfig", "TrainConfig", "from_json", "get_config",
-    "override",
+    "CONFIGS", "DaggerConfig", "DataConfig", "ModelConfig", "RunConfig", "TrainConfig", "from_json",
+    "get_config", "override",
 ]  # fmt: skip
 
 

@@ -27,7 +27,9 @@ def test_record_sees_each_transition_and_replay_reproduces_it():
     want = [rand.act(None, state, jax.random.fold_in(jax.random.PRNGKey(4), t))[1] for t in range(8)]
     np.testing.assert_allclose(np.asarray(recs["action"]), np.stack(want), rtol=1e-6)
     rep = policies.replay(recs["action"])
-    final2, _, recs2 = jax.jit(lambda s: rollout(ENV, rep, s, rep.init(s), jax.random.PRNGKey(0), 8, keep))(state)
+    final2, _, recs2 = jax.jit(lambda s: rollout(ENV, rep, s, rep.init(s), jax.random.PRNGKey(0), 8, keep))(
+        state
+    )
     np.testing.assert_array_equal(np.asarray(recs2["next_pose"]), np.asarray(recs["next_pose"]))
     np.testing.assert_array_equal(np.asarray(final2.obs), np.asarray(final.obs))
 

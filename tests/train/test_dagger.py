@@ -1,4 +1,4 @@
-"""Online DAgger training: the expert relabel, the mixture policy, the device buffer, re-simulation, resume."""
+"""Online DAgger: the expert relabel, the mixture policy, the device buffer, re-simulation, resume, CLI."""
 
 import dataclasses
 
@@ -66,7 +66,7 @@ def test_mixture_executes_teacher_or_learner():
 def _buffer(lengths, t=6, views=2, size=4):
     e = len(lengths)
     obs = np.zeros((e, t, views, size, size, 3), np.uint8)
-    obs[..., 0] = (np.arange(e)[:, None, None, None, None] * 16 + np.arange(t)[None, :, None, None, None])
+    obs[..., 0] = np.arange(e)[:, None, None, None, None] * 16 + np.arange(t)[None, :, None, None, None]
     obs[..., 1] = 1 + np.arange(views)[None, None, :, None, None]
     alive = np.arange(t)[None] < np.asarray(lengths)[:, None]
     return dagger.Buffer(
@@ -109,7 +109,7 @@ def collected():
 
 
 def test_collected_round_is_reproduced_from_its_commands(collected):
-    params, (rows, actions, episodes) = collected
+    _, (rows, actions, episodes) = collected
     assert rows.obs.shape == (2, 12, 1, 64, 64, 3) and actions.shape == (2, 12, 3)
     assert set(episodes) >= {"success", "tracking_rate"}
     again, actions2, _ = dagger.collect(CFG, None, 1, actions=np.asarray(actions))
@@ -156,8 +156,21 @@ def test_cli_train_without_data_trains_online(tmp_path, capsys):
     assert (tmp_path / "params").is_dir() and len(list((tmp_path / "rounds").iterdir())) == 2
     # eval reads the config saved with the parameters: no --config, the workdir or its params folder
     for where in (tmp_path, tmp_path / "params"):
-        argv = ["eval", "--policy", "trackvla", "--checkpoint", str(where), "--episodes", "1", "--worlds", "1"]
+        argv = [
+            "eval",
+            "--policy",
+            "trackvla",
+            "--checkpoint",
+            str(where),
+            "--episodes",
+            "1",
+            "--worlds",
+            "1",
+        ]
         assert main(argv) == 0
-        assert "evaluating trackvla (tiny) on STT: 1 episodes, 1 worlds, 1 view(s) at 64 px" in capsys.readouterr().out
+        assert (
+            "evaluating trackvla (tiny) on STT: 1 episodes, 1 worlds, 1 view(s) at 64 px"
+            in capsys.readouterr().out
+        )
     with pytest.raises(SystemExit, match="trained with 'tiny', not 'small'"):
         main(["eval", "--policy", "trackvla", "--checkpoint", str(tmp_path), "--config", "small"])

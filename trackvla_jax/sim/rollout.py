@@ -69,4 +69,3 @@ def plan_waypoints(env, policy, state, carry, horizon: int) -> jax.Array:
         env, policy, state, carry, jax.random.key(0), horizon, lambda tr: pose(tr.next_state)
     )
     return poses_to_waypoints(pose(state), poses)
-

@@ -1,11 +1,11 @@
 """Episode videos: camera views beside a top-down map with the Polar-CoT sector (as in the paper's figure).
 
-`record_episode` plays one episode (one jitted `sim.rollout.rollout`) and keeps what a viewer needs; `write_video` draws
-each step with matplotlib: left, the N camera views (front first) with the target's mask outlined; right,
-the apartment's occupancy map, the humans (target red), the robot's path and heading, and the Polar-CoT
-sector around the robot: the predicted token's (angle, distance) bin when a policy provides one, else the
-ground-truth label; ``<invalid>`` is written on the map instead. mp4 when imageio-ffmpeg is installed,
-else an animated GIF.
+`record_episode` plays one episode (one jitted `sim.rollout.rollout`) and keeps what a viewer needs;
+`write_video` draws each step with matplotlib: left, the N camera views (front first) with the target's
+mask outlined; right, the apartment's occupancy map, the humans (target red), the robot's path and
+heading, and the Polar-CoT sector around the robot: the predicted token's (angle, distance) bin when a
+policy provides one, else the ground-truth label; ``<invalid>`` is written on the map instead. mp4 when
+imageio-ffmpeg is installed, else an animated GIF.
 """
 
 from __future__ import annotations

@@ -124,9 +124,7 @@ def _collector(cfg: RunConfig):
         }
 
     def one(params, state, key, beta, noise, actions):
-        learner = (
-            policy_lib.sim_policy(params, cfg.model) if actions is None else policies.replay(actions)
-        )
+        learner = policy_lib.sim_policy(params, cfg.model) if actions is None else policies.replay(actions)
         pol = policies.mixture(learner, expert, beta, noise, env_cfg.robot)
         final, _, recs = rollout(env, pol, state, pol.init(state), key, steps, record)
         return recs, metrics.record(protocol, final.metrics)
