@@ -1,6 +1,6 @@
 """Online DAgger: the expert relabel, the mixture policy, the device buffer, re-simulation, resume, CLI."""
 
-import dataclasses
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -10,12 +10,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from trackvla_jax import model as model_lib
 from trackvla_jax.configs import DaggerConfig, get_config
 from trackvla_jax.sim import policies
 from trackvla_jax.sim.env import make_env
-from trackvla_jax.sim.robot import poses_to_waypoints
-from trackvla_jax.sim.rollout import plan_waypoints, rollout
 from trackvla_jax.train import dagger
 
 OVERRIDES = [
@@ -31,22 +28,6 @@ def test_dagger_config_checks_and_schedule():
     for bad in ({"worlds": 0}, {"beta_decay": 1.5}, {"noise": -0.1}, {"rounds": True}):
         with pytest.raises(ValueError, match="dagger\\."):
             DaggerConfig(**bad)
-
-
-def test_relabel_equals_a_separate_expert_rollout():
-    env = make_env(dagger.env_config(CFG))
-    expert = policies.expert(env.cfg.robot)
-    key = jax.random.PRNGKey(5)
-    s0 = jax.jit(env.reset)(key)
-    pose = lambda tr: tr.next_state.info["robot_pose"]
-    run = jax.jit(lambda s, n: rollout(env, expert, s, expert.init(s), key, n, pose), static_argnums=1)
-    _, _, poses = run(s0, 14)  # poses after commands 1..14 of one expert rollout
-    t = 5
-    s_t, c_t, _ = run(s0, t)  # a second rollout, stopped at step t: the state and carry there
-    plan = jax.jit(lambda s, c: plan_waypoints(env, expert, s, c, 8))(s_t, c_t)
-    want = poses_to_waypoints(poses[t - 1], poses[t : t + 8])
-    np.testing.assert_allclose(np.asarray(plan), np.asarray(want), atol=1e-5)
-    assert float(jnp.abs(plan[-1, :2]).max()) > 0.05  # the expert moved: the check compares something
 
 
 def test_mixture_executes_teacher_or_learner():
@@ -104,41 +85,15 @@ def test_sample_batch_draws_alive_frames_with_their_history():
         np.testing.assert_array_equal(b["camera"][i], np.asarray(buf.camera)[ep[i], t[i]])
 
 
-@pytest.fixture(scope="module")
-def collected():
-    params = model_lib.init_params(CFG.model, 0)
-    return params, dagger.collect(CFG, params, 1)  # round 1: beta 0.5, learner and noisy expert mixed
-
-
-def test_collected_round_is_reproduced_from_its_commands(collected):
-    _, (rows, actions, episodes) = collected
-    assert rows.obs.shape == (2, 12, 1, 64, 64, 3) and actions.shape == (2, 12, 3)
-    assert set(episodes) >= {"success", "tracking_rate"}
-    again, actions2, _ = dagger.collect(CFG, None, 1, actions=np.asarray(actions))
-    for field in dataclasses.fields(dagger.Buffer):
-        a, b = np.asarray(getattr(rows, field.name)), np.asarray(getattr(again, field.name))
-        np.testing.assert_array_equal(a, b, err_msg=field.name)  # every frame byte for byte
-    np.testing.assert_array_equal(np.asarray(actions), np.asarray(actions2))
-    with pytest.raises(ValueError, match="actions"):
-        dagger.collect(CFG, None, 1, actions=np.zeros((2, 5, 3)))
-
-
-def test_insert_fills_the_ring_slot(collected):
-    _, (rows, _, _) = collected
-    buf = dagger.insert(CFG, dagger.init_buffer(CFG), rows, 3)  # round 3 -> slot 1 of 2
-    length = np.asarray(buf.length)
-    assert np.all(length[:2] == 0) and np.all(length[2:] == np.asarray(rows.length))
-    np.testing.assert_array_equal(np.asarray(buf.obs)[2:], np.asarray(rows.obs))
-
-
 def test_fit_online_resume_and_cli_in_a_fresh_process():
-    """`online_check.py` (resume after a stop, the CLI's online train and eval) in a subprocess: those
-    compile several large collection programs, which a fresh process holds apart from the rest of the
-    suite's executables (the persistent compilation cache is shared, so nothing is compiled twice)."""
+    """`online_check.py` in a subprocess: the relabel, re-simulation, resume and CLI checks compile large
+    collection programs; in the suite's own process, writing later executables to the persistent
+    compilation cache then aborted (twice, in different tests), so they run apart, uncached."""
     script = Path(__file__).parent / "online_check.py"
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(script)],
         capture_output=True, text=True, timeout=2400, cwd=Path(__file__).parents[2],
+        env=dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false"),
     )  # fmt: skip
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-3000:]
-    assert "2 passed" in r.stdout
+    assert "5 passed" in r.stdout
