@@ -41,14 +41,6 @@ def _slug(text: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in text.lower()).strip("_")
 
 
-def _timed(fn, *args, reps: int = 5):
-    out = jax.block_until_ready(fn(*args))
-    t0 = time.perf_counter()
-    for _ in range(reps):
-        out = jax.block_until_ready(fn(*args))
-    return (time.perf_counter() - t0) / reps, out
-
-
 def bench(cfg, out_dir: Path) -> dict:
     """Collection-round time and the training step with the device sampler vs a resident batch."""
     from trackvla_jax.train.step import init_train_state, step_fn
