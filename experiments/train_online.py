@@ -89,6 +89,52 @@ def bench(cfg, out_dir: Path) -> dict:
     return res
 
 
+def steptime(cfg, variants: list[list[str]], out_dir: Path, repeats: int = 3, steps: int = 20) -> dict:
+    """Training-step time of ``cfg`` with each list of overrides in ``variants`` (the first is the baseline),
+    on a resident batch of random content of the variant's shapes; the figures are ratios to the baseline."""
+    import numpy as np
+
+    from trackvla_jax.configs import override
+    from trackvla_jax.train.data import random_batch
+    from trackvla_jax.train.step import init_train_state, step_fn
+
+    rows = []
+    for sets in variants:
+        c = cfg
+        for item in sets:
+            c = override(c, item)
+        state = init_train_state(c)
+        batch = jax.device_put(random_batch(c, np.random.default_rng(0), c.train.batch_size, qa=0))
+        fn = jax.jit(step_fn(c), donate_argnums=0)
+        t0 = time.perf_counter()
+        state, metrics = jax.block_until_ready(fn(state, batch))
+        compile_s = time.perf_counter() - t0
+        ts = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            for _ in range(steps):
+                state, metrics = fn(state, batch)
+            jax.block_until_ready(metrics)
+            ts.append((time.perf_counter() - t0) / steps)
+        ms, b = 1e3 * min(ts), c.train.batch_size
+        rows.append({"set": sets, "batch": b, "ms_per_step": ms, "samples_per_s": b / min(ts),
+                     "compile_s": compile_s})  # fmt: skip
+        log.info(
+            "%-60s batch %4d  %8.2f ms/step  %8.0f samples/s",
+            " ".join(sets) or "(baseline)",
+            b,
+            ms,
+            b / min(ts),
+        )
+        del state, batch
+    base = rows[0]["samples_per_s"]
+    for r in rows:
+        r["throughput_vs_baseline"] = r["samples_per_s"] / base
+    res = {"config": cfg.name, "card": _card(), "rows": rows}
+    _write(out_dir / f"online_steptime_{cfg.name}_{_slug(_card())}.json", res)
+    return res
+
+
 def oracle(horizon: int):
     """The expert's relabel plan (`sim.rollout.plan_waypoints`) driven through the waypoint controller: the
     best a policy that predicts the labels exactly can do with ``command_horizon = horizon``."""
@@ -178,7 +224,9 @@ def _write(path: Path, obj) -> None:
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("modes", nargs="+", choices=["train", "eval", "bench"], help="run in this order")
+    p.add_argument(
+        "modes", nargs="+", choices=["train", "eval", "bench", "steptime"], help="run in this order"
+    )
     p.add_argument("--config", default="scratch64")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     p.add_argument("--workdir", default="runs/scratch64")
@@ -189,6 +237,13 @@ def main(argv=None) -> int:
     p.add_argument("--splits", nargs="*", default=["STT", "DT"])
     p.add_argument("--horizons", nargs="*", type=int, default=[1], help="eval: command horizons")
     p.add_argument("--oracles", action="store_true", help="eval: also the expert plan through the controller")
+    p.add_argument(
+        "--variant",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE,...",
+        help="steptime: overrides of one variant, comma-separated (repeat; the first is the baseline)",
+    )
     p.add_argument("--reference-only", action="store_true", help="eval: no trained policy, reference rows")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
@@ -206,6 +261,8 @@ def main(argv=None) -> int:
                 args.splits, out, args.horizons,
                 args.oracles,
             )  # fmt: skip
+        elif mode == "steptime":
+            steptime(cfg, [[x for x in v.split(",") if x] for v in (args.variant or [""])], out)
         else:
             print(json.dumps(bench(cfg, out), indent=1))
     return 0

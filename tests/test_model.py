@@ -171,6 +171,31 @@ def test_bf16_compute_matches_f32():
     assert np.isfinite(l16) and abs(l16 - l32) < 0.05 * abs(l32)
 
 
+def test_history_grad_off_trains_the_towers_on_the_current_frame_only():
+    cfg = small_run()
+    off = override(cfg, "model.history_grad=false")
+    params = model_lib.init_params(cfg.model, 3)
+    batch = random_batch(cfg, np.random.default_rng(4), qa=0)
+    results = [
+        jax.jit(jax.value_and_grad(lambda p, c=c: step_lib.loss_fn(p, c, batch)[0]))(params)
+        for c in (cfg, off)
+    ]
+    (loss_on, g_on), (loss_off, g_off) = results
+    np.testing.assert_allclose(float(loss_off), float(loss_on), rtol=1e-6)  # same forward pass
+    towers = ("siglip", "dinov2")
+    for (path, a), (_, b) in zip(
+        jax.tree_util.tree_leaves_with_path(g_on), jax.tree_util.tree_leaves_with_path(g_off)
+    ):
+        name = jax.tree_util.keystr(path)
+        if any(name.startswith(f"['{t}']") for t in towers):
+            continue
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=2e-4, atol=1e-7, err_msg=name)
+    for t in towers:
+        on, off_ = (np.concatenate([np.ravel(x) for x in jax.tree.leaves(g[t])]) for g in (g_on, g_off))
+        assert np.abs(off_).max() > 0, f"{t}: no gradient from the current frame"
+        assert not np.allclose(off_, on, rtol=1e-3, atol=1e-8), f"{t}: history frames still send gradients"
+
+
 def test_frozen_vision_gets_no_update():
     cfg = small_run("model.train_vision=false")
     state = step_lib.init_train_state(cfg)

@@ -52,6 +52,9 @@ class ModelConfig:
       num_waypoints: M predicted waypoints (x, y, theta). instruction_len: padded instruction length.
       hfov: camera field of view assumed by the TIM candidate (radians).
       train_vision: whether the vision towers are trained (paper: pretrained towers; tiny: from scratch).
+      history_grad: whether, in training, gradients reach the towers through the k history frames too. False
+        encodes the history forward only (the towers learn from the current frames): the backward pass then
+        covers 1 of k + 1 frames, about 3x less vision compute per sample.
       remat: rematerialise every transformer layer in the backward pass.
       compute_dtype: dtype of the forward pass; parameters are stored in float32 (mixed precision).
     """
@@ -74,6 +77,7 @@ class ModelConfig:
     instruction_len: int = 16
     hfov: float = math.pi / 2
     train_vision: bool = True
+    history_grad: bool = True
     remat: bool = False
     compute_dtype: str = "float32"
 
@@ -298,10 +302,10 @@ _SCRATCH64 = RunConfig(
             vocab_size=len(VOCAB), hidden_size=256, intermediate_size=768, num_hidden_layers=4,
             num_attention_heads=4, num_key_value_heads=2, rope_theta=10000.0,
         ),
-        num_views=1, image_size=64, history=16,
+        num_views=1, image_size=64, history=16, compute_dtype="bfloat16", history_grad=False,
     ),
     train=TrainConfig(
-        steps=5000, batch_size=64, qa_batch_size=0, lr=1e-3, warmup_steps=300, save_every=500, log_every=50
+        steps=8000, batch_size=128, qa_batch_size=0, lr=1e-3, warmup_steps=300, save_every=500, log_every=50
     ),
     data=DataConfig(steps=300, seed=1),
     dagger=DaggerConfig(rounds=10, worlds=512, buffer_rounds=10, beta_decay=0.7, noise=0.1),

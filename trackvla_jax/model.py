@@ -323,7 +323,12 @@ class TrackVLA(nnx.Module):
                 "uint8 [B, k + 1, N, H, W, 3]")  # fmt: skip
         _expect("labels", labels, (b, k + 1), "int [B, k + 1]")
         _expect("frame_mask", frame_mask, (b, k + 1), "bool [B, k + 1]")
-        fine, coarse = self.encode(frames)
+        if cfg.history_grad or k == 0:
+            fine, coarse = self.encode(frames)
+        else:  # two tower calls, so that no backward pass runs over the history frames
+            past = jax.lax.stop_gradient(self.encode(frames[:, :k]))
+            now = self.encode(frames[:, k:])
+            fine, coarse = (jnp.concatenate([p, c], 1) for p, c in zip(past, now))
         frame_mask = jnp.asarray(frame_mask, bool)
         memory = valid = None
         if cfg.use_tim:

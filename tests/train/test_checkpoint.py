@@ -274,3 +274,23 @@ def test_export_and_load_params(tmp_path):
         load_params(tmp_path / "half")
     with pytest.raises(ValueError, match="params: expected a pytree with at least one array leaf"):
         export_params(tmp_path / "empty", {})
+
+
+def test_shipped_checkpoint_is_the_named_config_and_loads():
+    """checkpoints/scratch64: params only, <= 25 MB, trained with today's `scratch64` config, finite."""
+    from pathlib import Path
+
+    from trackvla_jax.configs import CONFIGS, from_json
+    from trackvla_jax.model import count_params
+    from trackvla_jax.train.checkpoint import load_export_meta
+    from trackvla_jax.train.loop import load_policy_params
+
+    path = Path(__file__).resolve().parents[2] / "checkpoints" / "scratch64"
+    size = sum(f.stat().st_size for f in path.rglob("*") if f.is_file())
+    assert size <= 25 * 2**20, f"{size / 2**20:.1f} MB"
+    cfg = from_json(load_export_meta(path)["config"])
+    assert cfg == CONFIGS["scratch64"], "the shipped checkpoint was trained with another scratch64 config"
+    params = load_policy_params(path, cfg)
+    leaves = jax.tree.leaves(params)
+    assert sum(x.size for x in leaves) == count_params(cfg.model)["total"]
+    assert all(x.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(x))) for x in leaves)
