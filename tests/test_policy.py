@@ -12,6 +12,7 @@ from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import get_config
 from trackvla_jax.sim.env import EnvConfig, make_env
 from trackvla_jax.sim.robot import waypoints_to_command
+from trackvla_jax.sim.rollout import rollout
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +41,7 @@ def _in_view_reasoning(cfg, params, max_angle: float):
 
 
 def test_rollout_under_scan_equals_step_by_step(tiny):
-    """The scanned rollout == policy_step + env.step called in a loop, with each episode's camera rig."""
+    """The model in the one rollout loop == policy_step + env.step called in a loop, with each episode's rig."""
     from trackvla_jax.sim.camera import CameraJitter
 
     cfg, params = tiny
@@ -54,8 +55,10 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
     np.testing.assert_allclose(offset, states.info["camera"][:, 2:])
     assert float(jnp.abs(hfov[0] - hfov[1])) > 0 and offset.shape == (2, 2)  # drawn per episode
     steps = 5
-    run = jax.jit(policy_lib.rollout, static_argnums=(1, 2, 4))
-    final, carries, outs, done = run(params, cfg, env, states, steps)
+    pol = policy_lib.sim_policy(params, cfg)
+    keep = lambda tr: (tr.action, tr.next_state.done)
+    one = lambda s: rollout(env, pol, s, pol.init(s), jax.random.PRNGKey(0), steps, keep)
+    final, carries, (actions, done) = jax.jit(jax.vmap(one))(states)
 
     step = jax.jit(jax.vmap(policy_lib.policy_step, in_axes=(None, 0, 0, 0, 0, 0)))
     env_step = jax.jit(jax.vmap(env.step))
@@ -64,14 +67,12 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
     for t in range(steps):
         carry, out = step(params, carry, s.obs, s.instruction, *policy_lib.episode_rig(s))
         s = env_step(s, waypoints_to_command(env.cfg.robot, out.waypoints))
-        np.testing.assert_allclose(outs.waypoints[t], out.waypoints, atol=1e-5)
-        np.testing.assert_array_equal(outs.token[t], out.token)
-        np.testing.assert_allclose(outs.confidence[t], out.confidence, atol=1e-6)
+        np.testing.assert_allclose(actions[:, t], waypoints_to_command(env.cfg.robot, out.waypoints), atol=1e-5)
         assert bool(jnp.all(jnp.abs(out.angle) < np.deg2rad(40.0)))
     np.testing.assert_allclose(final.info["robot_pose"], s.info["robot_pose"], atol=1e-4)
     np.testing.assert_allclose(carries.history, carry.history, atol=1e-5)
     np.testing.assert_allclose(carries.tim.memory, carry.tim.memory, atol=1e-5)
-    assert done.shape == (steps, 2)
+    assert done.shape == (2, steps)
     assert int(carries.t[0]) == steps
     assert bool(jnp.all(carries.history_mask))  # 5 steps fill the 3 history slots
 
@@ -161,9 +162,6 @@ def test_policy_step_bad_input(tiny):
         policy_lib.policy_step(params, carry, good, np.ones(5, np.float32))
     with pytest.raises(ValueError, match="cfg: expected a ModelConfig"):
         policy_lib.init_carry("tiny")
-    env = make_env(EnvConfig(num_views=1, image_size=32))
-    with pytest.raises(ValueError, match="env: renders 1 view"):
-        policy_lib.rollout(params, cfg, env, None, 3)
 
 
 def test_waypoints_to_command():

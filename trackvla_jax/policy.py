@@ -11,8 +11,8 @@ Top to bottom, one control step T of one robot (`policy_step`; vmap it for many 
     6. push the coarse features into the ring; keep fine, r_T and C_T for the next step's TIM update.
 
 Everything the policy remembers is the explicit `PolicyCarry` pytree; nothing is stored elsewhere.
-`rollout` scans the policy and the MJX environment together (one jitted call for a whole batch of
-episodes), and `sim_policy` wraps the model as an MJX-EVT `Policy` for the banked evaluation driver.
+`sim_policy` wraps the model as an MJX-EVT `Policy`, so the simulator's one rollout loop
+(`sim.rollout.rollout`, vmapped over worlds) runs it for evaluation, DAgger collection and videos.
 """
 
 from __future__ import annotations
@@ -33,7 +33,6 @@ __all__ = [
     "episode_rig",
     "init_carry",
     "policy_step",
-    "rollout",
     "sim_policy",
 ]
 
@@ -254,39 +253,3 @@ def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla", comm
         return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
 
     return Policy(name=name, init=init, act=act)
-
-
-def rollout(params: nnx.State, cfg: ModelConfig, env, states, steps: int):
-    """Policy and environment scanned together for ``steps`` control steps, vmapped over worlds.
-
-    Args:
-      params: model parameters; cfg: their `ModelConfig` (its views / image size must match ``env``).
-      env: a `sim.env.Env`; states: a batch of `sim.env.State` [W] (e.g. ``jax.vmap(env.reset)(keys)``).
-    Returns:
-      (final states [W], final carries [W], outputs: `PolicyOutput` with leaves [steps, W, ...], and
-      ``done`` bool [steps, W]). One compiled call: ``jax.jit(rollout, static_argnums=(1, 2, 4))``.
-    """
-    from trackvla_jax.sim.robot import waypoints_to_command
-
-    if env.cfg.num_views != cfg.num_views or env.cfg.image_size != cfg.image_size:
-        raise ValueError(
-            f"env: renders {env.cfg.num_views} view(s) at {env.cfg.image_size} px but the model expects "
-            f"{cfg.num_views} at {cfg.image_size} px"
-        )
-    if isinstance(steps, bool) or not isinstance(steps, int) or steps < 1:
-        raise ValueError(f"steps: expected an int >= 1, got {steps!r}")
-    n_worlds = jax.tree_util.tree_leaves(states)[0].shape[0]
-    carries = jax.vmap(lambda _: init_carry(cfg))(jnp.arange(n_worlds))
-
-    def one(carry, state):
-        carry, out = policy_step(params, carry, state.obs, state.instruction, *episode_rig(state))
-        state = env.step(state, waypoints_to_command(env.cfg.robot, out.waypoints))
-        return carry, state, out
-
-    def body(c, _):
-        carry, state = c
-        carry, state, out = jax.vmap(one)(carry, state)
-        return (carry, state), (out, state.done)
-
-    (carries, states), (outs, done) = jax.lax.scan(body, (carries, states), None, length=steps)
-    return states, carries, outs, done

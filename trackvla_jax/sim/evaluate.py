@@ -1,10 +1,11 @@
-"""Batched evaluation: many worlds, several episodes each, one jitted ``lax.scan`` per chunk of steps.
+"""Batched evaluation: many worlds, several episodes each, the one rollout loop run in jitted chunks.
 
-Episodes are drawn up front as a bank ``[worlds, episodes_per_world]`` (one vmapped `reset`); every world
-steps its current episode, and when it ends the terminal `metrics.record` is written into its slot and the
-world switches to its next banked episode (auto-reset by selection, so no reset runs inside the loop), the
-policy's carry re-initialised. Worlds that have played all their episodes freeze. The scan runs in chunks
-so a progress bar can follow, and stops as soon as every world is done.
+Episodes are drawn up front as a bank ``[worlds, episodes_per_world]`` (one vmapped `reset`); every world is
+a `wrappers.EpisodeBank` that plays its row of the bank back to back (auto-reset by selection, the policy's
+carry restarted by `wrappers.episodic`), and each finished episode's terminal `metrics.record` is read off
+the step it ended on. Worlds that have played all their episodes freeze. The loop runs in chunks of steps
+(`rollout.rollout` with ``start``, so the keys do not depend on the chunk size) so a progress bar can
+follow, and stops as soon as every world is done.
 
     records, timing = run_episodes(env, policy, key, num_episodes=256, num_worlds=64)
     summary = metrics.summarize(records)
@@ -19,13 +20,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trackvla_jax.sim import metrics
 from trackvla_jax.sim.env import Env, State
 from trackvla_jax.sim.policies import Policy
+from trackvla_jax.sim.rollout import rollout
+from trackvla_jax.sim.wrappers import EpisodeBank, episodic
 
 __all__ = ["episode_bank", "run_episodes"]
 
 RECORD_KEYS = ("success", "tracking_rate", "collision", "lost", "length")
+_RECORD_DTYPES = {
+    "success": bool, "tracking_rate": np.float32, "collision": bool, "lost": bool, "length": np.int32,
+    "lookalikes": np.int32, "tailgater": bool,
+}  # fmt: skip
 
 
 def episode_bank(env: Env, key, num_worlds: int, episodes_per_world: int) -> State:
@@ -36,36 +42,25 @@ def episode_bank(env: Env, key, num_worlds: int, episodes_per_world: int) -> Sta
 
 
 def _make_chunk(env: Env, policy: Policy, chunk: int):
-    protocol = env.cfg.eval_protocol
+    """Jitted ``(states, carries, keys, start) -> (states, carries, events)``: ``chunk`` steps of every world
+    (`rollout.rollout` over `wrappers.EpisodeBank`), events [chunk, W] saying which episode ended where."""
+    banked, pol = EpisodeBank(env), episodic(policy)
 
-    def world_step(c, bank, key):
-        state, carry, ep, recs, extras = c
-        n_ep = recs["length"].shape[0]
-        k_act, _ = jax.random.split(key)
-        carry, action = policy.act(carry, state, k_act)
-        nxt = env.step(state, action)
-        finished = nxt.done & ~state.done
-        rec = metrics.record(protocol, nxt.metrics)
-        slot = jnp.minimum(ep, n_ep - 1)
-        recs = {k: recs[k].at[slot].set(jnp.where(finished, rec[k], recs[k][slot])) for k in recs}
-        extras = {
-            "lookalikes": extras["lookalikes"].at[slot].set(state.sim.lookalikes),
-            "tailgater": extras["tailgater"].at[slot].set(state.sim.tailgater),
+    def record(tr):
+        return {
+            "finished": tr.next_state.info["finished"],
+            "slot": tr.state.info["episode"],
+            "lookalikes": tr.state.sim.lookalikes,
+            "tailgater": tr.state.sim.tailgater,
+            **tr.next_state.info["terminal"],
         }
-        ep_next = ep + finished.astype(jnp.int32)
-        has_more = ep_next < n_ep
-        fresh = jax.tree.map(lambda b: b[jnp.minimum(ep_next, n_ep - 1)], bank)
-        switch = finished & has_more
-        state = jax.tree.map(lambda f, s: jnp.where(switch, f, s), fresh, nxt)
-        carry = jax.tree.map(lambda a, b: jnp.where(switch, a, b), policy.init(fresh), carry)
-        return (state, carry, ep_next, recs, extras), None
 
-    def run(c, bank, key):
-        keys = jax.random.split(key, chunk * c[2].shape[0]).reshape(chunk, c[2].shape[0], -1)
-        c, _ = jax.lax.scan(lambda cc, ks: (jax.vmap(world_step)(cc, bank, ks)[0], None), c, keys)
-        return c
+    def one(state, carry, key, start):
+        state, carry, events = rollout(banked, pol, state, carry, key, chunk, record, start)
+        return state, carry, events
 
-    return jax.jit(run, donate_argnums=0)
+    run = jax.vmap(one, in_axes=(0, 0, 0, None), out_axes=(0, 0, 1))
+    return jax.jit(run, donate_argnums=(0, 1))
 
 
 def run_episodes(
@@ -99,21 +94,10 @@ def run_episodes(
         from trackvla_jax import sharding
 
         bank = sharding.shard_tree(bank, sharding.worlds_sharding(mesh, bank))
-    state = jax.tree.map(lambda b: b[:, 0], bank)
+    state = jax.jit(jax.vmap(EpisodeBank(env).reset))(bank)  # fresh buffers: ``bank`` is not donated
     carry = jax.vmap(policy.init)(state)
-    recs = {
-        "success": jnp.zeros((num_worlds, per_world), bool),
-        "tracking_rate": jnp.zeros((num_worlds, per_world), jnp.float32),
-        "collision": jnp.zeros((num_worlds, per_world), bool),
-        "lost": jnp.zeros((num_worlds, per_world), bool),
-        "length": jnp.zeros((num_worlds, per_world), jnp.int32),
-    }
-    extras = {
-        "lookalikes": jnp.zeros((num_worlds, per_world), jnp.int32),
-        "tailgater": jnp.zeros((num_worlds, per_world), bool),
-    }
-    ep = jnp.zeros((num_worlds,), jnp.int32)
-    c = (state, carry, ep, recs, extras)
+    keys = jax.random.split(k_run, num_worlds)
+    out = {k: np.zeros((num_worlds, per_world), dt) for k, dt in _RECORD_DTYPES.items()}
     run = _make_chunk(env, policy, chunk)
     max_steps = env.cfg.eval_protocol.max_steps * per_world + per_world
     bar = None
@@ -121,21 +105,20 @@ def run_episodes(
         from tqdm.auto import tqdm
 
         bar = tqdm(total=num_worlds * per_world, desc=f"{policy.name} on {env.cfg.split}", unit="ep")
-    steps, done_before = 0, 0
+    steps = 0
     while steps < max_steps:
-        key_chunk = jax.random.fold_in(k_run, steps)
-        c = run(c, bank, key_chunk)
+        state, carry, events = run(state, carry, keys, jnp.int32(steps))
         steps += chunk
-        ep_now = np.asarray(c[2])
-        finished = int(np.minimum(ep_now, per_world).sum())
+        events = jax.device_get(events)
+        t, w = np.nonzero(events["finished"])
+        for k in out:
+            out[k][w, events["slot"][t, w]] = events[k][t, w]
         if bar is not None:
-            bar.update(finished - done_before)
-        done_before = finished
-        if finished >= num_worlds * per_world:
+            bar.update(len(w))
+        if bool(np.all(jax.device_get(state.done))):
             break
     if bar is not None:
         bar.close()
-    recs, extras = c[3], c[4]
-    out = {k: np.asarray(v).reshape(-1)[:num_episodes] for k, v in {**recs, **extras}.items()}
+    out = {k: v.reshape(-1)[:num_episodes] for k, v in out.items()}
     timing = {"wall_s": time.perf_counter() - t0, "world_steps": steps * num_worlds, "worlds": num_worlds}
     return out, timing

@@ -6,8 +6,9 @@
 Step t gives the policy the key ``fold_in(key, t)`` (so a world's draws depend only on its key and the step),
 and ``record(Transition)`` keeps what a caller needs of each step: the state the action was chosen in, the
 policy's carry there, the action, the state it led to and the carry after it. A finished episode is
-frozen by the environment, so every step after ``done`` repeats it. Data generation, DAgger collection,
-the expert's relabelling plan (`plan_waypoints`) and videos all run through this function.
+frozen by the environment, so every step after ``done`` repeats it (`sim.wrappers.EpisodeBank` plays a bank
+of episodes back to back instead). Data generation, DAgger collection, the expert's relabelling plan
+(`plan_waypoints`), evaluation (`sim.evaluate`) and videos all run through this function.
 """
 
 from __future__ import annotations
@@ -32,13 +33,15 @@ class Transition(NamedTuple):
     next_carry: Any  # the policy's carry after acting
 
 
-def rollout(env, policy, state, carry, key, steps: int, record=None):
+def rollout(env, policy, state, carry, key, steps: int, record=None, start=0):
     """``steps`` control steps of ``policy`` in ``env`` from ``(state, carry)`` (one world).
 
     Args:
-      env: a `sim.env.Env`; policy: a `sim.policies.Policy`; state: a `sim.env.State` (one world);
-      carry: the policy's carry for ``state``; key: PRNG key of this world's rollout; steps: int >= 1.
-      record: ``record(Transition) -> pytree`` (None keeps nothing).
+      env: a `sim.env.Env` or a wrapper of one (`sim.wrappers`); policy: a `sim.policies.Policy`; state: a
+        `sim.env.State` (one world); carry: the policy's carry for ``state``; key: PRNG key of this world's
+        rollout; steps: int >= 1. record: ``record(Transition) -> pytree`` (None keeps nothing).
+      start: index of the first step (int, may be traced): a rollout continued in chunks draws the keys
+        ``fold_in(key, start + t)``, the ones it would have drawn in one piece.
     Returns:
       (final state, final carry, records with a leading axis [steps] (None without ``record``)).
     """
@@ -52,7 +55,7 @@ def rollout(env, policy, state, carry, key, steps: int, record=None):
         rec = None if record is None else record(Transition(s, pc, action, s_next, pc_next))
         return (s_next, pc_next), rec
 
-    (state, carry), recs = jax.lax.scan(body, (state, carry), jnp.arange(steps))
+    (state, carry), recs = jax.lax.scan(body, (state, carry), start + jnp.arange(steps))
     return state, carry, recs
 
 

@@ -1,0 +1,88 @@
+"""Auto-reset from a bank (`sim.wrappers`) and the evaluation built on it, against episodes played alone."""
+
+import jax
+import numpy as np
+import pytest
+
+from trackvla_jax.sim import evaluate, metrics, policies
+from trackvla_jax.sim.env import EnvConfig, make_env
+from trackvla_jax.sim.rollout import rollout
+from trackvla_jax.sim.wrappers import EpisodeBank, episodic
+
+ENV = make_env(EnvConfig(split="STT", num_views=1, image_size=32))
+STEPS = ENV.cfg.eval_protocol.max_steps
+
+
+def _alone(policy, states):
+    """Episodes [B], each played alone to its end: obs [B, T, ...], done [B, T], final metrics records."""
+    keep = lambda tr: (tr.next_state.obs, tr.next_state.done)
+    one = lambda s: rollout(ENV, policy, s, policy.init(s), jax.random.PRNGKey(0), STEPS, keep)
+    final, _, (obs, done) = jax.jit(jax.vmap(one))(states)
+    rec = jax.vmap(lambda m: metrics.record(ENV.cfg.eval_protocol, m))(final.metrics)
+    return np.asarray(obs), np.asarray(done), jax.device_get(rec)
+
+
+def test_auto_reset_keeps_the_terminal_observation_and_metrics():
+    bank = jax.tree.map(lambda x: x[0], evaluate.episode_bank(ENV, jax.random.PRNGKey(3), 1, 2))
+    pol = policies.stationary()
+    second = jax.tree.map(lambda x: x[1], bank)
+    obs, done, rec = _alone(pol, bank)
+    (obs1, obs2), (done1, done2) = obs, done
+    rec1, rec2 = ({k: v[i] for k, v in rec.items()} for i in (0, 1))
+    end1, end2 = int(np.argmax(done1)), int(np.argmax(done2))  # the steps that ended each episode
+    assert done1[end1] and done2[end2] and end1 + 1 + end2 < 2 * STEPS
+
+    env, wpol = EpisodeBank(ENV), episodic(pol)
+    keep = lambda tr: {
+        "obs": tr.next_state.obs, "done": tr.next_state.done, "episode": tr.next_state.info["episode"],
+        "first": tr.next_state.info["first"], "finished": tr.next_state.info["finished"],
+        "terminal_obs": tr.next_state.info["terminal_obs"], "terminal": tr.next_state.info["terminal"],
+    }  # fmt: skip
+    start = jax.jit(env.reset)(bank)
+    assert bool(start.info["first"]) and int(start.info["episode"]) == 0
+    _, _, r = jax.jit(lambda s: rollout(env, wpol, s, wpol.init(s), jax.random.PRNGKey(0), 2 * STEPS, keep))(
+        start
+    )
+    r = jax.device_get(r)
+    # the first episode, then at its last step the terminal observation and metrics are kept ...
+    np.testing.assert_array_equal(r["obs"][:end1], obs1[:end1])
+    assert np.flatnonzero(r["finished"]).tolist() == [end1, end1 + 1 + end2]
+    np.testing.assert_array_equal(r["terminal_obs"][end1], obs1[end1])
+    for k, v in rec1.items():
+        np.testing.assert_array_equal(r["terminal"][k][end1], v, err_msg=k)
+    # ... while the world has moved on to the second banked episode, from its reset state
+    np.testing.assert_array_equal(r["obs"][end1], np.asarray(second.obs))
+    assert r["episode"][end1] == 1 and r["first"][end1] and not r["done"][end1]
+    b = end1 + 1  # the second episode's steps, as played alone
+    np.testing.assert_array_equal(r["obs"][b : b + end2 + 1], obs2[: end2 + 1])
+    np.testing.assert_array_equal(r["terminal_obs"][b + end2], obs2[end2])
+    for k, v in rec2.items():
+        np.testing.assert_array_equal(r["terminal"][k][b + end2], v, err_msg=k)
+    # after the last banked episode the world stays frozen and done
+    assert r["done"][b + end2 :].all() and (r["episode"][b + end2 :] == 2).all()
+    np.testing.assert_array_equal(r["obs"][-1], obs2[end2])
+
+
+def test_evaluation_equals_every_banked_episode_played_alone():
+    """`run_episodes` (chunks of the banked rollout, carries restarted per episode) == each episode alone."""
+    bank = evaluate.episode_bank(ENV, jax.random.PRNGKey(5), 2, 2)
+    pol = policies.color_servo()  # carries state from step to step: a leaked carry would show
+    recs, timing = evaluate.run_episodes(ENV, pol, None, 4, 2, chunk=40, progress=False, bank=bank)
+    assert timing["worlds"] == 2
+    flat = jax.tree.map(lambda x: x.reshape(4, *x.shape[2:]), bank)  # world-major, as the records are
+    _, _, want = _alone(pol, flat)
+    for k, v in want.items():
+        np.testing.assert_allclose(recs[k], v, err_msg=k)
+    np.testing.assert_array_equal(recs["lookalikes"], np.asarray(flat.sim.lookalikes))
+    np.testing.assert_array_equal(recs["tailgater"], np.asarray(flat.sim.tailgater))
+
+
+def test_bank_arguments_are_checked():
+    with pytest.raises(ValueError, match=r"env: expected a sim\.env\.Env"):
+        EpisodeBank("STT")
+    bank = jax.tree.map(lambda x: x[0], evaluate.episode_bank(ENV, jax.random.PRNGKey(3), 1, 2))
+    with pytest.raises(ValueError, match="bank: expected"):
+        EpisodeBank(ENV).reset(bank.obs)
+    banked = jax.eval_shape(EpisodeBank(ENV).reset, bank)
+    with pytest.raises(ValueError, match="not EpisodeBank states"):
+        EpisodeBank(ENV).reset(jax.tree.map(lambda x: jax.numpy.zeros((1, *x.shape), x.dtype), banked))
