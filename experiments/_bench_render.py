@@ -18,7 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trackvla_jax.sim import camera, scene
+from trackvla_jax.sim import camera, mjcf, prisms, scene
 
 
 def _worlds(num_worlds: int, humans: int, scfg: scene.SceneConfig, seed: int = 0):
@@ -33,10 +33,10 @@ def _worlds(num_worlds: int, humans: int, scfg: scene.SceneConfig, seed: int = 0
         xy = (cells[:, ::-1] + 0.5) * scfg.resolution + np.asarray(scenes.origin[b])
         poses.append([xy[0, 0], xy[0, 1], rng.uniform(-np.pi, np.pi)])
         parts = [
-            scene.stand_in_human(xy[1 + h], rng.uniform(-np.pi, np.pi), body=1 + h, hat=h % 2 == 0)
+            prisms.stand_in_human(xy[1 + h], rng.uniform(-np.pi, np.pi), body=1 + h, hat=h % 2 == 0)
             for h in range(humans)
         ]
-        hums.append(scene.concat_prisms(*parts) if parts else scene.empty_prisms(1))
+        hums.append(prisms.concat_prisms(*parts) if parts else prisms.empty_prisms(1))
     hums = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *hums)
     return scenes, hums, jnp.asarray(poses, jnp.float32)
 
@@ -134,8 +134,8 @@ def _bench_mjx(scenes, poses, ccfg: camera.CameraConfig, n: int, reps: int) -> d
     from mujoco import mjx
 
     one = jax.tree_util.tree_map(lambda x: np.asarray(x[0]), scenes)
-    one = one.replace(prisms=one.prisms.replace(active=one.prisms.active & (one.prisms.kind == scene.BOX)))
-    xml, _ = scene.scene_mjcf(one)
+    one = one.replace(prisms=one.prisms.replace(active=one.prisms.active & (one.prisms.kind == prisms.BOX)))
+    xml, _ = mjcf.scene_mjcf(one)
     m = mujoco.MjModel.from_xml_string(xml)
     mx = mjx.put_model(m)
     md = mujoco.MjData(m)

@@ -26,8 +26,10 @@ import numpy as np
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from train_online import EVAL_KEY, _card, _slug, _write
+import common
+from train_online import EVAL_KEY
 
 from trackvla_jax.configs import get_config
 from trackvla_jax.demo import paired_difference
@@ -65,12 +67,12 @@ def train(args) -> None:
 
 
 def evaluate_rows(args) -> dict:
-    from trackvla_jax import policy as policy_lib
+    from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
     from trackvla_jax.train.loop import load_policy_params
 
-    out = {"config": args.config, "card": _card(), "episodes": args.episodes, "rows": {}}
+    out = {"config": args.config, "card": common.card(), "episodes": args.episodes, "rows": {}}
     for split in SPLITS:
         names = list(ROWS) if split == "DT" else ["full"]
         base = row_config("full", args.config, args.set).model
@@ -82,12 +84,12 @@ def evaluate_rows(args) -> dict:
         for name in names:
             cfg = row_config(name, args.config, args.set)
             params = load_policy_params(Path(args.workdir) / name, cfg)
-            pols.append(policy_lib.sim_policy(params, cfg.model, name=name))
+            pols.append(agent.sim_policy(params, cfg.model, name=name))
         for pol in (*pols, policies.expert(), policies.color_servo()):
             recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank)
             out["rows"][f"{split}/{pol.name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
             log.info("%s %-14s SR %.1f%%", split, pol.name, 100 * np.mean(recs["success"]))
-    _write(Path(args.out) / f"ablation_{_slug(_card())}.json", out)
+    common.write_json(Path(args.out) / f"ablation_{common.slug(common.card())}.json", out)
     return out
 
 

@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import jax
@@ -32,40 +30,9 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import common
+
 from trackvla_jax.nn import compiler_options, qwen2
-
-
-def _median_time(fn, *args, iters=10):
-    jax.block_until_ready(fn(*args))
-    times = []
-    for _ in range(iters):
-        t = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
-
-
-def card_ceilings(n: int = 8192, nbytes: int = 1 << 31) -> dict:
-    """Measured bf16 matmul TFLOP/s, copy bandwidth (bytes read + written) and read-only bandwidth."""
-    a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
-    b = jax.random.normal(jax.random.key(1), (n, n), jnp.bfloat16)
-    t_mm = _median_time(jax.jit(lambda x, y: x @ y), a, b)
-    buf = jnp.ones((nbytes // 2,), jnp.bfloat16)
-    # copy: the faster of an add over bf16 elements and over the same bytes as float32
-    t_cp = min(
-        _median_time(jax.jit(lambda x: x + jnp.bfloat16(1)), buf),
-        _median_time(jax.jit(lambda x: x + 1.0), jnp.ones((nbytes // 4,), jnp.float32)),
-    )
-    # read-only: the faster of a sum to one scalar and a sum of every 8192-element row
-    t_rd = min(
-        _median_time(jax.jit(lambda x: jnp.sum(x, dtype=jnp.float32)), buf),
-        _median_time(jax.jit(lambda x: jnp.sum(x.reshape(-1, 8192), axis=1, dtype=jnp.float32)), buf),
-    )
-    return {
-        "matmul_tflops": 2 * n**3 / t_mm / 1e12,
-        "copy_tbps": 2 * buf.nbytes / t_cp / 1e12,
-        "read_tbps": buf.nbytes / t_rd / 1e12,
-    }
 
 
 def _small_qwen2(dtype, attn_impl="xla"):
@@ -120,10 +87,6 @@ def check_recommended_settings() -> dict:
     return out
 
 
-def _slug(card: str) -> str:
-    return "".join(ch if ch.isalnum() else "_" for ch in card.lower()).strip("_")
-
-
 def render_card(result: dict) -> list[str]:
     """The markdown section of one card's ``backbones_<card>.json``."""
     c = result["ceilings"]
@@ -145,8 +108,7 @@ def render_card(result: dict) -> list[str]:
 
 def render_profile(p: dict) -> list[str]:
     """The markdown section of one ``qwen2_profile_<card>.json`` (experiments/profile_qwen2.py)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from profile_qwen2 import _table
+    from profile_qwen2 import table as profile_table
 
     # model pieces measured before run_piece named the card carry bench_qwen2's "cuda:0" instead
     card = next((r["device"] for r in p.values() if "device" in r and ":" not in r["device"]), "unknown")
@@ -161,7 +123,7 @@ def render_profile(p: dict) -> list[str]:
         "`cudnn` attention, `cublas-only` = `xla_gpu_enable_triton_gemm=False`. The script updates the",
         "pieces it reruns, so the lines above and the table may come from different runs on this card.",
         "",
-        *_table(p),
+        *profile_table(p),
     ]
 
 
@@ -209,7 +171,7 @@ def main(argv=None):
     if checks["KV-cache decode vs full forward, float32, max |diff|"] > 1e-4:
         raise SystemExit(f"decode check failed: {checks}")
 
-    ceil = card_ceilings()
+    ceil = common.card_ceilings()
     print(f"baseline: {json.dumps(ceil)}", flush=True)
     read_rate = max(ceil["read_tbps"], ceil["copy_tbps"])  # the faster measured stream sets the floor
 
@@ -276,7 +238,7 @@ def main(argv=None):
             "vision": vision,
             "rows": rows,
         }
-        (out / f"backbones_{_slug(card)}.json").write_text(json.dumps(result, indent=1))
+        (out / f"backbones_{common.slug(card)}.json").write_text(json.dumps(result, indent=1))
         write_summary(out)
         return result
 

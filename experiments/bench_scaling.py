@@ -28,6 +28,7 @@ if __package__ in (None, ""):
 
 from trackvla_jax import sharding
 from trackvla_jax.configs import get_config, override
+from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.data import random_batch
 
 #: dense bf16 peak FLOP/s per device, by device kind substring
@@ -45,8 +46,8 @@ def bench_train(cfg, n: int, per_device: int, steps: int) -> dict:
         override(cfg, f"train.batch_size={per_device * n}"), f"train.qa_batch_size={per_device * n}"
     )
     batch = random_batch(cfg, np.random.default_rng(0), batch=per_device * n, qa=per_device * n)
-    state = sharding.init_sharded_train_state(cfg, mesh)
-    step = sharding.sharded_train_step(cfg, mesh, state)
+    state = step_lib.init_sharded_train_state(cfg, mesh)
+    step = step_lib.sharded_train_step(cfg, mesh, state)
     t0 = time.perf_counter()
     state, m = step(state, batch)
     jax.block_until_ready(m)
@@ -86,8 +87,9 @@ def bench_eval(n: int, worlds_per_device: int, steps: int) -> dict:
     env = make_env(EnvConfig(split="STT", num_views=4, image_size=64))
     w = worlds_per_device * n
     bank = evaluate.episode_bank(env, jax.random.PRNGKey(0), w, 1)
+    bank = sharding.shard_tree(bank, sharding.worlds_sharding(mesh, bank))
     _, timing = evaluate.run_episodes(
-        env, policies.expert(), jax.random.PRNGKey(1), w, num_worlds=w, bank=bank, mesh=mesh, progress=False
+        env, policies.expert(), jax.random.PRNGKey(1), w, num_worlds=w, bank=bank, progress=False
     )
     return {"devices": n, "worlds": w, "world_steps_per_s": timing["world_steps"] / timing["wall_s"]}
 

@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -27,11 +26,12 @@ import jax.numpy as jnp
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
 
 from trackvla_jax.sim import camera, humans, physics
 from trackvla_jax.sim.env import EnvConfig, make_env
-
-STEPS = 20
 
 # Candidates read off the profile tables; none of them is measured yet.
 SPEEDUPS = """
@@ -50,40 +50,6 @@ SPEEDUPS = """
 """
 
 
-def _timed(fn, *args, repeats=3):
-    out = jax.block_until_ready(fn(*args))  # compile + warm-up
-    best = float("inf")
-    for _ in range(repeats):
-        t = time.perf_counter()
-        out = jax.block_until_ready(fn(*args))
-        best = min(best, time.perf_counter() - t)
-    return best, out
-
-
-def random_rollout(env, worlds: int):
-    """(states [worlds], key) -> states after `STEPS` steps of uniform random commands, one ``lax.scan``."""
-    lim = jnp.asarray(env.cfg.robot.limits)
-
-    def rollout(s, key):
-        def body(s, k):
-            a = jax.random.uniform(k, (worlds, 3), minval=-lim, maxval=lim)
-            return jax.vmap(env.step)(s, a), None
-
-        return jax.lax.scan(body, s, jax.random.split(key, STEPS))[0]
-
-    return rollout
-
-
-def device_kind() -> tuple[str, str]:
-    """(kind, file tag) of JAX's first device: the card's name on a GPU, 'cpu, N cores' on a CPU."""
-    dev = jax.devices()[0]
-    kind = (
-        getattr(dev, "device_kind", dev.platform) if dev.platform == "gpu" else f"cpu, {os.cpu_count()} cores"
-    )
-    tag = "".join(ch if ch.isalnum() else "_" for ch in kind.split(",")[0]).strip("_").lower()
-    return kind, tag
-
-
 def bench_config(worlds: int, views: int, size: int, split: str = "DT", reference_worlds: int = 0) -> dict:
     env = make_env(EnvConfig(split=split, num_views=views, image_size=size))
     t0 = time.perf_counter()
@@ -91,17 +57,17 @@ def bench_config(worlds: int, views: int, size: int, split: str = "DT", referenc
         jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(0), worlds))
     )
     reset_first_s = time.perf_counter() - t0
-    rollout = jax.jit(random_rollout(env, worlds))
+    rollout = jax.jit(common.random_rollout(env, worlds))
     t0 = time.perf_counter()
     jax.block_until_ready(rollout(states, jax.random.PRNGKey(1)))
     compile_s = time.perf_counter() - t0
-    step_s, _ = _timed(rollout, states, jax.random.PRNGKey(2))
+    step_s, _ = common.best_time(rollout, states, jax.random.PRNGKey(2))
 
     cam = env.cfg.camera
     parts = jax.vmap(humans.human_prisms)(states.sim.humans)
     poses = states.info["robot_pose"]
     render = jax.jit(jax.vmap(lambda sc, p, q: camera.render(sc, p, q, cam)))
-    render_s, _ = _timed(render, states.sim.scene, parts, poses)
+    render_s, _ = common.best_time(render, states.sim.scene, parts, poses)
 
     def phys(s):
         m = jax.vmap(lambda p: physics.world_model(env.world, p))(s.sim.scene.prisms)
@@ -110,25 +76,27 @@ def bench_config(worlds: int, views: int, size: int, split: str = "DT", referenc
         )
         return d.qpos
 
-    phys_s, _ = _timed(jax.jit(phys), states)
+    phys_s, _ = common.best_time(jax.jit(phys), states)
 
     row = {
         "worlds": worlds, "views": views, "size": size, "split": split,
         "reset_first_s": reset_first_s, "step_compile_s": compile_s,
-        "world_steps_per_s": worlds * STEPS / step_s,
-        "frames_per_s": worlds * STEPS * views / step_s,
+        "world_steps_per_s": worlds * common.SIM_STEPS / step_s,
+        "frames_per_s": worlds * common.SIM_STEPS * views / step_s,
         "render_frames_per_s": worlds * views / render_s,
         "physics_world_steps_per_s": worlds / phys_s,
-        "step_ms": 1e3 * step_s / STEPS, "render_ms": 1e3 * render_s, "physics_ms": 1e3 * phys_s,
+        "step_ms": 1e3 * step_s / common.SIM_STEPS, "render_ms": 1e3 * render_s, "physics_ms": 1e3 * phys_s,
     }  # fmt: skip
     if reference_worlds:
         r = reference_worlds
         ref = jax.jit(jax.vmap(lambda sc, p, q: camera.render_reference(sc, p, q, cam)))
         sl = lambda x: x[:r]
-        ref_s, _ = _timed(
+        ref_s, _ = common.best_time(
             ref, jax.tree.map(sl, states.sim.scene), jax.tree.map(sl, parts), poses[:r], repeats=2
         )
-        fast_s, _ = _timed(render, jax.tree.map(sl, states.sim.scene), jax.tree.map(sl, parts), poses[:r])
+        fast_s, _ = common.best_time(
+            render, jax.tree.map(sl, states.sim.scene), jax.tree.map(sl, parts), poses[:r]
+        )
         row["reference_worlds"] = r
         row["reference_frames_per_s"] = r * views / ref_s
         row["fast_frames_per_s_same_batch"] = r * views / fast_s
@@ -147,7 +115,7 @@ def main(argv=None):
         return
     dev = jax.devices()[0]
     gpu = dev.platform == "gpu"
-    kind, tag = device_kind()
+    kind, tag = common.device_kind()
     if args.configs:
         configs = [tuple(int(v) for v in c.split(":")) for c in args.configs.split(",")]
     elif gpu:

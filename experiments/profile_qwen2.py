@@ -33,7 +33,9 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))  # bench_backbones and _bench_qwen2 sit beside this file
+sys.path.insert(0, str(HERE))  # common and _bench_qwen2 sit beside this file
+import common  # noqa: E402
+
 DSF = {"xla_gpu_enable_dynamic_slice_fusion": True}
 CUBLAS = {"xla_gpu_enable_triton_gemm": False}
 MLP_PIECES = {"mlp": None, "mlp_dsf": DSF, "mlp_cublas": CUBLAS}  # name -> compiler options
@@ -57,9 +59,8 @@ PIECES = ("ceilings", *MLP_PIECES, "attention", *(f"model:{v}" for v in MODEL_VA
 
 
 def _median_ms(fn, *args, iters: int = 10) -> float:
-    from bench_backbones import _median_time
 
-    return 1e3 * _median_time(fn, *args, iters=iters)
+    return 1e3 * common.median_time(fn, *args, iters=iters)
 
 
 def _shapes(tiny: bool) -> dict:
@@ -69,9 +70,8 @@ def _shapes(tiny: bool) -> dict:
 
 
 def piece_ceilings(tiny: bool) -> dict:
-    from bench_backbones import card_ceilings
 
-    return card_ceilings(512, 1 << 21) if tiny else card_ceilings()
+    return common.card_ceilings(512, 1 << 21) if tiny else common.card_ceilings()
 
 
 def _mlp(x, g, u, d):
@@ -206,7 +206,7 @@ def _last_error_line(text: str) -> str:
     return (lines[-1] if lines else text.strip())[:160]
 
 
-def _table(results: dict[str, dict]) -> list[str]:
+def table(results: dict[str, dict]) -> list[str]:
     c = results.get("ceilings", {})
     lines = []
     if "matmul_tflops" in c:
@@ -286,14 +286,13 @@ def main(argv=None) -> dict:
         tmp.unlink(missing_ok=True)
         results[name]["wall_s"] = time.perf_counter() - t0
         print(f"[{name}] {json.dumps(results[name])}", flush=True)
-    from bench_backbones import _slug
 
     card = next((r["device"] for r in results.values() if "device" in r), "unknown")
-    path = out_dir / f"qwen2_profile_{_slug(card)}.json"
+    path = out_dir / f"qwen2_profile_{common.slug(card)}.json"
     if path.exists():  # pieces run now replace their earlier results; the others are kept
         results = {**json.loads(path.read_text()), **results}
     path.write_text(json.dumps(results, indent=1))
-    print("\n".join(_table(results)))
+    print("\n".join(table(results)))
     return results
 
 

@@ -29,7 +29,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from bench_sim import STEPS, _timed, device_kind, random_rollout
+import common
 
 from trackvla_jax.sim import camera, physics
 from trackvla_jax.sim import humans as hu
@@ -76,14 +76,18 @@ def profile(worlds: int, views: int, size: int) -> dict:
         "freeze": (jax.jit(freeze_stage), (states, moved), 5),
         "step (one call)": (step, (states, action), 5),
         "step (in a 20-step scan)": (
-            jax.jit(random_rollout(env, worlds)),
+            jax.jit(common.random_rollout(env, worlds)),
             (states, jax.random.PRNGKey(2)),
             3,
         ),
     }
     ms = {}
     for name, (fn, args, repeats) in stages.items():
-        ms[name] = 1e3 * _timed(fn, *args, repeats=repeats)[0] / (STEPS if "scan" in name else 1)
+        ms[name] = (
+            1e3
+            * common.best_time(fn, *args, repeats=repeats)[0]
+            / (common.SIM_STEPS if "scan" in name else 1)
+        )
         print(f"  {name}: {ms[name]:.2f} ms", flush=True)
     state_mb = sum(x.nbytes for x in jax.tree_util.tree_leaves(states)) / 2**20
     obs_mb = (states.obs.nbytes + states.info["seg"].nbytes) / 2**20
@@ -128,7 +132,7 @@ def main(argv=None):
     ap.add_argument("--views", type=int, default=4)
     ap.add_argument("--size", type=int, default=64)
     args = ap.parse_args(argv)
-    kind, tag = device_kind()
+    kind, tag = common.device_kind()
     worlds = args.worlds or (4096 if jax.devices()[0].platform == "gpu" else 16)
     print(f"device: {kind}; {worlds} worlds x {args.views} views x {args.size} px", flush=True)
     r = profile(worlds, args.views, args.size)

@@ -24,21 +24,15 @@ import jax
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
 
 from trackvla_jax.configs import get_config
 from trackvla_jax.train import dagger
 
 log = logging.getLogger("train_online")
 EVAL_KEY = 424_242  # evaluation banks: jax.random.PRNGKey(EVAL_KEY + split index), never a training key
-
-
-def _card() -> str:
-    d = jax.devices()[0]
-    return getattr(d, "device_kind", d.platform)
-
-
-def _slug(text: str) -> str:
-    return "".join(c if c.isalnum() else "_" for c in text.lower()).strip("_")
 
 
 def bench(cfg, out_dir: Path) -> dict:
@@ -76,7 +70,7 @@ def bench(cfg, out_dir: Path) -> dict:
         times[name] = min(ts)
     res = {
         "config": cfg.name,
-        "card": _card(),
+        "card": common.card(),
         "worlds": cfg.dagger.worlds,
         "steps": cfg.data.steps,
         "collect_round_s": t_round,
@@ -85,7 +79,7 @@ def bench(cfg, out_dir: Path) -> dict:
         "pipeline_ratio": times["device_sampler"] / times["resident"],
         "batch": t.batch_size,
     }
-    _write(out_dir / f"online_bench_{cfg.name}_{_slug(_card())}.json", res)
+    common.write_json(out_dir / f"online_bench_{cfg.name}_{common.slug(common.card())}.json", res)
     return res
 
 
@@ -130,8 +124,8 @@ def steptime(cfg, variants: list[list[str]], out_dir: Path, repeats: int = 3, st
     base = rows[0]["samples_per_s"]
     for r in rows:
         r["throughput_vs_baseline"] = r["samples_per_s"] / base
-    res = {"config": cfg.name, "card": _card(), "rows": rows}
-    _write(out_dir / f"online_steptime_{cfg.name}_{_slug(_card())}.json", res)
+    res = {"config": cfg.name, "card": common.card(), "rows": rows}
+    common.write_json(out_dir / f"online_steptime_{cfg.name}_{common.slug(common.card())}.json", res)
     return res
 
 
@@ -160,7 +154,7 @@ def evaluate_policy(
 ) -> dict:
     """The trained policy of ``workdir`` (None: the reference rows only) beside the expert and the colour
     servo (and, with ``oracles``, the expert's plan through the waypoint controller) on each split's bank."""
-    from trackvla_jax import policy as policy_lib
+    from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, metrics, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
     from trackvla_jax.train.loop import load_policy_params
@@ -185,7 +179,7 @@ def evaluate_policy(
         per = -(-episodes // w)
         bank = evaluate.episode_bank(env, jax.random.PRNGKey(EVAL_KEY + i), w, per)
         pols = [
-            policy_lib.sim_policy(params, cfg.model, name=f"{cfg.name}_h{h}", command_horizon=h)
+            agent.sim_policy(params, cfg.model, name=f"{cfg.name}_h{h}", command_horizon=h)
             for h in (horizons if params is not None else ())
         ]
         pols += [policies.expert(), policies.color_servo()]
@@ -208,18 +202,10 @@ def evaluate_policy(
                 100 * s["success"]["hi"], 100 * s["tracking_rate"]["mean"], 100 * s["collision"]["mean"],
                 s["success"]["n"], time.perf_counter() - t0,
             )  # fmt: skip
-    res = {"config": cfg.name, "card": _card(), "episodes": episodes, "params": source, "rows": rows}
+    res = {"config": cfg.name, "card": common.card(), "episodes": episodes, "params": source, "rows": rows}
     tag = "reference" if params is None else cfg.name
-    _write(out_dir / f"online_eval_{tag}_{_slug(_card())}.json", res)
+    common.write_json(out_dir / f"online_eval_{tag}_{common.slug(common.card())}.json", res)
     return res
-
-
-def _write(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
-    log.info("wrote %s", path)
 
 
 def main(argv=None) -> int:

@@ -20,6 +20,7 @@ from synthetic import write_synthetic
 
 from trackvla_jax import sharding
 from trackvla_jax.configs import get_config
+from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.checkpoint import Checkpointer
 from trackvla_jax.train.loop import batch_for_step
 from trackvla_jax.train.step import init_train_state, make_train_step
@@ -41,10 +42,10 @@ def main() -> None:
     stepped = {}
     for data, fsdp in ((4, 2),):  # both axes in use: batch over data x fsdp, parameters over fsdp
         mesh = sharding.make_mesh(data=data, fsdp=fsdp)
-        state = sharding.init_sharded_train_state(cfg, mesh)  # created in place, already sharded
+        state = step_lib.init_sharded_train_state(cfg, mesh)  # created in place, already sharded
         spec = state.params["llm"]["embed_tokens"].get_value().sharding.spec
         assert "fsdp" in str(spec), spec
-        new, metrics = sharding.sharded_train_step(cfg, mesh, state)(state, batch)
+        new, metrics = step_lib.sharded_train_step(cfg, mesh, state)(state, batch)
         for k in ref_metrics:
             np.testing.assert_allclose(
                 float(metrics[k]), float(ref_metrics[k]), rtol=2e-5, atol=1e-6, err_msg=k
@@ -57,7 +58,7 @@ def main() -> None:
     # the sharded initialisation is the same state as the single-device one (up to float32 rounding of the
     # partitioned matmul that builds the reasoning rows)
     for a, b in zip(
-        leaves(init_train_state(cfg)), leaves(sharding.init_sharded_train_state(cfg, mesh)), strict=True
+        leaves(init_train_state(cfg)), leaves(step_lib.init_sharded_train_state(cfg, mesh)), strict=True
     ):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-7)
     print("OK sharded init == single-device init")

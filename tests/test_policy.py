@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from trackvla_jax import agent
 from trackvla_jax import model as model_lib
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import get_config
@@ -41,7 +42,7 @@ def _in_view_reasoning(cfg, params, max_angle: float):
 
 
 def test_rollout_under_scan_equals_step_by_step(tiny):
-    """The model in the one rollout loop == policy_step + env.step called in a loop, with each episode's rig."""
+    """The model in the one rollout loop == policy_step + env.step in a Python loop, each episode's rig."""
     from trackvla_jax.sim.camera import CameraJitter
 
     cfg, params = tiny
@@ -50,12 +51,12 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
     jitter = CameraJitter(hfov_range=(np.deg2rad(55.0), np.deg2rad(65.0)))
     env = make_env(EnvConfig(split="STT", num_views=1, image_size=64, camera_jitter=jitter))
     states = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(4), 2))
-    hfov, offset = policy_lib.episode_rig(states)
+    hfov, offset = agent.episode_rig(states)
     np.testing.assert_allclose(hfov, states.info["camera"][:, 1])
     np.testing.assert_allclose(offset, states.info["camera"][:, 2:])
     assert float(jnp.abs(hfov[0] - hfov[1])) > 0 and offset.shape == (2, 2)  # drawn per episode
     steps = 5
-    pol = policy_lib.sim_policy(params, cfg)
+    pol = agent.sim_policy(params, cfg)
     keep = lambda tr: (tr.action, tr.next_state.done)
     one = lambda s: rollout(env, pol, s, pol.init(s), jax.random.PRNGKey(0), steps, keep)
     final, carries, (actions, done) = jax.jit(jax.vmap(one))(states)
@@ -65,9 +66,10 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
     carry = jax.vmap(lambda _: policy_lib.init_carry(cfg))(jnp.arange(2))
     s = states
     for t in range(steps):
-        carry, out = step(params, carry, s.obs, s.instruction, *policy_lib.episode_rig(s))
+        carry, out = step(params, carry, s.obs, s.instruction, *agent.episode_rig(s))
         s = env_step(s, waypoints_to_command(env.cfg.robot, out.waypoints))
-        np.testing.assert_allclose(actions[:, t], waypoints_to_command(env.cfg.robot, out.waypoints), atol=1e-5)
+        want = waypoints_to_command(env.cfg.robot, out.waypoints)
+        np.testing.assert_allclose(actions[:, t], want, atol=1e-5)
         assert bool(jnp.all(jnp.abs(out.angle) < np.deg2rad(40.0)))
     np.testing.assert_allclose(final.info["robot_pose"], s.info["robot_pose"], atol=1e-4)
     np.testing.assert_allclose(carries.history, carry.history, atol=1e-5)

@@ -321,3 +321,24 @@ def test_camera_bearing_batches_and_rejects_a_bad_offset():
     assert float(got[1]) > 0.5 and float(got[2]) < -1.0  # a camera forward of the centre sees wider angles
     with pytest.raises(ValueError, match=r"offset: expected \[\.\.\., 2\]"):
         tim.camera_bearing(0.3, 2.0, jnp.zeros(3))
+
+
+def test_step_reads_the_tokens_sector_and_respects_live():
+    """`tim.step` == update(candidate at the token's bearing from the cameras); live=False is a no-op."""
+    from trackvla_jax.polar_cot import PolarCoTConfig, decode, encode
+
+    polar, rng = PolarCoTConfig(), np.random.default_rng(7)
+    fine = jnp.asarray(rng.normal(size=(2, 8, 8, 6)), jnp.float32)
+    yaws = tim.default_view_yaws(2)
+    state = tim.update(tim.init(4, 6), jnp.ones((4, 6)), 0.5)
+    token = encode(polar, jnp.float32(0.6), jnp.float32(2.0), True)
+    offset = jnp.asarray([0.3, -0.2])
+    got = tim.step(state, fine, token, 0.8, polar, yaws, 1.2, offset)
+    angle, dist, _ = decode(polar, token)
+    want = tim.update(state, tim.candidate(fine, tim.camera_bearing(angle, dist, offset), 4, yaws, 1.2), 0.8)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    assert not np.allclose(np.asarray(got.memory), np.asarray(state.memory))
+    frozen = tim.step(state, fine, token, 0.8, polar, yaws, 1.2, offset, live=False)
+    for a, b in zip(jax.tree.leaves(frozen), jax.tree.leaves(state), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

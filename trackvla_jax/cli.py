@@ -13,7 +13,7 @@ def _example(args: argparse.Namespace) -> int:
     return 0
 
 
-def _env_config(args):
+def _eval_env_config(args):
     from trackvla_jax.sim.env import EnvConfig
 
     views = 1 if args.views is None else args.views
@@ -35,7 +35,7 @@ def _trained_policy(args):
     """The trained policy of ``--checkpoint`` with the config it was trained with (``--set`` on top)."""
     from pathlib import Path
 
-    from trackvla_jax import policy as policy_lib
+    from trackvla_jax import agent
     from trackvla_jax.configs import from_json, override
     from trackvla_jax.train.checkpoint import load_export_meta
     from trackvla_jax.train.loop import export_dir, load_policy_params
@@ -62,7 +62,7 @@ def _trained_policy(args):
             f"--views/--image-size: the model expects {m.num_views} view(s) at {m.image_size} px"
         )
     params = load_policy_params(params_dir, cfg)
-    return policy_lib.sim_policy(params, m, name=f"trackvla ({cfg.name})")
+    return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
 
 
 def _mesh(args):
@@ -113,15 +113,15 @@ def _demo(args: argparse.Namespace) -> int:
 def _gen_data(args: argparse.Namespace) -> int:
     import jax
 
+    from trackvla_jax import agent
     from trackvla_jax.configs import get_config
-    from trackvla_jax.demo import _env_config
     from trackvla_jax.train import data as data_lib
 
     _setup_logging()
     cfg = get_config(args.config, args.set)
     d = cfg.data
     manifest = data_lib.generate(
-        _env_config(cfg, d.camera_jitter), args.out, d.episodes, jax.random.PRNGKey(d.seed),
+        agent.env_config(cfg), args.out, d.episodes, jax.random.PRNGKey(d.seed),
         num_worlds=d.worlds, shard_episodes=d.shard_episodes, steps=d.steps,
     )  # fmt: skip
     print(f"{args.out}: {manifest.to_dict().get('num_episodes', d.episodes)} episodes")
@@ -152,18 +152,21 @@ def _eval(args: argparse.Namespace) -> int:
 
     import jax
 
+    from trackvla_jax import sharding
     from trackvla_jax.sim import evaluate, metrics
     from trackvla_jax.sim.env import make_env
 
     policy = _policy(args.policy, args)
-    env = make_env(_env_config(args))
+    env = make_env(_eval_env_config(args))
     print(
         f"evaluating {policy.name} on {args.split}: {args.episodes} episodes, {args.worlds} worlds, "
         f"{env.cfg.num_views} view(s) at {env.cfg.image_size} px, {jax.devices()[0].platform}",
         flush=True,
     )
+    mesh = _mesh(args)
+    place = None if mesh is None else (lambda b: sharding.shard_tree(b, sharding.worlds_sharding(mesh, b)))
     recs, timing = evaluate.run_episodes(
-        env, policy, jax.random.PRNGKey(args.seed), args.episodes, args.worlds, mesh=_mesh(args)
+        env, policy, jax.random.PRNGKey(args.seed), args.episodes, args.worlds, place=place
     )
     summary = metrics.summarize(recs)
     print(f"\n{'metric':<15}{'mean':>9}{'95% CI':>20}")
@@ -188,7 +191,7 @@ def _video(args: argparse.Namespace) -> int:
     from trackvla_jax.sim.env import make_env
 
     policy = _policy(args.policy, args)
-    env = make_env(_env_config(args))
+    env = make_env(_eval_env_config(args))
     print(f"recording one {args.split} episode of {args.policy} ...", flush=True)
     token_fn = (lambda carry: carry.prev_token) if args.policy == "trackvla" else None
     traj = video.record_episode(

@@ -35,7 +35,7 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
-    """The TrackVLA++ model (paper, "Architecture"; DESIGN.md section 4).
+    """The TrackVLA++ model (paper, "Architecture"; docs/design.md, section 4).
 
     Attributes:
       siglip, dinov2: the two vision towers; their features are concatenated on channels (C = D_s + D_d).

@@ -23,22 +23,13 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from trackvla_jax.configs import RunConfig, get_config
+from trackvla_jax.configs import get_config
 
 __all__ = ["paired_difference", "run_demo"]
 
 log = logging.getLogger(__name__)
 
 _BASELINES = ("expert", "color_servo", "random", "stationary")
-
-
-def _env_config(cfg: RunConfig, jitter: bool):
-    from trackvla_jax.sim import camera
-    from trackvla_jax.sim.env import EnvConfig
-
-    m, d = cfg.model, cfg.data
-    kw = {"camera_jitter": camera.CameraJitter()} if jitter else {}
-    return EnvConfig(split=d.split, num_views=m.num_views, image_size=m.image_size, **kw)
 
 
 def _row(name: str, summary: dict) -> str:
@@ -60,7 +51,7 @@ def run_demo(
     video: bool = True,
 ) -> dict:
     """Run the whole demo; returns the report dict (also written to ``results/demo.json``)."""
-    from trackvla_jax import policy as policy_lib
+    from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, metrics, policies
     from trackvla_jax.sim.env import make_env
     from trackvla_jax.train import data as data_lib
@@ -77,7 +68,7 @@ def run_demo(
     log.info(
         "1/4 generating %d expert episodes of %s (%s)", cfg.data.episodes, cfg.data.split, workdir / "data"
     )
-    env_train = _env_config(cfg, cfg.data.camera_jitter)
+    env_train = agent.env_config(cfg)
     manifest = data_lib.generate(
         env_train,
         workdir / "data",
@@ -101,12 +92,12 @@ def run_demo(
 
     # 3. evaluation on fresh episodes (a different key from the training data), same bank for every row
     t0 = time.perf_counter()
-    env = make_env(_env_config(cfg, False))
+    env = make_env(agent.env_config(cfg, camera_jitter=False))
     n = eval_episodes
     log.info("3/4 evaluating on %d fresh %s episodes", n, cfg.data.split)
     bank = evaluate.episode_bank(env, jax.random.PRNGKey(10_000 + seed), n, 1)
     rows = {}
-    model_policy = policy_lib.sim_policy(state.params, cfg.model, name="trackvla (tiny)")
+    model_policy = agent.sim_policy(state.params, cfg.model, name="trackvla (tiny)")
     for pol in (model_policy, *(policies.POLICIES[b]() for b in _BASELINES)):
         recs, timing = evaluate.run_episodes(env, pol, jax.random.PRNGKey(seed), n, num_worlds=n, bank=bank)
         summary = metrics.summarize(recs)

@@ -1,6 +1,7 @@
 """TrackVLA++: dual vision encoder, grid pooling, projector, Qwen2 with Polar-CoT vocabulary, action head.
 
-Paper, "Architecture"; DESIGN.md section 4. One control step reads, in this order (``S = cfg.prefix_len``)::
+Paper, "Architecture"; docs/design.md, section 4. One control step reads, in this order
+(``S = cfg.prefix_len``)::
 
     [ TIM (n_tim) | history coarse, oldest first, views in order (k * N * c^2) | current fine (N * 64)
       | instruction (L) | <cot> ]  ->  reasoning logits at <cot> (Eq. 2)
@@ -18,7 +19,7 @@ Two ways through the same weights:
 Without CoT (``use_cot=False``, the paper's base row) the query is ``<act>`` and there is no second pass.
 
 The LLM vocabulary is the text vocabulary, then ``<cot>``, ``<act>``, then the K Polar-CoT tokens; the
-reasoning loss and the confidence use the K reasoning rows of the LM head only (DESIGN.md section 2).
+reasoning loss and the confidence use the K reasoning rows of the LM head only (docs/design.md, section 3).
 """
 
 from __future__ import annotations
@@ -129,7 +130,7 @@ class TrackVLA(nnx.Module):
         f, c = cfg.fine_grid, cfg.coarse_grid
         return fine.reshape(*lead, f, f, -1), coarse.reshape(*lead, c, c, -1)
 
-    # ---- the input sequence (DESIGN.md section 4)
+    # ---- the input sequence (docs/design.md, section 4)
 
     def _project(self, x: jax.Array) -> jax.Array:
         return self.projector(x.astype(jnp.float32))
@@ -266,15 +267,15 @@ class TrackVLA(nnx.Module):
           offset: float [B, 2] each sample's camera centre in the robot frame, (forward, left) metres; the
             label's sector (relative to the robot centre) is then seen at `tim.camera_bearing`; None = 0.
         Returns:
-          batched `tim.TIMState` ([B, n_tim, C] memory): `tim.update` applied frame by frame, exactly as
-          `policy.policy_step` does at inference, with candidate = `tim.candidate` at the label's bearing and
-          confidence = 1 for a valid label, 0 for ``<invalid>`` (the confidence of a one-hot label; Eq. 5).
+          batched `tim.TIMState` ([B, n_tim, C] memory): `tim.step` frame by frame, the step
+          `policy.policy_step` takes at inference, with the label as the token and confidence 1 for a valid
+          label, 0 for ``<invalid>`` (the confidence of a one-hot label; Eq. 5).
           Slots before the episode start are skipped, not folded in as zeros.
         """
         cfg = self.cfg
         b = np.shape(labels)[0]
         yaws = tim.default_view_yaws(cfg.num_views)
-        angle, dist, valid = decode(cfg.polar, labels)
+        valid = decode(cfg.polar, labels)[2]
         conf = (valid & frame_mask).astype(jnp.float32)
         if hfov is None:
             hfov = jnp.full((b,), cfg.hfov, jnp.float32)
@@ -283,18 +284,17 @@ class TrackVLA(nnx.Module):
             hfov = jnp.asarray(hfov, jnp.float32)
         if offset is not None:
             _expect("offset", offset, (b, 2), "float [B, 2] (forward, left) metres, one per sample")
-            angle = tim.camera_bearing(angle, dist, jnp.asarray(offset, jnp.float32)[:, None])
+            offset = jnp.asarray(offset, jnp.float32)
 
-        def one(fine_w, angle_w, conf_w, live_w, hfov_w):
+        def one(fine_w, label_w, conf_w, live_w, hfov_w, offset_w):
             def body(state, xs):
-                f, a, c_, live = xs
-                new = tim.update(state, tim.candidate(f, a, cfg.tim_tokens, yaws, hfov_w), c_)
-                return jax.tree.map(lambda n_, o: jnp.where(live, n_, o), new, state), None
+                f, r, c_, live = xs
+                return tim.step(state, f, r, c_, cfg.polar, yaws, hfov_w, offset_w, live), None
 
             state0 = tim.init(cfg.tim_tokens, cfg.feature_dim)
-            return jax.lax.scan(body, state0, (fine_w, angle_w, conf_w, live_w))[0]
+            return jax.lax.scan(body, state0, (fine_w, label_w, conf_w, live_w))[0]
 
-        return jax.vmap(one)(fine, angle, conf, frame_mask, hfov)
+        return jax.vmap(one)(fine, labels, conf, jnp.asarray(frame_mask, bool), hfov, offset)
 
     def forward_tracking(
         self,

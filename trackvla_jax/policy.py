@@ -11,8 +11,7 @@ Top to bottom, one control step T of one robot (`policy_step`; vmap it for many 
     6. push the coarse features into the ring; keep fine, r_T and C_T for the next step's TIM update.
 
 Everything the policy remembers is the explicit `PolicyCarry` pytree; nothing is stored elsewhere.
-`sim_policy` wraps the model as an MJX-EVT `Policy`, so the simulator's one rollout loop
-(`sim.rollout.rollout`, vmapped over worlds) runs it for evaluation, DAgger collection and videos.
+The policy knows nothing of the simulator: `trackvla_jax.agent` runs it in MJX-EVT.
 """
 
 from __future__ import annotations
@@ -30,10 +29,8 @@ from trackvla_jax.tokenizer import PAD_ID
 __all__ = [
     "PolicyCarry",
     "PolicyOutput",
-    "episode_rig",
     "init_carry",
     "policy_step",
-    "sim_policy",
 ]
 
 
@@ -124,12 +121,11 @@ def _tim_step(cfg: ModelConfig, carry: PolicyCarry, hfov=None, offset=None) -> t
     hfov: float [] (None = ``cfg.hfov``), offset: float [2] or None: the cameras' rig (`policy_step`).
     """
     hfov = cfg.hfov if hfov is None else hfov
-    angle, dist, _ = polar_cot.decode(cfg.polar, carry.prev_token)
-    if offset is not None:  # the sector is relative to the robot centre; the cameras sit at `offset`
-        angle = tim.camera_bearing(angle, dist, offset)
-    cand = tim.candidate(carry.prev_fine, angle, cfg.tim_tokens, tim.default_view_yaws(cfg.num_views), hfov)
-    new = tim.update(carry.tim, cand, carry.prev_confidence)
-    return jax.tree.map(lambda n, o: jnp.where(carry.t > 0, n, o), new, carry.tim)
+    yaws = tim.default_view_yaws(cfg.num_views)
+    return tim.step(
+        carry.tim, carry.prev_fine, carry.prev_token, carry.prev_confidence, cfg.polar, yaws, hfov, offset,
+        live=carry.t > 0,
+    )  # fmt: skip
 
 
 def _check_rig(hfov, offset) -> tuple[jax.Array | None, jax.Array | None]:
@@ -148,19 +144,6 @@ def _check_rig(hfov, offset) -> tuple[jax.Array | None, jax.Array | None]:
     return as_f32(hfov), as_f32(offset)
 
 
-def episode_rig(state) -> tuple[jax.Array, jax.Array]:
-    """(hfov float32 [...], offset float32 [..., 2]): an MJX-EVT state's camera rig (``info["camera"]``).
-
-    The rig is the cameras' calibration, as a real robot knows its own; it is the only entry of ``info``
-    the model's policy reads (to place its TIM strips, Eq. 3). With camera jitter off it is the
-    environment's static rig (its hfov, no offset).
-    """
-    from trackvla_jax.sim.camera import CameraParams
-
-    rig = CameraParams.from_vector(state.info["camera"])
-    return rig.hfov, rig.offset
-
-
 def policy_step(
     params: nnx.State, carry: PolicyCarry, obs, instruction, hfov=None, offset=None
 ) -> tuple[PolicyCarry, PolicyOutput]:
@@ -172,7 +155,7 @@ def policy_step(
       carry: `PolicyCarry` from `init_carry` or the previous step (its ``cfg`` selects the model).
       obs: uint8 [N, H, W, 3] the current views. instruction: int [L <= instruction_len] word ids.
       hfov, offset: the cameras' rig, used to place the TIM candidate strip (may be traced, e.g. a
-        camera-jittered episode's: `episode_rig`): hfov float [] the horizontal field of view in radians
+        camera-jittered episode's: `agent.episode_rig`): hfov float [] the horizontal field of view in radians
         (None = ``cfg.hfov``); offset float [2] their centre in the robot frame, (forward, left) metres
         (None = at the robot centre).
     Returns:
@@ -231,25 +214,3 @@ def policy_step(
         reasoning_logits=logits.astype(jnp.float32),
     )
     return new_carry, out
-
-
-def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla", command_horizon: int = 1):
-    """The model as an MJX-EVT `Policy` (for `sim.evaluate.run_episodes`, `sim.video.record_episode`).
-
-    It reads only ``state.obs``, ``state.instruction`` and the camera calibration (`episode_rig`), and
-    drives towards its waypoint number ``command_horizon`` (`sim.robot.waypoints_to_command`).
-    """
-    from trackvla_jax.sim.policies import Policy
-    from trackvla_jax.sim.robot import RobotConfig, waypoints_to_command
-
-    robot = RobotConfig()
-
-    def init(state):
-        return init_carry(cfg)
-
-    def act(carry, state, key):
-        del key
-        carry, out = policy_step(params, carry, state.obs, state.instruction, *episode_rig(state))
-        return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
-
-    return Policy(name=name, init=init, act=act)

@@ -2,7 +2,7 @@
 
     mesh = make_mesh(data=-1, fsdp=8)                       # all devices: 1 x 8 (or e.g. 4 x 2)
     state = shard_tree(state, train_state_shardings(state, mesh))
-    train_step = sharded_train_step(run_cfg, mesh, state)   # jit with in/out shardings, state donated
+    train_step = trackvla_jax.train.step.sharded_train_step(run_cfg, mesh, state)  # state donated
     states = shard_tree(states, worlds_sharding(mesh, states))  # evaluation: worlds over all devices
 
 Mesh axes: ``data`` (pure data parallelism: parameters replicated along it) and ``fsdp`` (fully sharded data
@@ -33,13 +33,11 @@ __all__ = [
     "MESH_AXES",
     "PARAM_RULES",
     "batch_sharding",
-    "init_sharded_train_state",
     "initialize_distributed",
     "logical_axes",
     "make_mesh",
     "param_shardings",
     "shard_tree",
-    "sharded_train_step",
     "train_state_shardings",
     "worlds_sharding",
 ]
@@ -190,38 +188,6 @@ def worlds_sharding(mesh: Mesh, tree):
 def shard_tree(tree, shardings):
     """``jax.device_put`` every leaf onto its sharding (works across processes for global arrays)."""
     return jax.device_put(tree, shardings)
-
-
-def init_sharded_train_state(cfg, mesh: Mesh, key=None):
-    """`TrainState` initialised directly into its shardings (no single-device copy of the full model)."""
-    from trackvla_jax.train.step import init_train_state
-
-    abstract = jax.eval_shape(lambda: init_train_state(cfg, key))
-    shardings = train_state_shardings(abstract, mesh)
-    return jax.jit(lambda: init_train_state(cfg, key), out_shardings=shardings)()
-
-
-def sharded_train_step(cfg, mesh: Mesh, state):
-    """`train_step` compiled for ``mesh``: state sharded by `train_state_shardings`, batch over devices.
-
-    Returns ``step(state, batch) -> (state, metrics)``; the state is donated, metrics are replicated.
-    """
-    from trackvla_jax.train.step import _check_batch, step_fn
-
-    state_sh = train_state_shardings(state, mesh)
-    fn = jax.jit(
-        step_fn(cfg),
-        in_shardings=(state_sh, None),
-        out_shardings=(state_sh, NamedSharding(mesh, PartitionSpec())),
-        donate_argnums=0,
-    )
-
-    def step(state, batch):
-        _check_batch(cfg, batch)
-        batch = shard_tree(batch, batch_sharding(mesh, batch))
-        return fn(state, batch)
-
-    return step
 
 
 def initialize_distributed(

@@ -23,7 +23,7 @@ import numpy as np
 from flax import struct
 
 from trackvla_jax._checks import check_axis, check_finite, check_positive_int, check_rank, is_concrete
-from trackvla_jax.polar_cot import wrap_angle
+from trackvla_jax.polar_cot import PolarCoTConfig, decode, wrap_angle
 
 __all__ = [
     "SUPPORTED_TOKENS",
@@ -34,6 +34,7 @@ __all__ = [
     "gate_weight",
     "init",
     "mean_confidence",
+    "step",
     "update",
 ]
 
@@ -249,3 +250,33 @@ def candidate(
         return strip.reshape(rows * 2, -1)
     pairs = strip.reshape(rows // 2, 2, 2, -1).astype(jnp.float32)  # [4, row pair, col, C]
     return pairs.mean(axis=(1, 2)).astype(fine.dtype)
+
+
+def step(
+    state: TIMState,
+    fine: jax.Array,
+    token: jax.Array,
+    confidence: jax.Array,
+    polar: PolarCoTConfig,
+    view_yaws: jax.Array,
+    hfov,
+    offset: jax.Array | None = None,
+    live=True,
+) -> TIMState:
+    """One TIM step (Eqs. 3-4) from the previous frame, the only one inference and training use.
+
+    Args:
+      state: M_{T-1}. fine: [N_views, 8, 8, C] the previous frame's fine features. token: int [] its
+        Polar-CoT token r_{T-1}; confidence: float [] C_{T-1} (Eq. 5; 0 for ``<invalid>``).
+      polar: the token discretisation; view_yaws [N_views], hfov []: the cameras (see `candidate`).
+      offset: float [2] the cameras' centre in the robot frame (forward, left) metres, or None (at the
+        centre): the token's sector is relative to the robot centre and is read at `camera_bearing`.
+      live: bool []: False leaves ``state`` as it is (no previous frame, or a slot before the episode).
+    Returns:
+      M_T: `update` with the candidate strip read at the token's bearing; the memory's size is ``state``'s.
+    """
+    angle, dist, _ = decode(polar, token)
+    if offset is not None:
+        angle = camera_bearing(angle, dist, offset)
+    new = update(state, candidate(fine, angle, state.memory.shape[0], view_yaws, hfov), confidence)
+    return jax.tree.map(lambda n, o: jnp.where(live, n, o), new, state)

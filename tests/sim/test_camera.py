@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 
 from trackvla_jax.sim import camera as C
+from trackvla_jax.sim import mjcf
+from trackvla_jax.sim import prisms as P
 from trackvla_jax.sim import scene as S
 
 SIZE = 32
@@ -17,11 +19,11 @@ NUM_HUMANS = 6
 
 def _human_set(xys, yaws, heights, hats, start_body=1):
     parts = [
-        S.stand_in_human(xy, yaw, body=start_body + i, height=h, hat=hat)
+        P.stand_in_human(xy, yaw, body=start_body + i, height=h, hat=hat)
         for i, (xy, yaw, h, hat) in enumerate(zip(xys, yaws, heights, hats, strict=True))
     ]
-    parts += [S.empty_prisms(7)] * (NUM_HUMANS - len(parts))
-    return S.concat_prisms(*parts)
+    parts += [P.empty_prisms(7)] * (NUM_HUMANS - len(parts))
+    return P.concat_prisms(*parts)
 
 
 def _world(seed):
@@ -53,9 +55,9 @@ STATIC_SLOTS = 12  # hand-made scenes are padded to one static size so the jitte
 
 def _empty_scene(extra=None, ceiling=jnp.inf):
     base = (
-        S.empty_prisms(STATIC_SLOTS)
+        P.empty_prisms(STATIC_SLOTS)
         if extra is None
-        else S.concat_prisms(extra, S.empty_prisms(STATIC_SLOTS - extra.num))
+        else P.concat_prisms(extra, P.empty_prisms(STATIC_SLOTS - extra.num))
     )
     return S.scene_from_prisms(base, ceiling_height=ceiling, bounds=(-8.0, -8.0, 8.0, 8.0), resolution=0.25)
 
@@ -126,9 +128,9 @@ def test_reference_matches_mujoco_ray_casting(worlds):
 
     # (1) mjx.ray on the boxes.
     boxes = sc_np.replace(
-        prisms=sc_np.prisms.replace(active=sc_np.prisms.active & (sc_np.prisms.kind == S.BOX))
+        prisms=sc_np.prisms.replace(active=sc_np.prisms.active & (sc_np.prisms.kind == P.BOX))
     )
-    xml, geom_prism = S.scene_mjcf(boxes)
+    xml, geom_prism = mjcf.scene_mjcf(boxes)
     m = mujoco.MjModel.from_xml_string(xml)
     md = mujoco.MjData(m)
     mujoco.mj_forward(m, md)
@@ -143,7 +145,7 @@ def test_reference_matches_mujoco_ray_casting(worlds):
     # (2) C mj_ray on everything, the humans as mocap bodies after the scene's geoms (inactive slots
     # transparent).
     hp = jax.tree_util.tree_map(np.asarray, hum)
-    xml, geom_prism = S.scene_mjcf(sc_np, extra_bodies=S.mocap_prisms_xml(hp, "human"))
+    xml, geom_prism = mjcf.scene_mjcf(sc_np, extra_bodies=mjcf.mocap_prisms_xml(hp, "human"))
     m = mujoco.MjModel.from_xml_string(xml)
     md = mujoco.MjData(m)
     mujoco.mj_forward(m, md)
@@ -200,7 +202,7 @@ def test_pixel_count_scales_with_resolution():
         np.array([d * math.cos(b), d * math.sin(b)])
         for d, b in ((1.6, 0.0), (2.0, 0.35), (2.4, -0.3), (1.8, 0.6), (2.8, -0.6), (2.2, 0.15))
     ]
-    hum = S.concat_prisms(*[S.stand_in_human(xy, 0.4 * i, body=1) for i, xy in enumerate(spots)])
+    hum = P.concat_prisms(*[P.stand_in_human(xy, 0.4 * i, body=1) for i, xy in enumerate(spots)])
     counts = {}
     for size in (SIZE, 2 * SIZE):
         _, seg, _ = C.render(_empty_scene(), hum, jnp.zeros(3), C.CameraConfig(num_views=1, image_size=size))
@@ -211,7 +213,7 @@ def test_pixel_count_scales_with_resolution():
 
 def test_human_behind_wall_is_invisible():
     cfg = C.CameraConfig(num_views=1, image_size=SIZE)
-    wall = S.make_prisms([S.BOX], [[1.5, 0.0]], [[0.06, 1.5]], [0.0], [2.6])
+    wall = P.make_prisms([P.BOX], [[1.5, 0.0]], [[0.06, 1.5]], [0.0], [2.6])
     hum = _human_set([np.array([2.5, 0.2])], [0.0], [1.75], [False])
     for scene in (_empty_scene(wall), _empty_scene(wall, ceiling=2.6)):
         for fn in (C.render, C.render_reference):
@@ -227,8 +229,8 @@ def test_sky_without_ceiling_and_top_and_bottom_faces():
     """No ceiling: rows above every object see nothing (seg -1, depth max_depth) in both paths; a low table
     shows its top face and a hanging cabinet its bottom face."""
     cfg = C.CameraConfig(num_views=1, image_size=SIZE)
-    props = S.make_prisms(
-        [S.BOX, S.BOX],
+    props = P.make_prisms(
+        [P.BOX, P.BOX],
         [[2.0, 0.5], [2.0, -0.6]],
         [[0.4, 0.3], [0.4, 0.2]],
         [0.0, 1.2],
@@ -258,8 +260,8 @@ def test_k_nearest_overflow_drops_only_far_prisms():
     the reference): with k = 4 only the 4 nearest survive; everything else shows what lies behind."""
     n = STATIC_SLOTS
     xs = 1.0 + 0.5 * np.arange(n)
-    posts = S.make_prisms(
-        [S.CYLINDER] * n,
+    posts = P.make_prisms(
+        [P.CYLINDER] * n,
         np.stack([xs, np.zeros(n)], -1),
         np.full(n, 0.12),
         np.zeros(n),
@@ -325,7 +327,7 @@ def test_bad_pose_and_inputs_raise():
     # under jit the check cannot raise: a blank frame, never NaN
     # (the jitted kernel itself, as reached from inside a user's jit; reuses an earlier compilation)
     nan_pose = jnp.array([0.0, jnp.nan, 0.0])
-    out = C._render_fast_jit(scene, S.concat_prisms(scene.prisms, NO_HUMANS), nan_pose, cfg)
+    out = C._render_fast_jit(scene, P.concat_prisms(scene.prisms, NO_HUMANS), nan_pose, cfg)
     assert (np.asarray(out["seg"]) == -1).all() and (np.asarray(out["depth"]) == cfg.max_depth).all()
     assert not np.asarray(out["rgb"]).any()
     with pytest.raises(ValueError, match="cfg"):
@@ -333,7 +335,7 @@ def test_bad_pose_and_inputs_raise():
     with pytest.raises(ValueError, match="prisms_dynamic"):
         C.render(scene, "humans", jnp.zeros(3), cfg)
     with pytest.raises(ValueError, match="body"):
-        C.render(scene, S.stand_in_human(jnp.zeros(2), body=300), jnp.zeros(3), cfg)
+        C.render(scene, P.stand_in_human(jnp.zeros(2), body=300), jnp.zeros(3), cfg)
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -410,7 +412,7 @@ def test_wider_fov_shrinks_the_target_by_the_tangent_ratio():
         np.array([d * math.cos(b), d * math.sin(b)])
         for d, b in ((1.8, 0.0), (2.2, 0.25), (2.6, -0.2), (2.0, 0.35), (3.0, -0.3), (2.4, 0.1))
     ]
-    hum = S.concat_prisms(*[S.stand_in_human(xy, 0.4 * i, body=1) for i, xy in enumerate(spots)])
+    hum = P.concat_prisms(*[P.stand_in_human(xy, 0.4 * i, body=1) for i, xy in enumerate(spots)])
     cfg = C.CameraConfig(num_views=1, image_size=SIZE)
     counts = {}
     for deg in (75.0, 105.0):
@@ -429,7 +431,7 @@ def test_offset_and_height_move_the_camera():
     yaw, dist = 0.7, 3.0
     fwd = np.array([math.cos(yaw), math.sin(yaw)])
     robot = np.array([1.0, -2.0])
-    wall = S.make_prisms([S.BOX], [robot + (dist + 0.06) * fwd], [[0.06, 4.0]], [0.0], [3.0], yaw=[yaw])
+    wall = P.make_prisms([P.BOX], [robot + (dist + 0.06) * fwd], [[0.06, 4.0]], [0.0], [3.0], yaw=[yaw])
     scene = _empty_scene(wall, ceiling=3.0)
     pose = jnp.array([robot[0], robot[1], yaw], jnp.float32)
     cfg = C.CameraConfig(num_views=1, image_size=SIZE)
@@ -506,7 +508,7 @@ def test_bad_params_raise(params, name):
 def test_bad_params_under_jit_render_blank():
     scene = _empty_scene()
     cfg = C.CameraConfig(num_views=1, image_size=SIZE)
-    prisms = S.concat_prisms(scene.prisms, NO_HUMANS)
+    prisms = P.concat_prisms(scene.prisms, NO_HUMANS)
     for bad in (_params(hfov=4.0), _params(height=-0.5), _params(offset=(0.0, float("inf")))):
         out = C._render_fast_jit(scene, prisms, jnp.zeros(3), cfg, bad)
         assert (np.asarray(out["seg"]) == -1).all() and (np.asarray(out["depth"]) == cfg.max_depth).all()

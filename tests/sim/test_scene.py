@@ -9,6 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from trackvla_jax.sim import mjcf
+from trackvla_jax.sim import prisms as P
 from trackvla_jax.sim import scene as S
 
 CFG = S.SceneConfig()
@@ -61,7 +63,7 @@ def test_layout_statistics(scenes):
     kinds = np.concatenate([p.kind[S.NUM_STRUCTURE :] for p in allp])[furn]
     z0 = np.concatenate([p.z0[S.NUM_STRUCTURE :] for p in allp])[furn]
     z1 = np.concatenate([p.z1[S.NUM_STRUCTURE :] for p in allp])[furn]
-    assert (kinds == S.CYLINDER).any() and (kinds == S.BOX).any()
+    assert (kinds == P.CYLINDER).any() and (kinds == P.BOX).any()
     assert (z1 < 0.7).any(), "some furniture lower than the camera (top faces seen)"
     assert (z1 > 1.5).any(), "some tall furniture"
     assert (z0 > 0.7).any(), "some hanging furniture (bottom faces seen)"
@@ -115,7 +117,7 @@ def test_occupancy_marks_walls_and_furniture_and_frees_doors(scenes):
             for a in np.linspace(-0.9, 0.9, 7):
                 for b in (-0.9, 0.0, 0.9):
                     xy = p.center[i] + a * p.half[i, 0] * u + b * p.half[i, 1] * v
-                    if p.kind[i] == S.CYLINDER and a * a + b * b > 1:
+                    if p.kind[i] == P.CYLINDER and a * a + b * b > 1:
                         continue
                     r, c = _cells(sc, xy)
                     if 0 <= r < sc.occ.shape[0] and 0 <= c < sc.occ.shape[1]:
@@ -155,8 +157,8 @@ def test_apartment_connected_and_spawn_is_the_component(scenes):
 
 
 def test_occupancy_grid_margin_and_helpers():
-    p = S.make_prisms(
-        [S.BOX, S.CYLINDER],
+    p = P.make_prisms(
+        [P.BOX, P.CYLINDER],
         [[0.0, 0.0], [2.0, 0.0]],
         [[0.5, 0.2], [0.3, 0.3]],
         [0, 0],
@@ -172,14 +174,14 @@ def test_occupancy_grid_margin_and_helpers():
     np.testing.assert_allclose(
         np.asarray(sc.cell_to_world(jnp.array(cell(2.0, 0.0)))), [2.025, 0.025], atol=1e-6
     )
-    both = S.concat_prisms(p, S.empty_prisms(3))
+    both = P.concat_prisms(p, P.empty_prisms(3))
     assert both.num == 5 and not np.asarray(both.active[2:]).any()
 
 
 def test_scene_mjcf_compiles_with_geom_map(scenes):
     sc = scenes[0]
     extra = '<body name="robot" pos="1 1 0.3"><freejoint/><geom type="box" size="0.2 0.2 0.1"/></body>'
-    xml, geom_prism = S.scene_mjcf(sc, extra_bodies=[extra])
+    xml, geom_prism = mjcf.scene_mjcf(sc, extra_bodies=[extra])
     assert "<material" in xml
     m = mujoco.MjModel.from_xml_string(xml)
     n_static = len(geom_prism)
@@ -188,7 +190,7 @@ def test_scene_mjcf_compiles_with_geom_map(scenes):
     for g in range(2, n_static):
         i = geom_prism[g]
         assert mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) == f"prism_{i}"
-        want = mujoco.mjtGeom.mjGEOM_BOX if sc.prisms.kind[i] == S.BOX else mujoco.mjtGeom.mjGEOM_CYLINDER
+        want = mujoco.mjtGeom.mjGEOM_BOX if sc.prisms.kind[i] == P.BOX else mujoco.mjtGeom.mjGEOM_CYLINDER
         assert m.geom_type[g] == want
         np.testing.assert_allclose(m.geom_pos[g][:2], sc.prisms.center[i], atol=1e-5)
         np.testing.assert_allclose(m.geom_pos[g][2], (sc.prisms.z0[i] + sc.prisms.z1[i]) / 2, atol=1e-5)

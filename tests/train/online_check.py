@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from test_dagger import CFG, OVERRIDES
 
+from trackvla_jax import agent
 from trackvla_jax import model as model_lib
 from trackvla_jax.configs import get_config
 from trackvla_jax.sim import policies
@@ -20,7 +21,7 @@ from trackvla_jax.train.loop import load_policy_params
 
 
 def test_relabel_equals_a_separate_expert_rollout():
-    env = make_env(dagger.env_config(CFG))
+    env = make_env(agent.env_config(CFG))
     expert = policies.expert(env.cfg.robot)
     key = jax.random.PRNGKey(5)
     s0 = jax.jit(env.reset)(key)

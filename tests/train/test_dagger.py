@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from trackvla_jax import agent
 from trackvla_jax.configs import DaggerConfig, get_config
 from trackvla_jax.sim import policies
 from trackvla_jax.sim.env import make_env
@@ -31,7 +32,7 @@ def test_dagger_config_checks_and_schedule():
 
 
 def test_mixture_executes_teacher_or_learner():
-    env = make_env(dagger.env_config(CFG))
+    env = make_env(agent.env_config(CFG))
     state = jax.jit(env.reset)(jax.random.PRNGKey(1))
     learner, teacher = policies.stationary(), policies.random_policy()
     key = jax.random.PRNGKey(9)

@@ -11,7 +11,7 @@ import pytest
 from tensorboardX.crc32c import crc32c as reference_crc32c
 from tensorboardX.proto.event_pb2 import Event
 
-from trackvla_jax.train.logs import MetricsLogger, crc32c, masked_crc32c, read_jsonl
+from trackvla_jax.train.logs import MetricsLogger, read_jsonl
 
 
 def reference_mask(crc: int) -> int:
@@ -41,20 +41,6 @@ def read_events(path) -> list[Event]:
     return [Event.FromString(payload) for payload in read_records(path)]
 
 
-def test_crc32c_matches_known_vector_and_tensorboardx():
-    assert crc32c(b"123456789") == 0xE3069283
-    assert crc32c(b"") == 0
-    rng = np.random.default_rng(0)
-    for size in (1, 7, 64, 1000):
-        data = rng.integers(0, 256, size, dtype=np.uint8).tobytes()
-        assert crc32c(data) == reference_crc32c(data)
-        assert masked_crc32c(data) == reference_mask(reference_crc32c(data))
-        assert crc32c(data[size // 2 :], crc32c(data[: size // 2])) == crc32c(data)
-    assert crc32c(bytearray(b"abc")) == crc32c(memoryview(b"abc")) == crc32c(b"abc")
-    with pytest.raises(TypeError, match="data: expected bytes"):
-        crc32c("text")
-
-
 def test_scalars_round_trip_through_tensorboard_protobuf(tmp_path):
     logged = [
         (0, {"loss": 2.5, "lr": 1e-3}),
@@ -72,7 +58,7 @@ def test_scalars_round_trip_through_tensorboard_protobuf(tmp_path):
 
     payloads = read_records(logger.event_path)
     events = [Event.FromString(payload) for payload in payloads]
-    # the hand encoding is byte for byte what protobuf's own serialiser writes
+    # every frame's CRCs were checked (read_records); each record is one protobuf Event
     assert [event.SerializeToString() for event in events] == payloads
     assert events[0].file_version == "brain.Event:2" and not events[0].HasField("summary")
     assert len(events) == 1 + len(logged)

@@ -9,8 +9,8 @@ an optional reshape hook. `load_into` then
   2. reads one parameter at a time from memory-mapped files, casts it, and places it on the device, so the
      peak host memory is one parameter, never a second copy of the model.
 
-The safetensors format is parsed here (an 8-byte header length, a JSON header, raw little-endian data),
-which lets truncated or corrupt files fail with a message naming the file instead of a crash later.
+Files are read with the ``safetensors`` library (memory-mapped, one tensor at a time); a truncated or
+corrupt file fails on opening with a `CheckpointError` naming it, not with a crash later.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ import dataclasses
 import json
 import os
 import re
-import struct
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 
@@ -28,6 +27,8 @@ import jax.numpy as jnp
 import ml_dtypes
 import numpy as np
 from flax import nnx
+from safetensors import SafetensorError, safe_open
+from safetensors.numpy import save_file
 
 __all__ = [
     "CheckpointError",
@@ -74,49 +75,28 @@ class KeyMismatchError(ValueError):
 @dataclasses.dataclass(frozen=True)
 class _TensorInfo:
     file: Path
+    key: str  # the key in the file (before `strip_prefixes`)
     dtype: np.dtype
     shape: tuple[int, ...]
-    start: int  # absolute byte offset in the file
-    end: int
 
 
-def _read_header(file: Path) -> dict[str, _TensorInfo]:
+def _open(file: Path):
     try:
-        size = file.stat().st_size
-        with open(file, "rb") as f:
-            raw = f.read(8)
-            if len(raw) < 8:
-                raise CheckpointError(f"{file}: truncated safetensors file ({size} bytes, no header)")
-            (n,) = struct.unpack("<Q", raw)
-            if n > size - 8 or n > 100_000_000:
-                raise CheckpointError(
-                    f"{file}: corrupt or truncated header (claims {n} bytes, file has {size})"
-                )
-            header = json.loads(f.read(n).decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as e:
-        raise CheckpointError(f"{file}: corrupt safetensors header ({e})") from e
-    if not isinstance(header, dict):
-        raise CheckpointError(f"{file}: corrupt safetensors header (not a JSON object)")
-    base = 8 + n
+        return safe_open(str(file), framework="numpy")
+    except SafetensorError as e:
+        raise CheckpointError(f"{file}: truncated or corrupt safetensors file ({e})") from e
+
+
+def _read_header(handle, file: Path) -> dict[str, _TensorInfo]:
     out: dict[str, _TensorInfo] = {}
-    for key, meta in header.items():
-        if key == "__metadata__":
-            continue
-        try:
-            dtype = _DTYPES[meta["dtype"]]
-            shape = tuple(int(s) for s in meta["shape"])
-            start, end = (int(o) for o in meta["data_offsets"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise CheckpointError(f"{file}: corrupt entry for tensor {key!r}: {meta!r}") from e
-        if end - start != int(np.prod(shape, dtype=np.int64)) * dtype.itemsize or start < 0:
+    for key in handle.keys():
+        info = handle.get_slice(key)
+        name = info.get_dtype()
+        if name not in _DTYPES:
             raise CheckpointError(
-                f"{file}: tensor {key!r} has byte range {start}..{end}, inconsistent with {shape}"
+                f"{file}: tensor {key!r} has dtype {name}, expected one of {sorted(_DTYPES)}"
             )
-        if base + end > size:
-            raise CheckpointError(
-                f"{file}: truncated: tensor {key!r} ends at byte {base + end}, the file has {size} bytes"
-            )
-        out[key] = _TensorInfo(file, dtype, shape, base + start, base + end)
+        out[key] = _TensorInfo(file, key, _DTYPES[name], tuple(int(d) for d in info.get_shape()))
     return out
 
 
@@ -154,8 +134,9 @@ class SafetensorsFolder:
             )
         self.path = path
         self.tensors: dict[str, _TensorInfo] = {}
-        for f in files:
-            for key, info in _read_header(f).items():
+        self._handles = {f: _open(f) for f in files}
+        for f, handle in self._handles.items():
+            for key, info in _read_header(handle, f).items():
                 for prefix in strip_prefixes:
                     if key.startswith(prefix):
                         key = key[len(prefix) :]
@@ -163,7 +144,6 @@ class SafetensorsFolder:
                 if key in self.tensors:
                     raise CheckpointError(f"{f}: tensor {key!r} appears twice in the folder")
                 self.tensors[key] = info
-        self._maps: dict[Path, np.memmap] = {}
 
     def keys(self) -> set[str]:
         return set(self.tensors)
@@ -178,12 +158,9 @@ class SafetensorsFolder:
         return self.tensors[key].dtype
 
     def get(self, key: str) -> np.ndarray:
-        """A read-only memory-mapped view of one tensor (no copy until used)."""
+        """One tensor, read from its memory-mapped file."""
         info = self.tensors[key]
-        mm = self._maps.get(info.file)
-        if mm is None:
-            mm = self._maps[info.file] = np.memmap(info.file, dtype=np.uint8, mode="r")
-        return mm[info.start : info.end].view(info.dtype).reshape(info.shape)
+        return self._handles[info.file].get_tensor(info.key)
 
 
 def read_config(path: str | os.PathLike) -> dict:
@@ -352,28 +329,14 @@ def write_safetensors(
 ):
     """Write ``tensors`` as one safetensors file, atomically (temp file + rename). For tests and exports."""
     path = Path(path)
-    header: dict = {"__metadata__": metadata or {"format": "np"}}
-    offset = 0
-    arrays = []
+    arrays = {}
     for key in sorted(tensors):
         arr = np.ascontiguousarray(np.asarray(tensors[key]))
         if arr.dtype not in _NAMES:
             raise ValueError(f"tensors[{key!r}]: dtype {arr.dtype} has no safetensors name")
-        header[key] = {
-            "dtype": _NAMES[arr.dtype],
-            "shape": list(arr.shape),
-            "data_offsets": [offset, offset + arr.nbytes],
-        }
-        offset += arr.nbytes
-        arrays.append(arr)
-    blob = json.dumps(header, separators=(",", ":")).encode()
-    blob += b" " * (-len(blob) % 8)
+        arrays[key] = arr
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as f:
-        f.write(struct.pack("<Q", len(blob)))
-        f.write(blob)
-        for arr in arrays:
-            f.write(arr.tobytes())
-        f.flush()
+    save_file(arrays, str(tmp), metadata=metadata or {"format": "np"})
+    with open(tmp, "rb") as f:
         os.fsync(f.fileno())
     os.replace(tmp, path)

@@ -1,7 +1,8 @@
 """MJX-EVT, the batched embodied-visual-tracking benchmark.
 
 Modules, bottom up:
-  `scene`     procedural apartments of vertical prisms, occupancy grids, MJCF export;
+  `prisms`    vertical prisms (the one kind of geometry), footprints, occupancy grids;
+  `scene`     procedural apartments of prisms; `mjcf` their MuJoCo model text;
   `camera`    pure-JAX column ray casting of level multi-view cameras, plus a per-pixel reference;
   `humans`    appearance, collision-free routes (wavefront planner), walking and bodies;
   `tasks`     the STT / DT / AT splits: distractors, look-alikes, instructions, start poses;
@@ -10,12 +11,15 @@ Modules, bottom up:
   `metrics`   EVT-Bench and Gym-UnrealCV episode metrics;
   `env`       `make_env(EnvConfig)` with pure `reset` / `step`;
   `policies`  the privileged expert, an image-only colour servo, random and stationary references;
-  `evaluate`  batched evaluation with banked auto-reset; `video` episode videos.
+  `rollout`   the one loop of a policy and the environment; `wrappers` banked episodes (auto-reset);
+  `evaluate`  batched evaluation; `video` episode videos.
 """
 
 from trackvla_jax.sim import camera, scene
 from trackvla_jax.sim.camera import CameraConfig, render, render_reference
-from trackvla_jax.sim.scene import Prisms, Scene, SceneConfig, generate_scene, scene_mjcf
+from trackvla_jax.sim.mjcf import scene_mjcf
+from trackvla_jax.sim.prisms import Prisms
+from trackvla_jax.sim.scene import Scene, SceneConfig, generate_scene
 
 __all__ = [
     "CameraConfig",

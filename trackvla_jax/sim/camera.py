@@ -86,7 +86,8 @@ import numpy as np
 from flax import struct
 
 from trackvla_jax._checks import check_positive_int, is_concrete
-from trackvla_jax.sim.scene import BANDS, BOX, CHECKER, STRIPES, Prisms, Scene, check_prisms, concat_prisms
+from trackvla_jax.sim.prisms import BANDS, BOX, CHECKER, STRIPES, Prisms, check_prisms, concat_prisms
+from trackvla_jax.sim.scene import Scene
 
 __all__ = [
     "CEILING",

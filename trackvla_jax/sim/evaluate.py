@@ -72,15 +72,16 @@ def run_episodes(
     chunk: int = 25,
     progress: bool = True,
     bank: State | None = None,
-    mesh=None,
-) -> dict[str, np.ndarray]:
+    place=None,
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """Play ``num_episodes`` episodes of ``policy`` in ``env`` on ``num_worlds`` parallel worlds.
 
     Returns (records, timing): per-episode records, numpy arrays [num_episodes] (success, tracking_rate,
     collision, lost, length, plus lookalikes and tailgater: what the episode contained), and timing
     (wall_s, world_steps, worlds). ``bank`` may be given to play the same episodes with several policies
-    (as built by `episode_bank`; it is not consumed). With a ``mesh`` (`trackvla_jax.sharding.make_mesh`)
-    the worlds are split over its devices (``num_worlds`` must be a multiple of the device count).
+    (as built by `episode_bank`; it is not consumed). ``place(bank) -> bank``, when given, puts the bank
+    where it is to be played, e.g. its worlds sharded over devices (`trackvla_jax.sharding.worlds_sharding`;
+    ``num_worlds`` must then be a multiple of the device count).
     """
     if num_episodes < 1 or num_worlds < 1:
         raise ValueError(f"num_episodes/num_worlds: expected >= 1, got {num_episodes}/{num_worlds}")
@@ -90,10 +91,8 @@ def run_episodes(
     t0 = time.perf_counter()
     if bank is None:
         bank = episode_bank(env, k_bank, num_worlds, per_world)
-    if mesh is not None:
-        from trackvla_jax import sharding
-
-        bank = sharding.shard_tree(bank, sharding.worlds_sharding(mesh, bank))
+    if place is not None:
+        bank = place(bank)
     state = jax.jit(jax.vmap(EpisodeBank(env).reset))(bank)  # fresh buffers: ``bank`` is not donated
     carry = jax.vmap(policy.init)(state)
     keys = jax.random.split(k_run, num_worlds)

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trackvla_jax.sim.scene import CYLINDER, Prisms, Scene, make_prisms
+from trackvla_jax.sim.prisms import CYLINDER, Prisms, make_prisms
+from trackvla_jax.sim.scene import Scene
 from trackvla_jax.tokenizer import COLOR_NAMES
 
 __all__ = [

@@ -24,7 +24,7 @@ import numpy as np
 from mujoco import mjx
 
 from trackvla_jax.sim.humans import PARTS, Humans
-from trackvla_jax.sim.scene import BOX, CYLINDER, Prisms
+from trackvla_jax.sim.prisms import BOX, CYLINDER, Prisms
 
 __all__ = [
     "PhysicsConfig",

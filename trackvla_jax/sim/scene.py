@@ -1,32 +1,14 @@
-"""Procedural indoor scenes for MJX-EVT, built from vertical prisms.
+"""Procedural indoor scenes for MJX-EVT, built from vertical prisms (`sim.prisms`).
 
 Every object of the world is a *vertical prism*: a 2-D footprint (a rectangle rotated about z, or a
 disc) extruded between two heights ``z0 < z1``. Walls and most furniture are boxes, round furniture
 and pillars are cylinders, humans are stacks of cylinders; the floor is the plane z = 0 and the ceiling
 (optional) the plane z = ``ceiling_height``. Level cameras can then be ray cast one image *column* at a
 time (see `trackvla_jax.sim.camera`), and the same prisms rasterise into a planning grid and compile to
-MJCF for MuJoCo/MJX.
+MJCF for MuJoCo/MJX (`sim.mjcf`).
 
 World frame: metres, z up, yaw counter-clockwise about +z from +x. The apartment interior is the
 rectangle [0, Lx] x [0, Ly]; outer walls lie just outside it.
-
-Data structures
----------------
-`Prisms` (a pytree; G prisms, every field has leading axis G):
-  kind    int32 [G]     BOX = 0 (rotated rectangle), CYLINDER = 1 (disc).
-  center  float32 [G,2] footprint centre (x, y), metres.
-  yaw     float32 [G]   footprint rotation about +z, radians (boxes; ignored by cylinders).
-  half    float32 [G,2] box half-extents along its local x / y axes; cylinders use half[0] as radius
-                        (half[1] is kept equal to it).
-  z0, z1  float32 [G]   bottom and top heights, metres, z0 < z1 for active prisms.
-  color   float32 [G,3] base RGB in [0, 1].
-  pattern int32 [G]     procedural texture: PLAIN = 0, STRIPES = 1 (vertical on sides), CHECKER = 2,
-                        BANDS = 3 (horizontal on sides); top faces use world x/y.
-  scale   float32 [G]   texture period, metres (> 0).
-  body    int32 [G]     segmentation id in [0, 255]: 0 = static world, 1 = the target human, 2.. = other
-                        humans. A robot never passes its own prism to its own cameras.
-  active  bool [G]      padding slots are inactive: they are never hit, never rasterised, and let
-                        scenes with different object counts share shapes (and vmap).
 
 `Scene` (a pytree; one world; R = MAX_ROOMS, D = MAX_DOORS, [Hg, Wg] = the grid shape):
   prisms          Prisms [G_static]   static geometry, body 0, in fixed slots: 4 outer walls, 3 interior
@@ -49,8 +31,8 @@ Data structures
 
 Moving things (humans, other robots) are `Prisms` too, posed every step by their own modules and handed
 to the renderer next to `Scene.prisms` (`camera.render(scene, prisms_dynamic, pose, cfg)`);
-`occupancy_grid` rasterises any prism set (e.g. humans, for a planner), `scene_mjcf` / `prism_geom_xml`
-compile them to MJCF, and `scene_from_prisms` wraps hand-made prisms into a one-room `Scene`.
+`prisms.occupancy_grid` rasterises any prism set (e.g. humans, for a planner), `mjcf.scene_mjcf`
+compiles a scene to MJCF, and `scene_from_prisms` wraps hand-made prisms into a one-room `Scene`.
 
 Generation
 ----------
@@ -70,7 +52,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Sequence
 
 import jax
 import jax.numpy as jnp
@@ -78,59 +59,14 @@ import numpy as np
 from flax import struct
 
 from trackvla_jax._checks import check_positive_int
+from trackvla_jax.sim.prisms import BOX, PLAIN, Prisms, check_prisms, occupancy_grid, rect_axes, rects_overlap
 
-__all__ = [
-    "BANDS",
-    "BOX",
-    "CHECKER",
-    "CYLINDER",
-    "MAX_DOORS",
-    "MAX_ROOMS",
-    "PLAIN",
-    "STRIPES",
-    "Prisms",
-    "Scene",
-    "SceneConfig",
-    "check_prisms",
-    "concat_prisms",
-    "empty_prisms",
-    "generate_scene",
-    "make_prisms",
-    "mocap_prisms_xml",
-    "occupancy_grid",
-    "prism_geom_xml",
-    "scene_from_prisms",
-    "scene_mjcf",
-    "stand_in_human",
-]
+__all__ = ["MAX_DOORS", "MAX_ROOMS", "Scene", "SceneConfig", "generate_scene", "scene_from_prisms"]
 
-BOX, CYLINDER = 0, 1
-PLAIN, STRIPES, CHECKER, BANDS = 0, 1, 2, 3
 MAX_ROOMS, MAX_DOORS = 4, 3
 NUM_OUTER_WALLS, NUM_WALL_SEGMENTS, NUM_LINTELS = 4, 2 * MAX_DOORS, MAX_DOORS
 NUM_STRUCTURE = NUM_OUTER_WALLS + NUM_WALL_SEGMENTS + NUM_LINTELS  # 13 prisms before furniture
-
-
-@struct.dataclass
-class Prisms:
-    """G vertical prisms (see the module docstring for the meaning and shape of each field)."""
-
-    kind: jax.Array
-    center: jax.Array
-    yaw: jax.Array
-    half: jax.Array
-    z0: jax.Array
-    z1: jax.Array
-    color: jax.Array
-    pattern: jax.Array
-    scale: jax.Array
-    body: jax.Array
-    active: jax.Array
-
-    @property
-    def num(self) -> int:
-        """G, the number of slots (active or not)."""
-        return int(np.shape(self.kind)[-1])
+_occupancy_jit = jax.jit(occupancy_grid, static_argnums=(2, 3, 4, 5))
 
 
 @struct.dataclass
@@ -165,214 +101,6 @@ class Scene:
         """World (x, y) float32 [..., 2] of the centres of cells rc = (row, col) [..., 2]."""
         rc = jnp.asarray(rc, jnp.float32)
         return self.origin + (rc[..., ::-1] + 0.5) * self.resolution
-
-
-# ----------------------------------------------------------------------------------------------------
-# Prism helpers
-
-
-_FIELDS_1D = ("kind", "yaw", "z0", "z1", "pattern", "scale", "body", "active")
-_FIELDS_2D = (("center", 2), ("half", 2), ("color", 3))
-
-
-def make_prisms(
-    kind,
-    center,
-    half,
-    z0,
-    z1,
-    *,
-    yaw=None,
-    color=None,
-    pattern=None,
-    scale=None,
-    body=None,
-    active=None,
-) -> Prisms:
-    """Build `Prisms` from arrays with a leading axis G, filling defaults and casting dtypes.
-
-    Args:
-      kind: int [G] (BOX / CYLINDER); center: [G, 2]; half: [G, 2] (cylinder radius in half[..., 0]; a
-      [G] array is taken as radii/half-sizes for both axes); z0, z1: [G] metres.
-      yaw: [G] radians (default 0); color: [G, 3] in [0, 1] (default grey); pattern: [G] (default PLAIN);
-      scale: [G] texture period in metres (default 0.5); body: [G] (default 0); active: [G] (default True).
-    """
-    kind = jnp.asarray(kind, jnp.int32)
-    g = kind.shape[0]
-    half = jnp.asarray(half, jnp.float32)
-    if half.ndim == 1:
-        half = jnp.stack([half, half], axis=-1)
-    half = jnp.where((kind == CYLINDER)[:, None], half[:, :1], half)
-
-    def fill(x, default, dtype, shape=()):
-        if x is None:
-            return jnp.full((g, *shape), default, dtype)
-        return jnp.broadcast_to(jnp.asarray(x, dtype), (g, *shape))
-
-    return Prisms(
-        kind=kind,
-        center=jnp.asarray(center, jnp.float32).reshape(g, 2),
-        yaw=fill(yaw, 0.0, jnp.float32),
-        half=half,
-        z0=fill(z0, 0.0, jnp.float32),
-        z1=fill(z1, 1.0, jnp.float32),
-        color=fill(color, 0.6, jnp.float32, (3,)),
-        pattern=fill(pattern, PLAIN, jnp.int32),
-        scale=fill(scale, 0.5, jnp.float32),
-        body=fill(body, 0, jnp.int32),
-        active=fill(active, True, jnp.bool_),
-    )
-
-
-def empty_prisms(n: int) -> Prisms:
-    """n inactive padding prisms (unit boxes at the origin, never hit or rasterised)."""
-    n = check_positive_int("n", n, minimum=0)
-    return make_prisms(
-        jnp.zeros((n,), jnp.int32),
-        jnp.zeros((n, 2)),
-        jnp.full((n, 2), 0.5),
-        jnp.zeros((n,)),
-        jnp.ones((n,)),
-        active=jnp.zeros((n,), bool),
-    )
-
-
-def concat_prisms(*parts: Prisms | None) -> Prisms:
-    """Concatenate prism sets along their last leading axis (G); `None` parts are skipped."""
-    parts = [p for p in parts if p is not None]
-    if not parts:
-        raise ValueError("concat_prisms: expected at least one Prisms, got none")
-    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=0), *parts)
-
-
-def check_prisms(name: str, p) -> int:
-    """Raise ValueError unless `p` is a `Prisms` with consistent [G] / [G, k] field shapes; returns G."""
-    if not isinstance(p, Prisms):
-        raise ValueError(f"{name}: expected a Prisms, got {type(p).__name__}")
-    g = np.shape(p.kind)
-    if len(g) != 1:
-        raise ValueError(f"{name}.kind: expected shape [G], got {g}")
-    for f in _FIELDS_1D:
-        if np.shape(getattr(p, f)) != g:
-            raise ValueError(f"{name}.{f}: expected shape {g} like kind, got {np.shape(getattr(p, f))}")
-    for f, k in _FIELDS_2D:
-        if np.shape(getattr(p, f)) != (*g, k):
-            raise ValueError(f"{name}.{f}: expected shape {(*g, k)}, got {np.shape(getattr(p, f))}")
-    return g[0]
-
-
-def stand_in_human(
-    xy,
-    yaw=0.0,
-    body: int = 1,
-    height=1.75,
-    shirt=(0.8, 0.15, 0.15),
-    pants=(0.15, 0.15, 0.2),
-    skin=(0.85, 0.65, 0.5),
-    hat=False,
-    hat_color=(0.1, 0.1, 0.1),
-) -> Prisms:
-    """A standing human as 7 vertical cylinders: 2 legs, torso, 2 arms, head, hat (inactive if no hat).
-
-    A minimal appearance model for tests and benchmarks (the walking humans of the benchmark pose their own
-    prisms). `xy` [2] metres, `yaw` radians (facing direction), `height` metres (top of the head).
-    Returns Prisms [7] with `body` on every part; traceable in every argument except `body`'s dtype.
-    """
-    xy = jnp.asarray(xy, jnp.float32)
-    yaw = jnp.asarray(yaw, jnp.float32)
-    h = jnp.asarray(height, jnp.float32)
-    side = jnp.stack([-jnp.sin(yaw), jnp.cos(yaw)])  # unit vector to the human's left
-    lat = jnp.array([0.09, -0.09, 0.0, 0.235, -0.235, 0.0, 0.0], jnp.float32)
-    center = xy[None, :] + lat[:, None] * side[None, :]
-    radius = jnp.array([0.075, 0.075, 0.17, 0.05, 0.05, 0.1, 0.14], jnp.float32)
-    z0 = jnp.stack([0.0 * h, 0.0 * h, 0.47 * h, 0.47 * h, 0.47 * h, 0.85 * h, h - 0.02])
-    z1 = jnp.stack([0.47 * h, 0.47 * h, 0.82 * h, 0.8 * h, 0.8 * h, h, h + 0.07])
-    shirt, pants = jnp.asarray(shirt, jnp.float32), jnp.asarray(pants, jnp.float32)
-    skin, hat_color = jnp.asarray(skin, jnp.float32), jnp.asarray(hat_color, jnp.float32)
-    color = jnp.stack([pants, pants, shirt, shirt, shirt, skin, hat_color])
-    active = jnp.array([True] * 6 + [False]) | (jnp.arange(7) == 6) & jnp.asarray(hat, bool)
-    return make_prisms(
-        jnp.full((7,), CYLINDER),
-        center,
-        radius,
-        z0,
-        z1,
-        color=color,
-        body=jnp.full((7,), body),
-        active=active,
-        yaw=jnp.full((7,), yaw),
-    )
-
-
-# ----------------------------------------------------------------------------------------------------
-# Footprint geometry
-
-
-def _to_local(p: Prisms, xy):
-    """Points xy [..., 2] in every prism's local frame -> [G, ..., 2]."""
-    c, s = jnp.cos(p.yaw), jnp.sin(p.yaw)
-    extra = (1,) * (jnp.ndim(xy) - 1)
-    d = jnp.asarray(xy, jnp.float32)[None] - p.center.reshape(p.num, *extra, 2)
-    c, s = c.reshape(p.num, *extra), s.reshape(p.num, *extra)
-    return jnp.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def footprint_contains(p: Prisms, xy, margin=0.0):
-    """bool [G, ...]: point xy [..., 2] lies within `margin` metres of prism g's footprint.
-
-    Boxes are inflated as rectangles (half-extents + margin: corners are over-covered by at most
-    margin * (sqrt 2 - 1)), discs as discs (radius + margin). Inactive prisms contain nothing.
-    """
-    loc = _to_local(p, xy)
-    extra = (1,) * (loc.ndim - 2)
-    half = p.half.reshape(p.num, *extra, 2) + margin
-    in_box = jnp.all(jnp.abs(loc) <= half, axis=-1)
-    in_cyl = jnp.sum(loc * loc, axis=-1) <= jnp.square(half[..., 0])
-    inside = jnp.where(p.kind.reshape(p.num, *extra) == BOX, in_box, in_cyl)
-    return inside & p.active.reshape(p.num, *extra)
-
-
-def occupancy_grid(
-    p: Prisms, origin, resolution: float, shape: tuple[int, int], margin=0.0, max_z0=2.0, bounds=None
-):
-    """Rasterise prisms into bool [Hg, Wg] (row i along y, column j along x; cell centres as in `Scene`).
-
-    A cell is occupied when its centre is within `margin` of an active prism whose bottom z0 < `max_z0`,
-    or when `bounds` (xmin, ymin, xmax, ymax) is given and the centre lies outside it. Usable on static
-    prisms (the planning grid) and on humans' prisms alike; jittable with static `shape`/`resolution`.
-    """
-    hg, wg = shape
-    ys = (jnp.arange(hg, dtype=jnp.float32) + 0.5) * resolution + origin[1]
-    xs = (jnp.arange(wg, dtype=jnp.float32) + 0.5) * resolution + origin[0]
-    pts = jnp.stack(jnp.meshgrid(xs, ys, indexing="xy"), axis=-1)  # [Hg, Wg, 2]
-    obstacle = p.active & (p.z0 < max_z0)
-    occ = jnp.any(footprint_contains(p.replace(active=obstacle), pts, margin), axis=0)
-    if bounds is not None:
-        b = jnp.asarray(bounds, jnp.float32)
-        outside = (pts[..., 0] < b[0]) | (pts[..., 1] < b[1]) | (pts[..., 0] > b[2]) | (pts[..., 1] > b[3])
-        occ = occ | outside
-    return occ
-
-
-_occupancy_jit = jax.jit(occupancy_grid, static_argnums=(2, 3, 4, 5))
-
-
-def _rect_axes(yaw):
-    c, s = jnp.cos(yaw), jnp.sin(yaw)
-    return jnp.stack([c, s], -1), jnp.stack([-s, c], -1)
-
-
-def _rects_overlap(ca, yawa, ha, cb, yawb, hb):
-    """Separating-axis test of rotated rectangles (broadcasting); touching counts as overlap."""
-    ua, va = _rect_axes(yawa)
-    ub, vb = _rect_axes(yawb)
-    d = cb - ca
-    sep = jnp.zeros(jnp.broadcast_shapes(d.shape[:-1], ha.shape[:-1], hb.shape[:-1]), bool)
-    for n in (ua, va, ub, vb):
-        ra = ha[..., 0] * jnp.abs(jnp.sum(ua * n, -1)) + ha[..., 1] * jnp.abs(jnp.sum(va * n, -1))
-        rb = hb[..., 0] * jnp.abs(jnp.sum(ub * n, -1)) + hb[..., 1] * jnp.abs(jnp.sum(vb * n, -1))
-        sep = sep | (jnp.abs(jnp.sum(d * n, -1)) > ra + rb)
-    return ~sep
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -502,37 +230,38 @@ def _choice(uu, weights):
     return jnp.sum(uu[..., None] > cdf[:-1], axis=-1).astype(jnp.int32)
 
 
-def _generate(key, cfg: SceneConfig) -> Scene:
-    nc = cfg.max_furniture * cfg.furniture_tries
-    # One uniform draw sliced by `u`: a single threefry call keeps compile time low (each separate
-    # jax.random call adds its own loop nest to the XLA program).
-    pool = jax.random.uniform(key, (256 + 24 * nc,))
-    used = [0]
+class _Pool:
+    """One uniform draw of the key, handed out in order: a single threefry call keeps the compile time low
+    (each separate jax.random call adds its own loop nest to the XLA program)."""
 
-    def u(shape=()):
+    def __init__(self, key, size: int):
+        self.pool, self.used = jax.random.uniform(key, (size,)), 0
+
+    def u(self, shape=()):
         size = math.prod(shape)
-        start = used[0]
-        used[0] += size
-        if used[0] > pool.shape[0]:
+        start, self.used = self.used, self.used + size
+        if self.used > self.pool.shape[0]:
             raise AssertionError("scene generation: uniform pool exhausted")
-        return pool[start : start + size].reshape(shape)
+        return self.pool[start : start + size].reshape(shape)
 
-    unif = lambda lo, hi, shape=(): lo + (hi - lo) * u(shape)
-    randint = lambda lo, hi, shape=(): jnp.minimum(
-        lo + jnp.floor(u(shape) * (hi - lo)).astype(jnp.int32), hi - 1
-    )
+    def unif(self, lo, hi, shape=()):
+        return lo + (hi - lo) * self.u(shape)
+
+    def randint(self, lo, hi, shape=()):
+        return jnp.minimum(lo + jnp.floor(self.u(shape) * (hi - lo)).astype(jnp.int32), hi - 1)
+
+
+def _layout(d: _Pool, cfg: SceneConfig) -> dict:
+    """The apartment's size, its walls' positions and its doorways (centres ``cm``, ``cl``, ``cr``)."""
     t = cfg.wall_thickness
-    f32 = jnp.float32
-
-    lx, ly = unif(cfg.min_size, cfg.max_size), unif(cfg.min_size, cfg.max_size)
-    n_rooms = randint(cfg.min_rooms, cfg.max_rooms + 1)
-    first_left = u() < 0.5
+    lx, ly = d.unif(cfg.min_size, cfg.max_size), d.unif(cfg.min_size, cfg.max_size)
+    n_rooms = d.randint(cfg.min_rooms, cfg.max_rooms + 1)
+    first_left = d.u() < 0.5
     split_l = (n_rooms == 4) | ((n_rooms == 3) & first_left)
     split_r = (n_rooms == 4) | ((n_rooms == 3) & ~first_left)
-    ceil_h = unif(*cfg.ceiling_height)
-    wall_top = ceil_h
-    xm, ya, yb = unif(0.35, 0.65) * lx, unif(0.35, 0.65) * ly, unif(0.35, 0.65) * ly
-    dw = unif(cfg.door_width[0], cfg.door_width[1], (3,))
+    ceil_h = d.unif(*cfg.ceiling_height)
+    xm, ya, yb = d.unif(0.35, 0.65) * lx, d.unif(0.35, 0.65) * ly, d.unif(0.35, 0.65) * ly
+    dw = d.unif(cfg.door_width[0], cfg.door_width[1], (3,))
 
     # Main door on the wall x = xm, away from the junctions of the secondary walls (clearance 0.3 m).
     clear, end = 0.3, 0.3
@@ -543,16 +272,23 @@ def _generate(key, cfg: SceneConfig) -> Scene:
     low_hi = jnp.minimum(fmin - t / 2 - clear - dw[0] / 2, a1)
     high_lo = jnp.maximum(fmax + t / 2 + clear + dw[0] / 2, a0)
     len_low, len_high = jnp.maximum(low_hi - a0, 0.0), jnp.maximum(a1 - high_lo, 0.0)
-    pick_low = u() * (len_low + len_high) < len_low
-    cm = jnp.where(pick_low, a0 + u() * len_low, high_lo + u() * len_high)
-    cl = unif(end + dw[1] / 2, xm - t / 2 - end - dw[1] / 2)
-    cr = unif(xm + t / 2 + end + dw[2] / 2, lx - end - dw[2] / 2)
+    pick_low = d.u() * (len_low + len_high) < len_low
+    cm = jnp.where(pick_low, a0 + d.u() * len_low, high_lo + d.u() * len_high)
+    cl = d.unif(end + dw[1] / 2, xm - t / 2 - end - dw[1] / 2)
+    cr = d.unif(xm + t / 2 + end + dw[2] / 2, lx - end - dw[2] / 2)
+    return dict(lx=lx, ly=ly, split_l=split_l, split_r=split_r, ceil_h=ceil_h, xm=xm, ya=ya, yb=yb, dw=dw,
+                cm=cm, cl=cl, cr=cr)  # fmt: skip
 
-    # --- structure prisms (13): outer walls, interior wall segments, lintels
-    wall_color = jnp.clip(0.55 + 0.4 * u((4, 3)) ** 2, 0.0, 1.0)
-    wall_color = wall_color * jnp.where(u((4, 1)) < 0.3, 0.75, 1.0)
-    wall_pattern = jnp.where(u((4,)) < 0.5, PLAIN, randint(1, 4, (4,)))
-    wall_scale = unif(0.15, 0.6, (4,))
+
+def _structure(d: _Pool, cfg: SceneConfig, lay: dict) -> dict:
+    """The 13 structure prisms (outer walls, interior wall segments, lintels) and the doors."""
+    t, f32 = cfg.wall_thickness, jnp.float32
+    lx, ly, xm, ya, yb, dw = (lay[k] for k in ("lx", "ly", "xm", "ya", "yb", "dw"))
+    cm, cl, cr, split_l, split_r = (lay[k] for k in ("cm", "cl", "cr", "split_l", "split_r"))
+    wall_color = jnp.clip(0.55 + 0.4 * d.u((4, 3)) ** 2, 0.0, 1.0)
+    wall_color = wall_color * jnp.where(d.u((4, 1)) < 0.3, 0.75, 1.0)
+    wall_pattern = jnp.where(d.u((4,)) < 0.5, PLAIN, d.randint(1, 4, (4,)))
+    wall_scale = d.unif(0.15, 0.6, (4,))
     one = jnp.ones((), f32)
     centers, halves, actives, colors, pats, scales = [], [], [], [], [], []
 
@@ -568,26 +304,37 @@ def _generate(key, cfg: SceneConfig) -> Scene:
     add(jnp.stack([lx / 2, ly + t / 2]), jnp.stack([lx / 2 + t, t / 2 * one]), True, 0)
     add(jnp.stack([-t / 2, ly / 2]), jnp.stack([t / 2 * one, ly / 2 + t]), True, 0)
     add(jnp.stack([lx + t / 2, ly / 2]), jnp.stack([t / 2 * one, ly / 2 + t]), True, 0)
-    mid, hl = _segments(0.0 * one, ly, cm, dw[0])
-    for i in range(2):
-        add(jnp.stack([xm, mid[i]]), jnp.stack([t / 2 * one, hl[i]]), True, 1)
-    mid, hl = _segments(0.0 * one, xm - t / 2, cl, dw[1])
-    for i in range(2):
-        add(jnp.stack([mid[i], ya]), jnp.stack([hl[i], t / 2 * one]), split_l, 2)
-    mid, hl = _segments(xm + t / 2, lx, cr, dw[2])
-    for i in range(2):
-        add(jnp.stack([mid[i], yb]), jnp.stack([hl[i], t / 2 * one]), split_r, 3)
+    for (lo, hi, c, w), active, idx, vertical in (
+        ((0.0 * one, ly, cm, dw[0]), True, 1, True),
+        ((0.0 * one, xm - t / 2, cl, dw[1]), split_l, 2, False),
+        ((xm + t / 2, lx, cr, dw[2]), split_r, 3, False),
+    ):
+        mid, hl = _segments(lo, hi, c, w)
+        at = {1: xm, 2: ya, 3: yb}[idx]
+        for i in range(2):
+            if vertical:
+                add(jnp.stack([at, mid[i]]), jnp.stack([t / 2 * one, hl[i]]), active, idx)
+            else:
+                add(jnp.stack([mid[i], at]), jnp.stack([hl[i], t / 2 * one]), active, idx)
     door_c = jnp.stack([jnp.stack([xm, cm]), jnp.stack([cl, ya]), jnp.stack([cr, yb])])
     door_active = jnp.stack([jnp.array(True), split_l, split_r])
     add(door_c[0], jnp.stack([t / 2 * one, dw[0] / 2]), True, 1)
     add(door_c[1], jnp.stack([dw[1] / 2, t / 2 * one]), split_l, 2)
     add(door_c[2], jnp.stack([dw[2] / 2, t / 2 * one]), split_r, 3)
-    s_center, s_half = jnp.stack(centers), jnp.stack(halves)
-    s_z0 = jnp.concatenate([jnp.zeros(10, f32), jnp.full((3,), cfg.door_height, f32)])
-    s_z1 = jnp.full((NUM_STRUCTURE,), wall_top, f32)
-    s_active = jnp.stack(actives)
+    return dict(
+        center=jnp.stack(centers), half=jnp.stack(halves),
+        z0=jnp.concatenate([jnp.zeros(10, f32), jnp.full((3,), cfg.door_height, f32)]),
+        z1=jnp.full((NUM_STRUCTURE,), lay["ceil_h"], f32), active=jnp.stack(actives),
+        color=jnp.stack(colors), pattern=jnp.stack(pats).astype(jnp.int32), scale=jnp.stack(scales),
+        door_c=door_c, door_active=door_active,
+    )  # fmt: skip
 
-    # --- rooms and keep-clear bands through the doors
+
+def _rooms_and_bands(cfg: SceneConfig, lay: dict):
+    """(rooms [4, 4], room_active [4], keep-clear bands through the doors [3, 4]), rows (x0, y0, x1, y1)."""
+    t, one = cfg.wall_thickness, jnp.ones((), jnp.float32)
+    lx, ly, xm, ya, yb, dw = (lay[k] for k in ("lx", "ly", "xm", "ya", "yb", "dw"))
+    cm, cl, cr, split_l, split_r = (lay[k] for k in ("cm", "cl", "cr", "split_l", "split_r"))
     rooms = jnp.stack(
         [
             jnp.stack([0.0 * one, 0.0 * one, xm - t / 2, jnp.where(split_l, ya - t / 2, ly)]),
@@ -605,9 +352,13 @@ def _generate(key, cfg: SceneConfig) -> Scene:
             jnp.stack([cr - dw[2] / 2 - bm, 0.0 * one, cr + dw[2] / 2 + bm, ly]),
         ]
     )
+    return rooms, room_active, bands
 
-    # --- furniture: rejection sampling in a scan over candidates
-    nf = cfg.max_furniture
+
+def _furniture_candidates(d: _Pool, cfg: SceneConfig, rooms, room_active, wall_top) -> dict:
+    """``max_furniture * furniture_tries`` candidates: template, size, room, pose (against a wall or free)."""
+    nc, f32 = cfg.max_furniture * cfg.furniture_tries, jnp.float32
+    u, randint = d.u, d.randint
     tpl = jnp.asarray(_TEMPLATES)
     ttype = _choice(u((nc,)), tpl[:, 10])
     row = tpl[ttype]  # [nc, 12]
@@ -650,8 +401,21 @@ def _generate(key, cfg: SceneConfig) -> Scene:
     fyaw = jnp.where(against, wall_yaw, free_yaw).astype(f32)
     fhalf = jnp.stack([hx, hy], -1)
 
+    return dict(row=row, kind=kind, hx=hx, hy=hy, fz0=fz0, fz1=fz1, rb=rb, fc=fc, fyaw=fyaw, fhalf=fhalf)
+
+
+def _furniture(d: _Pool, cfg: SceneConfig, rooms, room_active, bands, door_active, wall_top) -> dict:
+    """Furniture prism fields [max_furniture]: candidates inside their room and clear of the door bands,
+    accepted in order (rejection sampling in a scan) while they do not overlap the ones already placed."""
+    nc, nf, f32 = cfg.max_furniture * cfg.furniture_tries, cfg.max_furniture, jnp.float32
+    u, unif, randint = d.u, d.unif, d.randint
+    cand = _furniture_candidates(d, cfg, rooms, room_active, wall_top)
+    row, kind, hx, hy, fz0, fz1, rb, fc, fyaw, fhalf = (
+        cand[k] for k in ("row", "kind", "hx", "hy", "fz0", "fz1", "rb", "fc", "fyaw", "fhalf")
+    )
+    gap = 0.03
     # Validity: corners inside the room, clear of the bands (of active doors).
-    ua, va = _rect_axes(fyaw)
+    ua, va = rect_axes(fyaw)
     sx = jnp.array([1.0, 1.0, -1.0, -1.0], f32)
     sy = jnp.array([1.0, -1.0, 1.0, -1.0], f32)
     corners = (
@@ -669,7 +433,7 @@ def _generate(key, cfg: SceneConfig) -> Scene:
     band_c = (bands[:, :2] + bands[:, 2:]) / 2
     band_h = (bands[:, 2:] - bands[:, :2]) / 2
     hits_band = (
-        _rects_overlap(
+        rects_overlap(
             fc[:, None], fyaw[:, None], fhalf[:, None], band_c[None], jnp.zeros((1, 3)), band_h[None]
         )
         & door_active[None]
@@ -681,7 +445,7 @@ def _generate(key, cfg: SceneConfig) -> Scene:
     def accept(carry, x):
         acc_c, acc_yaw, acc_half, acc_on, count = carry
         c, yw, hf, valid = x
-        clash = _rects_overlap(c[None], yw[None], (hf + g2)[None], acc_c, acc_yaw, acc_half + g2) & acc_on
+        clash = rects_overlap(c[None], yw[None], (hf + g2)[None], acc_c, acc_yaw, acc_half + g2) & acc_on
         take = valid & ~jnp.any(clash) & (count < n_target)
         slot = (jnp.arange(nf) == count) & take
         acc_c = jnp.where(slot[:, None], c[None], acc_c)
@@ -707,7 +471,7 @@ def _generate(key, cfg: SceneConfig) -> Scene:
     f_color = jnp.clip(0.12 + 0.8 * u((nc, 3)), 0.0, 1.0)
     f_pattern = jnp.where(u((nc,)) < row[:, 11], randint(1, 4, (nc,)), PLAIN)
     f_scale = unif(0.08, 0.3, (nc,))
-    furn = dict(
+    return dict(
         kind=kind[sel],
         center=fc[sel],
         yaw=fyaw[sel],
@@ -720,18 +484,28 @@ def _generate(key, cfg: SceneConfig) -> Scene:
         active=f_on,
     )
 
+
+def _generate(key, cfg: SceneConfig) -> Scene:
+    nc = cfg.max_furniture * cfg.furniture_tries
+    d = _Pool(key, 256 + 24 * nc)
+    u, unif, randint = d.u, d.unif, d.randint
+    f32 = jnp.float32
+    one = jnp.ones((), f32)
+    lay = _layout(d, cfg)
+    lx, ly, ceil_h, dw = lay["lx"], lay["ly"], lay["ceil_h"], lay["dw"]
+    st = _structure(d, cfg, lay)
+    door_c, door_active = st["door_c"], st["door_active"]
+    rooms, room_active, bands = _rooms_and_bands(cfg, lay)
+    furn = _furniture(d, cfg, rooms, room_active, bands, door_active, ceil_h)
+
     prisms = Prisms(
         kind=jnp.concatenate([jnp.zeros((NUM_STRUCTURE,), jnp.int32), furn["kind"]]),
-        center=jnp.concatenate([s_center, furn["center"]]),
         yaw=jnp.concatenate([jnp.zeros((NUM_STRUCTURE,), f32), furn["yaw"]]),
-        half=jnp.concatenate([s_half, furn["half"]]),
-        z0=jnp.concatenate([s_z0, furn["z0"]]),
-        z1=jnp.concatenate([s_z1, furn["z1"]]),
-        color=jnp.concatenate([jnp.stack(colors), furn["color"]]),
-        pattern=jnp.concatenate([jnp.stack(pats).astype(jnp.int32), furn["pattern"]]),
-        scale=jnp.concatenate([jnp.stack(scales), furn["scale"]]),
         body=jnp.zeros((cfg.num_prisms,), jnp.int32),
-        active=jnp.concatenate([s_active, furn["active"]]),
+        **{
+            k: jnp.concatenate([st[k], furn[k]])
+            for k in ("center", "half", "z0", "z1", "color", "pattern", "scale", "active")
+        },
     )
     door_normal = jnp.array([[1.0, 0.0], [0.0, 1.0], [0.0, 1.0]], f32)
 
@@ -885,125 +659,3 @@ def scene_from_prisms(
         origin=origin,
         resolution=float(resolution),
     )
-
-
-# ----------------------------------------------------------------------------------------------------
-# MJCF
-
-
-def _fmt(x) -> str:
-    return " ".join(f"{float(v):.9g}" for v in np.atleast_1d(x))
-
-
-def prism_geom_xml(
-    p, i: int, name: str, *, material: str | None = None, extra: str = "", alpha: float = 1.0
-) -> str:
-    """One `<geom>` element for prism i of numpy-convertible Prisms `p` (box with euler z, or cylinder).
-
-    Position is the prism's centre at mid-height; for use in `<worldbody>` or inside a mocap `<body>`
-    placed at the origin. `extra` is appended verbatim as attributes (e.g. ``contype="0"``).
-    """
-    kind = int(np.asarray(p.kind)[i])
-    cx, cy = np.asarray(p.center, np.float64)[i]
-    z0, z1 = float(np.asarray(p.z0)[i]), float(np.asarray(p.z1)[i])
-    hx, hy = np.asarray(p.half, np.float64)[i]
-    r, g, b = np.asarray(p.color, np.float64)[i]
-    pos = _fmt([cx, cy, (z0 + z1) / 2])
-    mat = f' material="{material}"' if material else ""
-    rgba = f'rgba="{r:.4g} {g:.4g} {b:.4g} {alpha:.4g}"'
-    if kind == BOX:
-        yaw = float(np.asarray(p.yaw)[i])
-        return (
-            f'<geom name="{name}" type="box" pos="{pos}" size="{_fmt([hx, hy, (z1 - z0) / 2])}" '
-            f'euler="0 0 {yaw:.9g}" {rgba}{mat} {extra}/>'
-        )
-    size = _fmt([hx, (z1 - z0) / 2])
-    return f'<geom name="{name}" type="cylinder" pos="{pos}" size="{size}" {rgba}{mat} {extra}/>'
-
-
-def mocap_prisms_xml(p, prefix: str = "dyn", *, extra: str = "") -> list[str]:
-    """One mocap `<body>` per prism slot of `p`, named ``<prefix>_<i>``, holding the prism's geom
-    (``<prefix>_<i>_geom``) at the body origin. Every slot gets a body so the model's shapes stay static;
-    inactive slots are transparent (alpha 0: ignored by `mj_ray` / `mjx.ray`) and collide with nothing.
-
-    Drive a body with ``mocap_pos = (x, y, (z0 + z1) / 2)`` and ``mocap_quat = (cos(yaw/2), 0, 0,
-    sin(yaw/2))``; `extra` is appended to every geom (e.g. ``contype="0" conaffinity="0"``).
-    """
-    q = jax.tree_util.tree_map(np.asarray, p)
-    bodies = []
-    for i in range(len(q.kind)):
-        zmid = (float(q.z0[i]) + float(q.z1[i])) / 2
-        local = q.replace(
-            center=np.zeros_like(q.center), yaw=np.zeros_like(q.yaw), z0=q.z0 - zmid, z1=q.z1 - zmid
-        )
-        on = bool(q.active[i])
-        attrs = extra if on else f'contype="0" conaffinity="0" {extra}'
-        geom = prism_geom_xml(local, i, f"{prefix}_{i}_geom", extra=attrs, alpha=1.0 if on else 0.0)
-        pos = _fmt([q.center[i, 0], q.center[i, 1], zmid])
-        euler = f"0 0 {float(q.yaw[i]):.9g}"
-        bodies.append(f'<body name="{prefix}_{i}" mocap="true" pos="{pos}" euler="{euler}">{geom}</body>')
-    return bodies
-
-
-def scene_mjcf(
-    scene,
-    extra_bodies: Sequence[str] = (),
-    *,
-    extra_assets: Sequence[str] = (),
-    extra_sections: Sequence[str] = (),
-    timestep: float = 0.1,
-    model_name: str = "mjx_evt_scene",
-) -> tuple[str, np.ndarray]:
-    """MJCF text for one (unbatched) `Scene`, plus the geom -> prism index map.
-
-    Static geoms go to `<worldbody>` in this order: the floor plane (geom 0), the ceiling plane facing
-    down (geom 1, only when ceiling_height is finite), then one geom per *active* static prism named
-    ``prism_<i>``. `extra_bodies` (XML `<body>` strings: mocap humans, e.g. from `mocap_prisms_xml`, the
-    robot) follow in `<worldbody>`,
-    `extra_assets` go into `<asset>` and `extra_sections` (e.g. `<actuator>`) after `<worldbody>`. One
-    `<material>` is always defined, which `mjx.ray` needs.
-
-    Returns:
-      (xml, geom_prism): geom_prism int32 [n_static_geoms] maps geom id -> prism index (-1 floor, -2
-      ceiling). MuJoCo numbers the world body's geoms first, so these ids hold whatever bodies follow.
-    """
-    sc = jax.tree_util.tree_map(np.asarray, scene)
-    if np.ndim(sc.prisms.kind) != 1:
-        raise ValueError(
-            f"scene: expected one unbatched Scene (prisms.kind [G]), got {np.shape(sc.prisms.kind)}"
-        )
-    p = sc.prisms
-    fr, fg, fb = sc.floor_color
-    assets = [
-        f'<material name="floor_mat" rgba="{fr:.4g} {fg:.4g} {fb:.4g} 1"/>',
-        '<material name="static_mat" rgba="1 1 1 1"/>',
-        *extra_assets,
-    ]
-    geoms = ['<geom name="floor" type="plane" size="0 0 1" material="floor_mat"/>']
-    geom_prism = [-1]
-    ceil = float(sc.ceiling_height)
-    if math.isfinite(ceil):
-        cr, cg, cb = sc.ceiling_color
-        geoms.append(
-            f'<geom name="ceiling" type="plane" size="0 0 1" pos="0 0 {ceil:.9g}" '
-            'euler="3.14159265358979 0 0" '
-            f'rgba="{cr:.4g} {cg:.4g} {cb:.4g} 1" contype="0" conaffinity="0"/>'
-        )
-        geom_prism.append(-2)
-    for i in np.flatnonzero(p.active):
-        geoms.append(prism_geom_xml(p, int(i), f"prism_{int(i)}"))
-        geom_prism.append(int(i))
-    body = "\n    ".join([*geoms, *extra_bodies])
-    xml = f"""<mujoco model="{model_name}">
-  <compiler angle="radian"/>
-  <option timestep="{timestep:.6g}"/>
-  <asset>
-    {chr(10).join("    " + a for a in assets).strip()}
-  </asset>
-  <worldbody>
-    {body}
-  </worldbody>
-  {chr(10).join(extra_sections)}
-</mujoco>
-"""
-    return xml, np.asarray(geom_prism, np.int32)

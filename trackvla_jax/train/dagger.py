@@ -3,7 +3,7 @@
     state = fit_online(get_config("scratch64"), "runs/scratch64")    # resumes where a killed run stopped
 
 Round r (`configs.DaggerConfig`):
-  1. collect ``dagger.worlds`` episodes with `sim.policies.mixture` of the learner (`policy.sim_policy` at
+  1. collect ``dagger.worlds`` episodes with `sim.policies.mixture` of the learner (`agent.sim_policy` at
      the current parameters) and the privileged expert: one jitted `sim.rollout.rollout`, vmapped over
      worlds. Each step keeps the observation, the Polar-CoT label, the camera rig, the executed command
      and the expert's waypoints from that very state (`sim.rollout.plan_waypoints`, the DAgger relabel);
@@ -31,16 +31,15 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trackvla_jax import policy as policy_lib
+from trackvla_jax import agent
 from trackvla_jax.configs import RunConfig
-from trackvla_jax.sim import camera, metrics, policies
-from trackvla_jax.sim.env import EnvConfig, make_env
+from trackvla_jax.sim import metrics, policies
+from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
 
 __all__ = [
     "Buffer",
     "collect",
-    "env_config",
     "fit_online",
     "init_buffer",
     "insert",
@@ -72,14 +71,6 @@ class Buffer:
     length: jax.Array
 
 
-def env_config(cfg: RunConfig) -> EnvConfig:
-    """The training environment of ``cfg``: ``data.split``, the model's views and image size, and camera
-    randomisation when ``data.camera_jitter``."""
-    m, d = cfg.model, cfg.data
-    kw = {"camera_jitter": camera.CameraJitter()} if d.camera_jitter else {}
-    return EnvConfig(split=d.split, num_views=m.num_views, image_size=m.image_size, **kw)
-
-
 def round_keys(cfg: RunConfig, round_index: int):
     """(reset keys [W], act keys [W]) of round ``round_index``: a function of ``data.seed`` and the round."""
     from trackvla_jax.train.data import episode_keys
@@ -106,7 +97,7 @@ def init_buffer(cfg: RunConfig) -> Buffer:
 @functools.lru_cache(maxsize=8)
 def _collector(cfg: RunConfig):
     """jit((params, reset keys, act keys, beta, noise, actions | None) -> (Buffer rows, episode records))."""
-    env_cfg = env_config(cfg)
+    env_cfg = agent.env_config(cfg)
     env = make_env(env_cfg)
     expert = policies.expert(env_cfg.robot)
     protocol = env_cfg.eval_protocol
@@ -124,7 +115,7 @@ def _collector(cfg: RunConfig):
         }
 
     def one(params, state, key, beta, noise, actions):
-        learner = policy_lib.sim_policy(params, cfg.model) if actions is None else policies.replay(actions)
+        learner = agent.sim_policy(params, cfg.model) if actions is None else policies.replay(actions)
         pol = policies.mixture(learner, expert, beta, noise, env_cfg.robot)
         final, _, recs = rollout(env, pol, state, pol.init(state), key, steps, record)
         return recs, metrics.record(protocol, final.metrics)

@@ -1,142 +1,33 @@
-"""Metric logs of a training run: a TensorBoard event file written without TensorFlow, plus a JSON-lines copy.
+"""Metric logs of a training run: a TensorBoard event file (written by tensorboardX) and a JSON-lines copy.
 
-`MetricsLogger` appends scalar summaries to ``<logdir>/events.out.tfevents.<unix time>.<host>``, which
-TensorBoard reads, and the same numbers to ``<logdir>/metrics.jsonl`` for plain scripts (`read_jsonl`).
-Nothing from TensorFlow, TensorBoard or tensorboardX is imported: the writer frames each record itself.
-
-Event file format (TFRecord): every record is
-
-    uint64 length | uint32 masked_crc32c(length bytes) | payload | uint32 masked_crc32c(payload)
-
-all little-endian, where ``masked(c) = ((c >> 15 | c << 17) + 0xA282EAD8) mod 2**32`` and crc32c is the
-Castagnoli CRC. The payload is a serialised ``tensorflow.Event`` protobuf, encoded here by hand with the
-fields TensorBoard's scalar dashboard needs: ``wall_time`` (1, double), ``step`` (2, int64),
-``file_version`` (3, string; only the first record, ``"brain.Event:2"``) and ``summary`` (5), a
-``Summary`` whose repeated ``value`` (1) holds ``tag`` (1, string) and ``simple_value`` (2, float32).
+`MetricsLogger` appends scalar summaries to ``<logdir>/events.out.tfevents.<unix time>.<host>.<suffix>``,
+which TensorBoard reads, and the same numbers to ``<logdir>/metrics.jsonl`` for plain scripts
+(`read_jsonl`). Each `MetricsLogger.scalars` call is one event: one ``Summary`` holding every tag at that
+step.
 """
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 import operator
 import os
-import socket
-import struct
 import time
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
+from tensorboardX.event_file_writer import EventsWriter
+from tensorboardX.proto.event_pb2 import Event
+from tensorboardX.proto.summary_pb2 import Summary
 
-__all__ = ["MetricsLogger", "crc32c", "masked_crc32c", "read_jsonl"]
+__all__ = ["MetricsLogger", "read_jsonl"]
 
 JSONL_NAME = "metrics.jsonl"
-_FILE_VERSION = "brain.Event:2"
-_CASTAGNOLI_REFLECTED = 0x82F63B78
-_MASK_DELTA = 0xA282EAD8
 _INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
-
-
-# ---------------------------------------------------------------------------------------------------------
-# crc32c
-
-
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte
-        for _ in range(8):
-            crc = (crc >> 1) ^ _CASTAGNOLI_REFLECTED if crc & 1 else crc >> 1
-        table.append(crc)
-    return tuple(table)
-
-
-_CRC_TABLE = _crc_table()
-
-
-def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-    """CRC-32C (Castagnoli) of `data`; pass a previous result as `crc` to continue over more bytes.
-
-    ``crc32c(b"123456789") == 0xE3069283``.
-    """
-    if not isinstance(data, bytes | bytearray | memoryview):
-        raise TypeError(f"data: expected bytes, bytearray or memoryview, got {type(data).__name__}")
-    if isinstance(crc, bool) or not isinstance(crc, int) or not 0 <= crc <= 0xFFFFFFFF:
-        raise ValueError(f"crc: expected an int in [0, 2**32), got {crc!r}")
-    table = _CRC_TABLE
-    value = crc ^ 0xFFFFFFFF
-    for byte in bytes(data):
-        value = table[(value ^ byte) & 0xFF] ^ (value >> 8)
-    return value ^ 0xFFFFFFFF
-
-
-def masked_crc32c(data: bytes | bytearray | memoryview) -> int:
-    """The masked CRC-32C that TFRecord framing stores: rotate right by 15 bits, add 0xA282EAD8."""
-    crc = crc32c(data)
-    return ((((crc >> 15) | (crc << 17)) & 0xFFFFFFFF) + _MASK_DELTA) & 0xFFFFFFFF
-
-
-# ---------------------------------------------------------------------------------------------------------
-# protobuf and TFRecord encoding
-
-
-def _varint(value: int) -> bytes:
-    out = bytearray()
-    while True:
-        low, value = value & 0x7F, value >> 7
-        if value:
-            out.append(low | 0x80)
-        else:
-            out.append(low)
-            return bytes(out)
-
-
-def _field_key(number: int, wire_type: int) -> bytes:
-    return _varint((number << 3) | wire_type)
-
-
-def _length_delimited(number: int, payload: bytes) -> bytes:
-    return _field_key(number, 2) + _varint(len(payload)) + payload
-
-
-def _float32_bytes(value: float) -> bytes:
-    with np.errstate(over="ignore"):  # beyond float32's range: stored as +-inf, the jsonl keeps the value
-        return np.array(value, dtype="<f4").tobytes()
-
-
-def _summary(values: dict[str, float]) -> bytes:
-    out = b""
-    for tag, value in values.items():
-        entry = _length_delimited(1, tag.encode("utf-8")) + _field_key(2, 5) + _float32_bytes(value)
-        out += _length_delimited(1, entry)
-    return out
-
-
-def _event(wall_time: float, step: int = 0, *, file_version=None, summary=None) -> bytes:
-    out = _field_key(1, 1) + struct.pack("<d", wall_time)
-    if step:  # proto3 leaves a zero step out, as protobuf's own serialiser does
-        out += _field_key(2, 0) + _varint(step & 0xFFFFFFFFFFFFFFFF)  # int64: two's complement varint
-    if file_version is not None:
-        out += _length_delimited(3, file_version.encode("utf-8"))
-    if summary is not None:
-        out += _length_delimited(5, summary)
-    return out
-
-
-def _tfrecord(payload: bytes) -> bytes:
-    length = struct.pack("<Q", len(payload))
-    return (
-        length
-        + struct.pack("<I", masked_crc32c(length))
-        + payload
-        + struct.pack("<I", masked_crc32c(payload))
-    )
-
-
-# ---------------------------------------------------------------------------------------------------------
-# logger
+_SERIAL = itertools.count()  # several loggers of one process and one second still get their own files
 
 
 def _as_scalar(tag: str, value) -> float:
@@ -173,21 +64,13 @@ class MetricsLogger:
         if self._logdir.exists() and not self._logdir.is_dir():
             raise NotADirectoryError(f"logdir: expected a directory, but {self._logdir} is a file")
         self._logdir.mkdir(parents=True, exist_ok=True)
-        now = time.time()
-        base = f"events.out.tfevents.{int(now):010d}.{socket.gethostname()}"
-        self._event_path = self._logdir / base
-        suffix = 0
-        while True:
-            try:
-                self._events = open(self._event_path, "xb")
-                break
-            except FileExistsError:  # two loggers in one second: keep the name TensorBoard globs for
-                suffix += 1
-                self._event_path = self._logdir / f"{base}.{os.getpid()}.{suffix}"
+        suffix = f".{os.getpid()}.{next(_SERIAL)}"
+        # the synchronous writer: what `scalars` returns from is on its way to disk (no queue, no thread)
+        self._writer = EventsWriter(str(self._logdir / "events"), filename_suffix=suffix)
+        self._writer.flush()
+        (self._event_path,) = self._logdir.glob(f"events.out.tfevents.*{suffix}")
         self._jsonl_path = self._logdir / JSONL_NAME
         self._jsonl = open(self._jsonl_path, "a", encoding="utf-8")
-        self._events.write(_tfrecord(_event(now, file_version=_FILE_VERSION)))
-        self._events.flush()
         self._nonfinite = 0
         self._closed = False
 
@@ -247,7 +130,8 @@ class MetricsLogger:
                 )
             self._nonfinite += len(bad)
         wall_time = time.time()
-        self._events.write(_tfrecord(_event(wall_time, step, summary=_summary(clean))))
+        summary = Summary(value=[Summary.Value(tag=tag, simple_value=v) for tag, v in clean.items()])
+        self._writer.write_event(Event(wall_time=wall_time, step=step, summary=summary))
         self._jsonl.write(json.dumps({"step": step, "wall_time": wall_time, "values": clean}) + "\n")
         self.flush()
 
@@ -255,7 +139,7 @@ class MetricsLogger:
         """Push buffered records to the operating system (no-op once closed)."""
         if self._closed:
             return
-        self._events.flush()
+        self._writer.flush()
         self._jsonl.flush()
 
     def close(self) -> None:
@@ -263,7 +147,7 @@ class MetricsLogger:
         if self._closed:
             return
         self.flush()
-        self._events.close()
+        self._writer.close()
         self._jsonl.close()
         self._closed = True
 

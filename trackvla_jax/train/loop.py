@@ -22,6 +22,7 @@ import numpy as np
 
 from trackvla_jax import model as model_lib
 from trackvla_jax.configs import RunConfig
+from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.checkpoint import Checkpointer, export_params, load_params
 from trackvla_jax.train.logs import MetricsLogger
 from trackvla_jax.train.step import TrainState, init_train_state, make_train_step
@@ -97,9 +98,7 @@ def fit(
     if mesh is None:
         state = init_train_state(cfg)
     else:
-        from trackvla_jax import sharding
-
-        state = sharding.init_sharded_train_state(cfg, mesh)
+        state = step_lib.init_sharded_train_state(cfg, mesh)
     ckpt = Checkpointer(workdir / "checkpoints", save_every=t.save_every, max_to_keep=t.keep_checkpoints)
     start = ckpt.latest_step() or 0
     if start:
@@ -115,7 +114,7 @@ def fit(
     if mesh is None:
         train_step = make_train_step(cfg)
     else:
-        train_step = sharding.sharded_train_step(cfg, mesh, state)
+        train_step = step_lib.sharded_train_step(cfg, mesh, state)
     bar = None
     if progress and end > start:
         from tqdm.auto import tqdm

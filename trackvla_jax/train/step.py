@@ -19,13 +19,17 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx, struct
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from trackvla_jax import model as model_lib
+from trackvla_jax import sharding
 from trackvla_jax.configs import RunConfig
-from trackvla_jax.sim.camera import CameraParams
 from trackvla_jax.train import losses
 
-__all__ = ["TrainState", "init_train_state", "loss_fn", "make_optimizer", "make_train_step", "step_fn"]
+__all__ = [
+    "TrainState", "init_sharded_train_state", "init_train_state", "loss_fn", "make_optimizer",
+    "make_train_step", "sharded_train_step", "step_fn",
+]  # fmt: skip
 
 
 @struct.dataclass
@@ -88,8 +92,7 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
     tr = batch["track"]
     # recorded datasets carry each sample's camera rig (jittered or nominal): it places the TIM strips
-    rig = CameraParams.from_vector(tr["camera"]) if "camera" in tr else None
-    hfov, offset = (None, None) if rig is None else (rig.hfov, rig.offset)
+    hfov, offset = (None, None) if "camera" not in tr else (tr["camera"][:, 1], tr["camera"][:, 2:4])
     logits, waypoints = model.forward_tracking(
         tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov, offset
     )
@@ -157,3 +160,31 @@ def make_train_step(cfg: RunConfig):
         return jitted(state, batch)
 
     return train_step
+
+
+def init_sharded_train_state(cfg, mesh: Mesh, key=None):
+    """`TrainState` initialised directly into its shardings (no single-device copy of the full model)."""
+    abstract = jax.eval_shape(lambda: init_train_state(cfg, key))
+    shardings = sharding.train_state_shardings(abstract, mesh)
+    return jax.jit(lambda: init_train_state(cfg, key), out_shardings=shardings)()
+
+
+def sharded_train_step(cfg, mesh: Mesh, state):
+    """`train_step` compiled for ``mesh``: state sharded by `train_state_shardings`, batch over devices.
+
+    Returns ``step(state, batch) -> (state, metrics)``; the state is donated, metrics are replicated.
+    """
+    state_sh = sharding.train_state_shardings(state, mesh)
+    fn = jax.jit(
+        step_fn(cfg),
+        in_shardings=(state_sh, None),
+        out_shardings=(state_sh, NamedSharding(mesh, PartitionSpec())),
+        donate_argnums=0,
+    )
+
+    def step(state, batch):
+        _check_batch(cfg, batch)
+        batch = sharding.shard_tree(batch, sharding.batch_sharding(mesh, batch))
+        return fn(state, batch)
+
+    return step

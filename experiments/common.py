@@ -1,0 +1,103 @@
+"""Helpers shared by the benchmark and experiment scripts: timing, the card's limits, names, atomic JSON.
+
+Every script imports from here and from `trackvla_jax`, never from another script's private helpers.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+SIM_STEPS = 20  # control steps per timed `random_rollout`
+
+
+def median_time(fn, *args, iters: int = 10) -> float:
+    """Median seconds of ``fn(*args)`` over ``iters`` calls, after one untimed call (compile, warm-up)."""
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(iters):
+        t = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t)
+    return statistics.median(times)
+
+
+def best_time(fn, *args, repeats: int = 3):
+    """(fastest seconds of ``repeats`` calls of ``fn(*args)``, its output), after one untimed call."""
+    out = jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        best = min(best, time.perf_counter() - t)
+    return best, out
+
+
+def card_ceilings(n: int = 8192, nbytes: int = 1 << 31) -> dict:
+    """Measured bf16 matmul TFLOP/s, copy bandwidth (bytes read + written) and read-only bandwidth."""
+    a = jax.random.normal(jax.random.key(0), (n, n), jnp.bfloat16)
+    b = jax.random.normal(jax.random.key(1), (n, n), jnp.bfloat16)
+    t_mm = median_time(jax.jit(lambda x, y: x @ y), a, b)
+    buf = jnp.ones((nbytes // 2,), jnp.bfloat16)
+    # copy: the faster of an add over bf16 elements and over the same bytes as float32
+    t_cp = min(
+        median_time(jax.jit(lambda x: x + jnp.bfloat16(1)), buf),
+        median_time(jax.jit(lambda x: x + 1.0), jnp.ones((nbytes // 4,), jnp.float32)),
+    )
+    # read-only: the faster of a sum to one scalar and a sum of every 8192-element row
+    t_rd = min(
+        median_time(jax.jit(lambda x: jnp.sum(x, dtype=jnp.float32)), buf),
+        median_time(jax.jit(lambda x: jnp.sum(x.reshape(-1, 8192), axis=1, dtype=jnp.float32)), buf),
+    )
+    return {
+        "matmul_tflops": 2 * n**3 / t_mm / 1e12,
+        "copy_tbps": 2 * buf.nbytes / t_cp / 1e12,
+        "read_tbps": buf.nbytes / t_rd / 1e12,
+    }
+
+
+def random_rollout(env, worlds: int):
+    """(states [worlds], key) -> states after `SIM_STEPS` uniform random commands, in one ``lax.scan``."""
+    lim = jnp.asarray(env.cfg.robot.limits)
+
+    def rollout(s, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (worlds, 3), minval=-lim, maxval=lim)
+            return jax.vmap(env.step)(s, a), None
+
+        return jax.lax.scan(body, s, jax.random.split(key, SIM_STEPS))[0]
+
+    return rollout
+
+
+def card() -> str:
+    """The name of JAX's first device (the GPU's model, or the platform)."""
+    d = jax.devices()[0]
+    return getattr(d, "device_kind", d.platform)
+
+
+def device_kind() -> tuple[str, str]:
+    """(kind, file tag) of JAX's first device: the card's name on a GPU, 'cpu, N cores' on a CPU."""
+    dev = jax.devices()[0]
+    kind = card() if dev.platform == "gpu" else f"cpu, {os.cpu_count()} cores"
+    return kind, slug(kind.split(",")[0])
+
+
+def slug(text: str) -> str:
+    """``text`` as a file-name tag: lower case, every run of other characters one underscore at most."""
+    return "".join(c if c.isalnum() else "_" for c in text.lower()).strip("_")
+
+
+def write_json(path: Path, obj) -> None:
+    """Write ``obj`` as JSON at ``path`` atomically (a temporary file renamed over it)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    tmp.replace(path)
