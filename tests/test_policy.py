@@ -179,3 +179,33 @@ def test_waypoints_to_command():
     np.testing.assert_allclose(waypoints_to_command(robot, w), [1.2, 0.0, 0.0], atol=1e-6)
     with pytest.raises(ValueError, match="horizon"):
         waypoints_to_command(robot, w, horizon=9)
+
+
+@pytest.mark.parametrize("impl", ["xla", "cudnn"])
+def test_vmapped_policy_step_with_each_attention_impl(tiny, impl):
+    """The batched policy step (jit of vmap over robots) with each attention kernel the platform offers
+    (cuDNN's fused one needs an NVIDIA GPU) gives what the XLA kernel gives robot by robot, in bfloat16."""
+    if impl == "cudnn" and jax.default_backend() != "gpu":
+        pytest.skip("cuDNN attention needs an NVIDIA GPU; this platform is " + jax.default_backend())
+    _, params = tiny
+    sets = ("model.history=3", "model.compute_dtype=bfloat16")
+    ref_cfg = get_config("tiny", sets).model
+    impls = (
+        f"model.llm.attn_impl={impl}",
+        f"model.siglip.attn_impl={impl}",
+        f"model.dinov2.attn_impl={impl}",
+    )
+    cfg = get_config("tiny", (*sets, *impls)).model
+    obs, instruction = _frames(4, seed=3)
+    obs = obs.reshape(2, 2, *obs.shape[1:])  # 2 steps x 2 robots
+    batched = jax.jit(jax.vmap(policy_lib.policy_step, in_axes=(None, 0, 0, None)))
+    single = jax.jit(policy_lib.policy_step)
+    carry = jax.vmap(lambda _: policy_lib.init_carry(cfg))(jnp.arange(2))
+    refs = [policy_lib.init_carry(ref_cfg) for _ in range(2)]
+    for t in range(2):
+        carry, out = batched(params, carry, obs[t], instruction)
+        for r in range(2):
+            refs[r], want = single(params, refs[r], obs[t, r], instruction)
+            np.testing.assert_allclose(np.asarray(out.waypoints[r]), np.asarray(want.waypoints), atol=5e-2)
+            if impl == "xla":
+                np.testing.assert_array_equal(np.asarray(out.token[r]), np.asarray(want.token))

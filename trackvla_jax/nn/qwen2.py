@@ -405,9 +405,10 @@ def _attention(q: jax.Array, k: jax.Array, v: jax.Array, allowed: jax.Array, imp
     """
     b, t, h, hd = q.shape
     if impl == "cudnn" and t > 1:
-        out = jax.nn.dot_product_attention(
-            q, k, v, mask=allowed[:, None], scale=hd**-0.5, implementation="cudnn"
-        )
+        # the mask spelled out per head: a [B, 1, T, S] mask is reshaped to [B, H, T, S] inside the kernel's
+        # wrapper, which fails once vmap adds a batch axis in front (the vmapped policy step)
+        mask = jnp.broadcast_to(allowed[:, None], (b, h, t, k.shape[1]))
+        out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=hd**-0.5, implementation="cudnn")
         return out.reshape(b, t, h * hd)
     kv = k.shape[2]
     q = q.reshape(b, t, kv, h // kv, hd)
