@@ -56,8 +56,7 @@ class EpisodeBank:
 
     def reset(self, bank: State) -> State:
         """The world at the start of its first banked episode. ``bank``: `State` leaves [E, ...] (E >= 1)."""
-        n = jax.tree.leaves(bank)[0].shape[0] if jax.tree.leaves(bank) else 0
-        if not isinstance(bank, State) or n < 1:
+        if not isinstance(bank, State) or jnp.ndim(bank.done) != 1 or bank.done.shape[0] < 1:
             raise ValueError("bank: expected a sim.env.State with a leading episode axis of size >= 1")
         if any(k in bank.info for k in BANK_KEYS):
             raise ValueError("bank: expected the wrapped environment's states, not EpisodeBank states")
