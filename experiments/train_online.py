@@ -35,6 +35,22 @@ log = logging.getLogger("train_online")
 EVAL_KEY = 424_242  # evaluation banks: jax.random.PRNGKey(EVAL_KEY + split index), never a training key
 
 
+def _time_steps(fn, state, repeats: int = 3, steps: int = 20):
+    """(state, fastest seconds per step over ``repeats`` runs of ``steps`` calls, seconds of the first call)
+    of a donating training step ``fn(state) -> (state, metrics)``; the first call compiles it."""
+    t0 = time.perf_counter()
+    state, _ = jax.block_until_ready(fn(state))
+    first_s = time.perf_counter() - t0
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(steps):
+            state, metrics = fn(state)
+        jax.block_until_ready(metrics)
+        ts.append((time.perf_counter() - t0) / steps)
+    return state, min(ts), first_s
+
+
 def bench(cfg, out_dir: Path) -> dict:
     """Collection-round time and the training step with the device sampler vs a resident batch."""
     from trackvla_jax.train.step import init_train_state, step_fn
@@ -58,16 +74,7 @@ def bench(cfg, out_dir: Path) -> dict:
         ("device_sampler", lambda s: online(s, buffer, key)),
         ("resident", lambda s: resident(s, fixed)),
     ):
-        state, _ = fn(state)  # compile
-        jax.block_until_ready(state)
-        ts = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            for _ in range(20):
-                state, metrics = fn(state)
-            jax.block_until_ready(metrics)
-            ts.append((time.perf_counter() - t0) / 20)
-        times[name] = min(ts)
+        state, times[name], _ = _time_steps(fn, state)
     res = {
         "config": cfg.name,
         "card": common.card(),
@@ -100,25 +107,16 @@ def steptime(cfg, variants: list[list[str]], out_dir: Path, repeats: int = 3, st
         state = init_train_state(c)
         batch = jax.device_put(random_batch(c, np.random.default_rng(0), c.train.batch_size, qa=0))
         fn = jax.jit(step_fn(c), donate_argnums=0)
-        t0 = time.perf_counter()
-        state, metrics = jax.block_until_ready(fn(state, batch))
-        compile_s = time.perf_counter() - t0
-        ts = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            for _ in range(steps):
-                state, metrics = fn(state, batch)
-            jax.block_until_ready(metrics)
-            ts.append((time.perf_counter() - t0) / steps)
-        ms, b = 1e3 * min(ts), c.train.batch_size
-        rows.append({"set": sets, "batch": b, "ms_per_step": ms, "samples_per_s": b / min(ts),
+        state, per_step, compile_s = _time_steps(lambda st, f=fn, x=batch: f(st, x), state, repeats, steps)
+        ms, b = 1e3 * per_step, c.train.batch_size
+        rows.append({"set": sets, "batch": b, "ms_per_step": ms, "samples_per_s": b / per_step,
                      "compile_s": compile_s})  # fmt: skip
         log.info(
             "%-60s batch %4d  %8.2f ms/step  %8.0f samples/s",
             " ".join(sets) or "(baseline)",
             b,
             ms,
-            b / min(ts),
+            b / per_step,
         )
         del state, batch
     base = rows[0]["samples_per_s"]

@@ -27,7 +27,6 @@ from trackvla_jax.sim.wrappers import EpisodeBank, episodic
 
 __all__ = ["episode_bank", "run_episodes"]
 
-RECORD_KEYS = ("success", "tracking_rate", "collision", "lost", "length")
 _RECORD_DTYPES = {
     "success": bool, "tracking_rate": np.float32, "collision": bool, "lost": bool, "length": np.int32,
     "lookalikes": np.int32, "tailgater": bool,
@@ -108,13 +107,13 @@ def run_episodes(
     while steps < max_steps:
         state, carry, events = run(state, carry, keys, jnp.int32(steps))
         steps += chunk
-        events = jax.device_get(events)
+        events, done = jax.device_get((events, state.done))  # one transfer per chunk
         t, w = np.nonzero(events["finished"])
         for k in out:
             out[k][w, events["slot"][t, w]] = events[k][t, w]
         if bar is not None:
             bar.update(len(w))
-        if bool(np.all(jax.device_get(state.done))):
+        if bool(np.all(done)):
             break
     if bar is not None:
         bar.close()
