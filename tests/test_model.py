@@ -246,6 +246,19 @@ def test_config_errors_and_overrides():
         get_config("huge")
 
 
+@pytest.mark.parametrize(
+    "override",
+    ["train.lr=1e999", "train.lr=0", "train.lr=10000", "train.b1=5", "train.b2=1.5", "train.b2=1.0",
+     "train.clip_norm=-1", "train.clip_norm=0", "train.weight_decay=-0.1", "train.end_lr_frac=2",
+     "train.alpha_reason=nan", "train.view_dropout=1.5", "train.warmup_steps=-1"],
+)  # fmt: skip
+def test_training_recipe_ranges(override):
+    """Every numeric field of the training recipe is range-checked, naming the field."""
+    field = override.split("=")[0]
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")):
+        get_config("tiny", [override])
+
+
 def test_loss_reads_the_field_of_view_from_the_batch_camera():
     """The hfov and offset of ``track["camera"]`` place the TIM candidates: the nominal rig equals no rig."""
     cfg = small_run()

@@ -146,6 +146,17 @@ def test_confidence_finite_for_extreme_logits():
     assert bf16.dtype == jnp.float32 and float(bf16) > 0.99
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_confidence_of_non_finite_logits(bad):
+    """Eagerly refused; under jit the row's confidence is 0 (one-hot rows beside it keep theirs)."""
+    logits = _one_hot_logits(5, 30.0).at[7].set(bad)
+    with pytest.raises(ValueError, match="logits"):
+        polar_cot.confidence(CFG, logits)
+    rows = jnp.stack([logits, _one_hot_logits(5, 30.0)])
+    c = jax.jit(lambda x: polar_cot.confidence(CFG, x))(rows)
+    assert float(c[0]) == 0.0 and float(c[1]) > 0.99
+
+
 @given(
     st.integers(0, 2**31 - 1),
     st.floats(0.0, 40.0),

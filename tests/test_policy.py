@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -14,6 +16,7 @@ from trackvla_jax.configs import get_config
 from trackvla_jax.sim.env import EnvConfig, make_env
 from trackvla_jax.sim.robot import waypoints_to_command
 from trackvla_jax.sim.rollout import rollout
+from trackvla_jax.tokenizer import UNK_ID
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +76,10 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
         assert bool(jnp.all(jnp.abs(out.angle) < np.deg2rad(40.0)))
     np.testing.assert_allclose(final.info["robot_pose"], s.info["robot_pose"], atol=1e-4)
     np.testing.assert_allclose(carries.history, carry.history, atol=1e-5)
-    np.testing.assert_allclose(carries.tim.memory, carry.tim.memory, atol=1e-5)
+    # the gate weights come from C = 1 - H / log K of a near-uniform untrained head: a difference of two
+    # numbers near 1, so the two compiled graphs' orders of summing H show at ~1e-4 in the memory
+    np.testing.assert_allclose(carries.tim.memory, carry.tim.memory, atol=2e-4)
+    assert float(jnp.max(jnp.abs(carries.tim.memory))) > 0.1  # the memory did take candidates
     assert done.shape == (2, steps)
     assert int(carries.t[0]) == steps
     assert bool(jnp.all(carries.history_mask))  # 5 steps fill the 3 history slots
@@ -164,6 +170,30 @@ def test_policy_step_bad_input(tiny):
         policy_lib.policy_step(params, carry, good, np.ones(5, np.float32))
     with pytest.raises(ValueError, match="cfg: expected a ModelConfig"):
         policy_lib.init_carry("tiny")
+
+
+def test_out_of_vocabulary_ids_and_mismatched_params(tiny):
+    """Word ids outside the text vocabulary are refused eagerly and read as <unk> under jit; parameters of
+    another model config are refused at the first call, naming the entry."""
+    cfg, params = tiny
+    carry = policy_lib.init_carry(cfg)
+    obs, instr = _frames(1, 3)
+    bad = instr.copy()
+    bad[2] = cfg.llm.vocab_size + 5
+    with pytest.raises(ValueError, match="instruction: expected word ids"):
+        policy_lib.policy_step(params, carry, obs[0], bad)
+    step = jax.jit(policy_lib.policy_step)
+    unk = instr.copy()
+    unk[2] = UNK_ID
+    _, out_bad = step(params, carry, obs[0], bad)
+    _, out_unk = step(params, carry, obs[0], unk)
+    assert bool(jnp.all(jnp.isfinite(out_bad.waypoints)))
+    np.testing.assert_array_equal(np.asarray(out_bad.waypoints), np.asarray(out_unk.waypoints))
+    other = model_lib.init_params(dataclasses.replace(cfg, history=2), 0)
+    with pytest.raises(ValueError, match=r"params: .* has shape"):
+        policy_lib.policy_step(other, carry, obs[0], instr)
+    with pytest.raises(ValueError, match=r"params: .* has shape"):
+        step(other, carry, obs[0], instr)
 
 
 def test_waypoints_to_command():

@@ -168,6 +168,39 @@ def test_update_bad_input():
     assert not bool(out.initialized) and bool(jnp.all(jnp.isfinite(out.memory)))
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_non_finite_candidate_freezes_the_memory(bad):
+    """A non-finite candidate is refused eagerly; under jit the memory stays as it was, even at confidence 1,
+    and the step counts as confidence 0."""
+    s = tim.update(tim.init(4, 3), jnp.ones((4, 3)), 0.8)
+    cand = jnp.full((4, 3), 2.0).at[1, 2].set(bad)
+    with pytest.raises(ValueError, match="candidate"):
+        tim.update(s, cand, 1.0)
+    out = jax.jit(tim.update)(s, cand, jnp.float32(1.0))
+    np.testing.assert_array_equal(np.asarray(out.memory), np.asarray(s.memory))
+    assert int(out.count) == 2 and float(tim.mean_confidence(out)) == pytest.approx(0.4)
+    fresh = jax.jit(tim.update)(tim.init(4, 3), cand, jnp.float32(1.0))
+    assert not bool(fresh.initialized) and bool(jnp.all(fresh.memory == 0))
+
+
+def test_non_finite_bearing_or_fov_freezes_the_step():
+    """Under jit a NaN bearing or field of view gives a NaN candidate, and `tim.step` leaves the memory."""
+    fine = jnp.arange(2 * 8 * 8 * 3, dtype=jnp.float32).reshape(2, 8, 8, 3)
+    for angle, hfov in ((jnp.nan, 1.2), (0.3, jnp.nan), (0.3, jnp.inf)):
+        c = jax.jit(lambda a, h: tim.candidate(fine, a, 16, None, h))(jnp.float32(angle), jnp.float32(hfov))
+        assert bool(jnp.all(jnp.isnan(c)))
+    with pytest.raises(ValueError, match="hfov"):
+        tim.candidate(fine, 0.3, 16, None, float("nan"))
+    s = tim.update(tim.init(4, 3), jnp.ones((4, 3)), 0.8)
+    yaws = tim.default_view_yaws(2)
+    from trackvla_jax.polar_cot import PolarCoTConfig
+
+    polar = PolarCoTConfig()
+    run = jax.jit(lambda h: tim.step(s, fine, jnp.int32(3), jnp.float32(0.9), polar, yaws, h))
+    np.testing.assert_array_equal(np.asarray(run(jnp.float32(jnp.nan)).memory), np.asarray(s.memory))
+    assert not np.array_equal(np.asarray(run(jnp.float32(1.2)).memory), np.asarray(s.memory))
+
+
 # ---- candidate ---------------------------------------------------------------------------------
 
 

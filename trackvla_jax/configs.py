@@ -192,12 +192,28 @@ class TrainConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"train.{name}: expected an int >= 1, got {v!r}")
-        if self.qa_batch_size < 0 or self.warmup_steps < 0:
-            raise ValueError("train.qa_batch_size / train.warmup_steps: expected >= 0")
-        if not self.lr > 0:
-            raise ValueError(f"train.lr: expected > 0, got {self.lr!r}")
-        if not 0.0 <= self.view_dropout <= 1.0:
-            raise ValueError(f"train.view_dropout: expected a probability, got {self.view_dropout!r}")
+        for name in ("qa_batch_size", "warmup_steps", "seed"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise ValueError(f"train.{name}: expected an int >= 0, got {v!r}")
+        ranges = {  # name: (low, high, low inclusive, high inclusive)
+            "lr": (0.0, 1.0, False, True),
+            "end_lr_frac": (0.0, 1.0, True, True),
+            "weight_decay": (0.0, 1.0, True, True),
+            "b1": (0.0, 1.0, True, False),
+            "b2": (0.0, 1.0, True, False),
+            "clip_norm": (0.0, math.inf, False, False),
+            "alpha_reason": (0.0, math.inf, True, False),
+            "beta_text": (0.0, math.inf, True, False),
+            "view_dropout": (0.0, 1.0, True, True),
+        }
+        for name, (lo, hi, lo_in, hi_in) in ranges.items():
+            v = getattr(self, name)
+            ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+            ok = ok and (lo <= v if lo_in else lo < v) and (v <= hi if hi_in else v < hi)
+            if not ok:
+                span = f"{'[' if lo_in else '('}{lo}, {hi}{']' if hi_in else ')'}"
+                raise ValueError(f"train.{name}: expected a finite number in {span}, got {v!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -33,7 +33,7 @@ import numpy as np
 from flax import nnx
 
 from trackvla_jax import tim
-from trackvla_jax._checks import check_rank
+from trackvla_jax._checks import check_rank, is_concrete
 from trackvla_jax.configs import ModelConfig
 from trackvla_jax.nn.dinov2 import Dinov2
 from trackvla_jax.nn.heads import ActionHead, Projector
@@ -41,12 +41,13 @@ from trackvla_jax.nn.qwen2 import KVCache, Qwen2
 from trackvla_jax.nn.siglip import SiglipVision
 from trackvla_jax.polar_cot import decode
 from trackvla_jax.pooling import grid_pool, tokens_to_grid
-from trackvla_jax.tokenizer import PAD_ID
+from trackvla_jax.tokenizer import PAD_ID, UNK_ID
 
 __all__ = [
     "TrackVLA",
     "abstract_params",
     "cast_floating",
+    "check_params",
     "count_params",
     "graphdef",
     "init_params",
@@ -152,7 +153,8 @@ class TrackVLA(nnx.Module):
           tim_valid: bool [B]: the TIM holds a target (``TIMState.initialized``).
           history: [B, k, N, c, c, C] coarse features, oldest first; history_mask: bool [B, k].
           fine: [B, N, 8, 8, C] current frame; view_mask: bool [B, N] (dropped views are masked everywhere).
-          instruction: int [B, L] word ids, ``<pad>`` (0) masked.
+          instruction: int [B, L] word ids, ``<pad>`` (0) masked. Ids outside the text vocabulary raise
+            ValueError on concrete input and read as ``<unk>`` under jit.
         Returns:
           (embeds [B, S, D] in the compute dtype, mask bool [B, S]).
         """
@@ -163,6 +165,7 @@ class TrackVLA(nnx.Module):
         _expect("fine", fine, (b, n, f, f, c_dim), "[B, N, 8, 8, C]")
         _expect("view_mask", view_mask, (b, n), "bool [B, N]")
         _expect("instruction", instruction, (b, cfg.instruction_len), "int [B, L]")
+        instruction = _text_ids(instruction, cfg.llm.vocab_size)
         views = self.view_embed[...]
         ages = self.age_embed[...]
         parts, masks = [], []
@@ -402,6 +405,21 @@ def init_reasoning_rows(llm: Qwen2, cfg: ModelConfig, key) -> None:
         param.set_value(w.at[lo : lo + k].set(rows.astype(w.dtype)))
 
 
+def _text_ids(ids, vocab_size: int) -> jax.Array:
+    """Word ids [B, L] checked against the text vocabulary: out-of-range ids raise eagerly, read as
+    ``<unk>`` under jit (they would otherwise index the reasoning rows or past the table)."""
+    if is_concrete(ids):
+        arr = np.asarray(ids)
+        bad = (arr < 0) | (arr >= vocab_size)
+        if bad.any():
+            raise ValueError(
+                f"instruction: expected word ids in [0, {vocab_size}) (the text vocabulary), got "
+                f"{int(bad.sum())} outside it (e.g. {int(arr[bad][0])})"
+            )
+    ids = jnp.asarray(ids, jnp.int32)
+    return jnp.where((ids >= 0) & (ids < vocab_size), ids, UNK_ID)
+
+
 def _expect(name: str, x, shape: tuple[int, ...], what: str) -> None:
     if x is None or tuple(np.shape(x)) != tuple(shape):
         got = None if x is None else tuple(np.shape(x))
@@ -424,6 +442,29 @@ def graphdef(cfg: ModelConfig) -> nnx.GraphDef:
 def abstract_params(cfg: ModelConfig) -> nnx.State:
     """Parameter shapes and dtypes (``jax.ShapeDtypeStruct`` leaves); nothing is allocated."""
     return _abstract(cfg)[1]
+
+
+def check_params(params, cfg: ModelConfig) -> None:
+    """Raise ValueError, naming the first differing entry, unless ``params`` has the structure and the
+    shapes of ``cfg``'s model (e.g. a checkpoint of another config). Static: free under jit."""
+    want = jax.tree_util.tree_flatten_with_path(abstract_params(cfg))[0]
+    try:
+        got = jax.tree_util.tree_flatten_with_path(params)[0]
+    except Exception as e:
+        raise ValueError(f"params: expected the model's parameter tree, got {type(params).__name__}") from e
+    got_map = {jax.tree_util.keystr(k): np.shape(v) for k, v in got}
+    for k, v in want:
+        name = jax.tree_util.keystr(k)
+        if name not in got_map:
+            raise ValueError(f"params: missing {name} (shape {v.shape}); are they of another model config?")
+        if tuple(got_map[name]) != tuple(v.shape):
+            raise ValueError(
+                f"params: {name} has shape {tuple(got_map[name])}, the config's model expects {v.shape} "
+                "(parameters of another model config?)"
+            )
+    if len(got_map) != len(want):
+        extra = sorted(set(got_map) - {jax.tree_util.keystr(k) for k, _ in want})
+        raise ValueError(f"params: entries the config's model does not have, e.g. {extra[:3]}")
 
 
 def init_params(cfg: ModelConfig, key) -> nnx.State:

@@ -164,7 +164,9 @@ def confidence(cfg: PolarCoTConfig, logits) -> jax.Array:
       argmax(logits) is ``<invalid>`` (the paper forces the memory to freeze on ``<invalid>``).
 
     Computed in float32 from ``log_softmax`` so it stays finite for all-equal logits and for logits of
-    any finite magnitude (terms with p == 0 contribute 0, not 0 * -inf).
+    any finite magnitude (terms with p == 0 contribute 0, not 0 * -inf). Non-finite logits (NaN, +-inf)
+    raise ValueError on concrete input; under ``jit`` a row holding any gets confidence 0, so the TIM
+    does not take that step's candidate.
     """
     logits = jnp.asarray(logits)
     k = cfg.vocab_size
@@ -175,10 +177,12 @@ def confidence(cfg: PolarCoTConfig, logits) -> jax.Array:
         )
     if not jnp.issubdtype(logits.dtype, jnp.floating):
         raise TypeError(f"logits: expected a floating dtype, got {logits.dtype}")
+    check_finite("logits", logits)
+    finite = jnp.all(jnp.isfinite(logits), axis=-1)
     logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
     p = jnp.exp(logp)
     safe_logp = jnp.where(p > 0, logp, 0.0)
     entropy = -jnp.sum(jnp.where(p > 0, p * safe_logp, 0.0), axis=-1)
     c = jnp.clip(1.0 - entropy / math.log(k), 0.0, 1.0)
     is_invalid = jnp.argmax(logits, axis=-1) == cfg.invalid_id
-    return jnp.where(is_invalid, 0.0, c)
+    return jnp.where(is_invalid | ~finite, 0.0, c)

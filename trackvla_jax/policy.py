@@ -164,6 +164,7 @@ def policy_step(
     cfg = carry.cfg
     instruction = _check_inputs(cfg, obs, instruction)
     hfov, offset = _check_rig(hfov, offset)
+    model_lib.check_params(params, cfg)
     model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
     memory = carry.tim
     if cfg.use_tim:

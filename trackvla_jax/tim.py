@@ -124,9 +124,9 @@ def update(state: TIMState, candidate: jax.Array, confidence: jax.Array) -> TIMS
         * initialized: w = C / (mean_prev + C) (w = 0 when both are 0), M = (1 - w) M + w f;
         * then C is folded into the running mean that the next step's gate uses.
 
-    Confidences outside [0, 1] or non-finite raise ValueError on concrete input; under ``jit`` they are
-    clipped to [0, 1] and a non-finite value counts as 0, so a bad step can freeze but never poison the
-    memory.
+    Confidences outside [0, 1] or non-finite, and a non-finite candidate, raise ValueError on concrete
+    input; under ``jit`` confidences are clipped to [0, 1], and a non-finite confidence or candidate counts
+    as confidence 0 with the candidate unused, so a bad step can freeze but never poison the memory.
     """
     check_rank("candidate", candidate, 2, "[n_tokens, C]")
     if tuple(np.shape(candidate)) != tuple(state.memory.shape):
@@ -136,14 +136,16 @@ def update(state: TIMState, candidate: jax.Array, confidence: jax.Array) -> TIMS
         )
     check_rank("confidence", confidence, 0, "a scalar per step; vmap for batches")
     check_finite("confidence", confidence)
+    check_finite("candidate", candidate)
     if is_concrete(confidence) and not 0.0 <= float(confidence) <= 1.0:
         raise ValueError(f"confidence: expected a value in [0, 1], got {float(confidence)}")
 
-    c = _clean_confidence(confidence)
-    w = gate_weight(state, c)
-
     mem = state.memory.astype(jnp.float32)
     cand = jnp.asarray(candidate).astype(jnp.float32)
+    usable = jnp.all(jnp.isfinite(cand))
+    cand = jnp.where(usable, cand, mem)
+    c = jnp.where(usable, _clean_confidence(confidence), 0.0)
+    w = gate_weight(state, c)
     blended = (1.0 - w) * mem + w * cand
     adopt = c > 0
     new_memory = jnp.where(state.initialized, blended, jnp.where(adopt, cand, mem))
@@ -203,7 +205,7 @@ def candidate(
       view_yaws: [N_views] camera yaws; default `default_view_yaws(N_views)`.
       hfov: float [] horizontal field of view of every camera, radians, in (0, pi) (may be traced).
     Returns:
-      [n_tokens, C] in the dtype of ``fine``.
+      [n_tokens, C] in the dtype of ``fine``; all NaN when ``angle`` or ``hfov`` is non-finite (under jit).
 
     The view is the camera whose yaw is nearest the bearing (ties go to the lower view index). Inside it,
     u = tan(angle - yaw) / tan(hfov / 2) clipped to [-1, 1] (+1 = the image's left edge); a bearing more
@@ -239,17 +241,22 @@ def candidate(
     x = (1.0 - u) / 2.0 * cols - 0.5
     c0 = jnp.clip(jnp.floor(x), 0, cols - 2).astype(jnp.int32)
 
-    # A non-finite bearing (possible only under jit) selects the front view's centre strip.
-    finite = jnp.isfinite(angle)
+    # A non-finite bearing or field of view (possible only under jit) gives a NaN candidate, which
+    # `update` refuses (the memory freezes for that step).
+    finite = jnp.isfinite(angle) & jnp.isfinite(jnp.asarray(hfov, jnp.float32))
     view = jnp.where(finite, view, 0)
     c0 = jnp.where(finite, c0, cols // 2 - 1)
 
     grid = jax.lax.dynamic_index_in_dim(fine, view, axis=0, keepdims=False)  # [8, 8, C]
     strip = jax.lax.dynamic_slice_in_dim(grid, c0, 2, axis=1)  # [8, 2, C]
     if n_tokens == 16:
-        return strip.reshape(rows * 2, -1)
-    pairs = strip.reshape(rows // 2, 2, 2, -1).astype(jnp.float32)  # [4, row pair, col, C]
-    return pairs.mean(axis=(1, 2)).astype(fine.dtype)
+        out = strip.reshape(rows * 2, -1)
+    else:
+        pairs = strip.reshape(rows // 2, 2, 2, -1).astype(jnp.float32)  # [4, row pair, col, C]
+        out = pairs.mean(axis=(1, 2)).astype(fine.dtype)
+    if jnp.issubdtype(out.dtype, jnp.floating):
+        out = jnp.where(finite, out, jnp.nan).astype(out.dtype)
+    return out
 
 
 def step(

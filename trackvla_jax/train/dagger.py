@@ -260,14 +260,16 @@ def fit_online(
     ``logs/`` (TensorBoard and ``metrics.jsonl``), ``config.json`` and, at the end, ``params/`` for
     inference (`train.loop.load_policy_params`). ``stop_at_round`` ends after that many rounds, as a kill
     would (for tests); ``time_budget_s`` stops after the last round that is expected to end within that
-    many seconds of the call (each round is assumed to take as long as the previous one), so a run split
-    over several time-limited jobs ends each one on a checkpoint.
+    many seconds of the call, counted from its start (the buffer's re-simulation on resume included; each
+    round is assumed to take as long as this call's shortest so far, the first one compiling), so a run
+    split over several time-limited jobs ends each one on a checkpoint.
     """
     from trackvla_jax.train.checkpoint import Checkpointer, export_params
     from trackvla_jax.train.logs import MetricsLogger
     from trackvla_jax.train.loop import config_json
     from trackvla_jax.train.step import init_train_state
 
+    t_call = time.perf_counter()
     workdir = Path(workdir)
     round_dir = workdir / "rounds"
     round_dir.mkdir(parents=True, exist_ok=True)
@@ -291,11 +293,11 @@ def fit_online(
         buffer = insert(cfg, buffer, rows, r)
     train = online_step(cfg)
     key = jax.random.PRNGKey(t.seed)
-    t_call, last_round, done_round = time.perf_counter(), 0.0, start - 1
+    round_s, done_round = [], start - 1
     with MetricsLogger(workdir / "logs") as logger:
         for r in range(start, end):
             t0 = time.perf_counter()
-            if time_budget_s is not None and t0 - t_call + last_round > time_budget_s:
+            if time_budget_s is not None and t0 - t_call + min(round_s, default=0.0) > time_budget_s:
                 log.info("time budget reached after round %d; run again to resume", r)
                 break
             rows, episodes, replayed = _round_rows(cfg, state.params, round_dir, r)
@@ -334,7 +336,8 @@ def fit_online(
                 },
             )  # fmt: skip
             ckpt.save(int(state.step), state, {**meta, "round": r})
-            last_round, done_round = time.perf_counter() - t0, r
+            round_s.append(time.perf_counter() - t0)
+            done_round = r
     ckpt.close()
     if done_round == d.rounds - 1:
         export_params(workdir / "params", state.params, meta, overwrite=True)
