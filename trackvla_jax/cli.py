@@ -1,9 +1,52 @@
-"""The one command-line entry point: ``trackvla-jax <command> [options]``."""
+"""The one command-line entry point: ``trackvla-jax <command> [options]``.
+
+Expected errors (a bad flag, ``--set`` value, path or checkpoint) print one line naming what was wrong and
+exit with status 2; ``--debug`` (or ``TRACKVLA_DEBUG=1``) shows the traceback instead.
+"""
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+
+
+class UsageError(Exception):
+    """A command-line input that cannot work; its message names the flag and what is allowed."""
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {value}")
+    return value
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
+    if not 0 < value < float("inf"):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _out_file(text: str) -> str:
+    """An output file path whose folder is created now, before any work (so no result is lost at the end)."""
+    from pathlib import Path
+
+    path = Path(text)
+    if path.is_dir():
+        raise argparse.ArgumentTypeError(f"expected a file path, got the folder {text!r}")
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise argparse.ArgumentTypeError(f"cannot create the folder of {text!r} ({e.strerror})") from None
+    return text
 
 
 def _example(args: argparse.Namespace) -> int:
@@ -27,7 +70,7 @@ def _policy(name: str, args=None):
     if name == "trackvla":
         return _trained_policy(args)
     if name not in POLICIES:
-        raise SystemExit(f"--policy: expected one of {sorted(POLICIES)} or trackvla, got {name!r}")
+        raise UsageError(f"--policy: expected one of {sorted(POLICIES)} or trackvla, got {name!r}")
     return POLICIES[name]()
 
 
@@ -41,24 +84,24 @@ def _trained_policy(args):
     from trackvla_jax.train.loop import export_dir, load_policy_params
 
     if not getattr(args, "checkpoint", None):
-        raise SystemExit("--policy trackvla needs --checkpoint (a training workdir or its params folder)")
+        raise UsageError("--policy trackvla needs --checkpoint (a training workdir or its params folder)")
     path = Path(args.checkpoint)
     params_dir = export_dir(path)
     try:
         cfg = from_json(load_export_meta(params_dir).get("config"))
     except (OSError, ValueError) as e:
-        raise SystemExit(
+        raise UsageError(
             f"--checkpoint: {path} holds no exported parameters with their config ({e})"
         ) from None
     if args.config is not None and args.config != cfg.name:
-        raise SystemExit(f"--config: the checkpoint was trained with {cfg.name!r}, not {args.config!r}")
+        raise UsageError(f"--config: the checkpoint was trained with {cfg.name!r}, not {args.config!r}")
     for item in args.set:
         cfg = override(cfg, item)
     m = cfg.model
     args.views = m.num_views if args.views is None else args.views
     args.image_size = m.image_size if args.image_size is None else args.image_size
     if (m.num_views, m.image_size) != (args.views, args.image_size):
-        raise SystemExit(
+        raise UsageError(
             f"--views/--image-size: the model expects {m.num_views} view(s) at {m.image_size} px"
         )
     params = load_policy_params(params_dir, cfg)
@@ -203,12 +246,25 @@ def _video(args: argparse.Namespace) -> int:
 
 
 def _add_env_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--split", default="STT", choices=["STT", "DT", "AT"])
-    p.add_argument("--views", type=int, default=None, help="cameras (default: the model's, else 1)")
-    p.add_argument("--image-size", type=int, default=None, help="pixels (default: the model's, else 64)")
-    p.add_argument("--protocol", default="evt-bench", choices=["evt-bench", "unrealcv"])
+    p.add_argument("--split", default="STT", choices=["STT", "DT", "AT"], help="MJX-EVT split (default STT)")
+    p.add_argument(
+        "--views",
+        type=int,
+        choices=(1, 4),
+        default=None,
+        help="cameras: 1 or 4 (default: the model's, else 1)",
+    )
+    p.add_argument(
+        "--image-size", type=_positive_int, default=None, help="pixels (default: the model's, else 64)"
+    )
+    p.add_argument(
+        "--protocol",
+        default="evt-bench",
+        choices=["evt-bench", "unrealcv"],
+        help="success rule (default EVT-Bench)",
+    )
     p.add_argument("--policy", default="expert", help="expert, color_servo, random, stationary or trackvla")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="episode keys (default 0)")
     p.add_argument(
         "--checkpoint",
         default=None,
@@ -227,22 +283,28 @@ def _add_config_args(p: argparse.ArgumentParser, default: str | None = "tiny") -
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="trackvla-jax", description=__doc__)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    parser = argparse.ArgumentParser(
+        prog="trackvla-jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = parser.add_subparsers(dest="command", required=True)
+    _add = sub.add_parser
+    sub.add_parser = lambda *a, **k: _add(*a, parents=[common], **k)
     de = sub.add_parser(
         "demo", help="the main job: generate data, train tiny, evaluate on STT, write results/demo.md"
     )
     _add_config_args(de)
     de.add_argument("--workdir", default="runs/demo", help="data and checkpoints (resumable)")
-    de.add_argument("--results", default="results")
-    de.add_argument("--episodes", type=int, default=32, help="evaluation episodes per policy")
-    de.add_argument("--seed", type=int, default=0)
-    de.add_argument("--no-video", action="store_true")
+    de.add_argument("--results", default="results", help="where demo.md/json and the video go")
+    de.add_argument("--episodes", type=_positive_int, default=32, help="evaluation episodes per policy")
+    de.add_argument("--seed", type=int, default=0, help="data, training and evaluation seed")
+    de.add_argument("--no-video", action="store_true", help="skip the episode video")
     de.set_defaults(func=_demo)
 
     gd = sub.add_parser("gen-data", help="write expert episodes (sharded, resumable) for training")
     _add_config_args(gd)
-    gd.add_argument("--out", required=True)
+    gd.add_argument("--out", required=True, help="the dataset folder (resumable)")
     gd.set_defaults(func=_gen_data)
 
     tr = sub.add_parser(
@@ -253,39 +315,52 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--data", default=None, help="a gen-data folder (behaviour cloning); omit to train online"
     )
-    tr.add_argument("--workdir", required=True)
+    tr.add_argument("--workdir", required=True, help="checkpoints, logs and params (resumable)")
     tr.add_argument(
-        "--time-budget", type=float, default=None, help="online: end on a round checkpoint within SECONDS"
+        "--time-budget",
+        type=_positive_float,
+        default=None,
+        help="online: end on a round checkpoint within SECONDS",
     )
     _add_mesh_args(tr)
     tr.set_defaults(func=_train)
 
     ex = sub.add_parser("example", help="run Polar-CoT + TIM + grid pooling on a toy batch of episodes")
-    ex.add_argument("--steps", type=int, default=200, help="steps per episode (default 200)")
-    ex.add_argument("--robots", type=int, default=16, help="episodes run in parallel with vmap (default 16)")
-    ex.add_argument("--seed", type=int, default=0)
+    ex.add_argument("--steps", type=_positive_int, default=200, help="steps per episode (default 200)")
+    ex.add_argument(
+        "--robots", type=_positive_int, default=16, help="episodes run in parallel with vmap (default 16)"
+    )
+    ex.add_argument("--seed", type=int, default=0, help="toy batch seed")
     ex.set_defaults(func=_example)
 
     ev = sub.add_parser("eval", help="evaluate a policy on an MJX-EVT split and print the metrics table")
     _add_env_args(ev)
-    ev.add_argument("--episodes", type=int, default=64)
-    ev.add_argument("--worlds", type=int, default=32, help="parallel worlds (vmap)")
-    ev.add_argument("--out", default=None, help="write the summary as JSON here")
+    ev.add_argument("--episodes", type=_positive_int, default=64, help="episodes (default 64)")
+    ev.add_argument("--worlds", type=_positive_int, default=32, help="parallel worlds (vmap)")
+    ev.add_argument("--out", type=_out_file, default=None, help="write the summary as JSON here")
     _add_mesh_args(ev)
     ev.set_defaults(func=_eval)
 
     vi = sub.add_parser("video", help="record one episode: camera views, top-down map and Polar-CoT sector")
     _add_env_args(vi)
-    vi.add_argument("--steps", type=int, default=300)
-    vi.add_argument("--every", type=int, default=1, help="draw every k-th step")
-    vi.add_argument("--out", default="episode.mp4")
+    vi.add_argument("--steps", type=_positive_int, default=300, help="steps to record (default 300)")
+    vi.add_argument("--every", type=_positive_int, default=1, help="draw every k-th step")
+    vi.add_argument("--out", type=_out_file, default="episode.mp4", help="the video file (.mp4 or .gif)")
     vi.set_defaults(func=_video)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    debug = args.debug or os.environ.get("TRACKVLA_DEBUG", "") not in ("", "0")
+    try:
+        return args.func(args)
+    except (UsageError, ValueError, TypeError, OSError) as e:
+        if debug:
+            raise
+        print(f"trackvla-jax {args.command}: error: {e}", file=sys.stderr)
+        print("(--debug shows the traceback)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -421,7 +421,8 @@ def _parse(path: str, text: str, current: Any) -> Any:
         and not isinstance(value, type(current))
         and not (isinstance(current, jnp.dtype) and isinstance(value, str))
     ):
-        raise ValueError(f"{path}: expected a {type(current).__name__}, got {text!r}")
+        kind = type(current).__name__
+        raise ValueError(f"{path}: expected {'an' if kind[0] in 'aeiou' else 'a'} {kind}, got {text!r}")
     return value
 
 

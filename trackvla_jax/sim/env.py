@@ -38,11 +38,11 @@ import math
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
 from trackvla_jax.polar_cot import PolarCoTConfig, encode, wrap_angle
 from trackvla_jax.sim import camera, metrics, physics, tasks
 from trackvla_jax.sim import humans as hu
+from trackvla_jax.sim._mjx import mjx
 from trackvla_jax.sim.robot import RobotConfig, clip_command
 from trackvla_jax.sim.scene import Scene, SceneConfig, generate_scene
 

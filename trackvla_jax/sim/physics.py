@@ -19,10 +19,9 @@ import math
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
-from mujoco import mjx
 
+from trackvla_jax.sim._mjx import mjx, mujoco
 from trackvla_jax.sim.humans import PARTS, Humans
 from trackvla_jax.sim.prisms import BOX, CYLINDER, Prisms
 

@@ -1,0 +1,76 @@
+"""The command line's error boundary: one line and exit 2 for expected errors, the traceback with --debug."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import pytest
+
+from trackvla_jax import cli
+
+BAD = [
+    (["eval", "--episodes", "0"], "--episodes"),
+    (["eval", "--worlds", "-3"], "--worlds"),
+    (["eval", "--views", "3"], "--views"),
+    (["video", "--steps", "0"], "--steps"),
+    (["video", "--every", "x"], "--every"),
+    (["example", "--robots", "0"], "--robots"),
+    (["train", "--workdir", "w", "--time-budget", "-5"], "--time-budget"),
+    (["eval", "--policy", "nope"], "--policy"),
+    (["eval", "--policy", "trackvla"], "--checkpoint"),
+    (["eval", "--policy", "trackvla", "--checkpoint", "/nonexistent/run"], "--checkpoint"),
+    (["train", "--workdir", "w", "--set", "train.steps=abc"], "train.steps"),
+    (["train", "--workdir", "w", "--set", "train.lr=1e999"], "train.lr"),
+    (["train", "--workdir", "w", "--set", "model.nope=1"], "nope"),
+    (["gen-data", "--out", "d", "--config", "huge"], "config"),
+]
+
+
+@pytest.mark.parametrize(("argv", "named"), BAD)
+def test_expected_errors_are_one_line(argv, named, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("TRACKVLA_DEBUG", raising=False)
+    try:
+        code = cli.main(argv)
+    except SystemExit as e:  # argparse's own errors: usage line + one message line, status 2
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "Traceback" not in err and named in err
+    assert len([line for line in err.splitlines() if "error:" in line]) == 1
+
+
+def test_debug_shows_the_traceback(monkeypatch):
+    monkeypatch.delenv("TRACKVLA_DEBUG", raising=False)
+    with pytest.raises(ValueError, match=r"train\.steps"):
+        cli.main(["train", "--debug", "--workdir", "w", "--set", "train.steps=abc"])
+    monkeypatch.setenv("TRACKVLA_DEBUG", "1")
+    with pytest.raises(ValueError, match=r"train\.lr"):
+        cli.main(["train", "--workdir", "w", "--set", "train.lr=-1"])
+
+
+def test_out_folder_is_made_before_the_work(tmp_path):
+    out = tmp_path / "new" / "deeper" / "summary.json"
+    args = cli.build_parser().parse_args(["eval", "--out", str(out)])
+    assert out.parent.is_dir() and args.out == str(out)
+    with pytest.raises(SystemExit):
+        cli.build_parser().parse_args(["eval", "--out", str(tmp_path)])  # a folder, not a file
+
+
+def test_every_flag_has_help():
+    parser = cli.build_parser()
+    subs = next(a for a in parser._actions if isinstance(a, type(parser._subparsers._group_actions[0])))
+    for name, sub in subs.choices.items():
+        for action in sub._actions:
+            assert action.help, f"{name} {action.option_strings} has no help text"
+
+
+def test_a_bad_flag_in_a_fresh_process_prints_no_traceback_and_no_import_noise():
+    run = subprocess.run(
+        [sys.executable, "-m", "trackvla_jax.cli", "eval", "--policy", "nope", "--episodes", "4"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert run.returncode == 2, run.stderr
+    assert "Traceback" not in run.stderr and "--policy" in run.stderr
+    assert "warp" not in run.stdout + run.stderr
