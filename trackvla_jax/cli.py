@@ -350,13 +350,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _expected(error: Exception) -> bool:
+    """Errors that describe the user's input or a run that cannot go on (one line, not a traceback)."""
+    step = sys.modules.get("trackvla_jax.train.step")
+    diverged = step is not None and isinstance(error, step.TrainingDiverged)
+    return diverged or isinstance(error, UsageError | ValueError | TypeError | OSError)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     debug = args.debug or os.environ.get("TRACKVLA_DEBUG", "") not in ("", "0")
     try:
         return args.func(args)
-    except (UsageError, ValueError, TypeError, OSError) as e:
-        if debug:
+    except Exception as e:
+        if debug or not _expected(e):
             raise
         print(f"trackvla-jax {args.command}: error: {e}", file=sys.stderr)
         print("(--debug shows the traceback)", file=sys.stderr)

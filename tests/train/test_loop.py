@@ -88,3 +88,38 @@ def test_dataset_shape_mismatch_is_refused(tmp_path):
     small = write_synthetic(tmp_path / "d", episodes=1, frames=4, views=1, size=16)
     with pytest.raises(ValueError, match="dataset: frames are"):
         fit(CFG, small, tmp_path / "run", progress=False)
+
+
+class _PoisonedAfter:
+    """The dataset with NaN target waypoints in every batch after ``n`` batches (a broken shard's values)."""
+
+    def __init__(self, dataset, n: int):
+        self.dataset, self.n, self.calls = dataset, n, 0
+
+    def tracking_batch(self, rng, batch, **kw):
+        out = self.dataset.tracking_batch(rng, batch, **kw)
+        if kw.get("history") != 0:  # the probe of the frames' shape does not count
+            self.calls += 1
+            if self.calls > self.n:
+                out = dict(out, waypoints=np.full_like(out["waypoints"], np.nan))
+        return out
+
+    def qa_batch(self, rng, batch):
+        return self.dataset.qa_batch(rng, batch)
+
+
+def test_divergence_stops_the_run_on_its_last_finite_checkpoint(dataset, tmp_path):
+    """A non-finite loss stops training at its step, keeps the finite checkpoints and exports nothing."""
+    from trackvla_jax.train.checkpoint import Checkpointer
+    from trackvla_jax.train.step import TrainingDiverged, init_train_state
+
+    cfg = CFG  # its compiled step is shared with the tests above
+    with pytest.raises(TrainingDiverged, match="diverged at step 3") as err:
+        fit(cfg, _PoisonedAfter(dataset, 2), tmp_path / "run", progress=False)
+    assert err.value.step == 3 and "step 2" in str(err.value)
+    assert not (tmp_path / "run" / "params").exists()
+    ckpt = Checkpointer(tmp_path / "run" / "checkpoints", save_every=2)
+    assert ckpt.all_steps() == [2]
+    state, _ = ckpt.restore(2, target=init_train_state(cfg))
+    assert all(np.isfinite(x).all() for x in _leaves(state.params))
+    ckpt.close()

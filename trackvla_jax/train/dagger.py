@@ -267,7 +267,7 @@ def fit_online(
     from trackvla_jax.train.checkpoint import Checkpointer, export_params
     from trackvla_jax.train.logs import MetricsLogger
     from trackvla_jax.train.loop import config_json
-    from trackvla_jax.train.step import init_train_state
+    from trackvla_jax.train.step import FiniteWatch, init_train_state
 
     t_call = time.perf_counter()
     workdir = Path(workdir)
@@ -292,6 +292,7 @@ def fit_online(
         rows, _, _ = _round_rows(cfg, state.params, round_dir, r)
         buffer = insert(cfg, buffer, rows, r)
     train = online_step(cfg)
+    watch = FiniteWatch()
     key = jax.random.PRNGKey(t.seed)
     round_s, done_round = [], start - 1
     with MetricsLogger(workdir / "logs") as logger:
@@ -318,7 +319,9 @@ def fit_online(
             t1 = time.perf_counter()
             for s in steps:
                 state, m = train(state, buffer, jax.random.fold_in(key, s))
+                m = watch.add(s + 1, m)
                 if (s + 1) % t.log_every == 0 or s + 1 == steps[-1] + 1:
+                    watch.check(ckpt)
                     values = {k: float(v) for k, v in m.items()}
                     logger.scalars(s + 1, values)
                     if bar is not None:

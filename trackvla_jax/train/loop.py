@@ -121,10 +121,14 @@ def fit(
 
         bar = tqdm(total=end - start, desc=f"train {cfg.name}", unit="step")
     t0 = time.perf_counter()
+    watch = step_lib.FiniteWatch()
     with MetricsLogger(workdir / "logs") as logger:
         for step in range(start, end):
             state, metrics = train_step(state, batch_for_step(cfg, dataset, step))
+            metrics = watch.add(step + 1, metrics)
             done = step + 1
+            if done % t.log_every == 0 or done == end or ckpt.should_save(done):
+                watch.check(ckpt)
             if done % t.log_every == 0 or done == end:
                 values = {k: float(v) for k, v in metrics.items()}
                 values["perf/steps_per_s"] = (done - start) / (time.perf_counter() - t0)

@@ -27,8 +27,8 @@ from trackvla_jax.configs import RunConfig
 from trackvla_jax.train import losses
 
 __all__ = [
-    "TrainState", "init_sharded_train_state", "init_train_state", "loss_fn", "make_optimizer",
-    "make_train_step", "sharded_train_step", "step_fn",
+    "FINITE", "FiniteWatch", "TrainState", "TrainingDiverged", "init_sharded_train_state", "init_train_state",
+    "loss_fn", "make_optimizer", "make_train_step", "sharded_train_step", "step_fn",
 ]  # fmt: skip
 
 
@@ -139,10 +139,53 @@ def step_fn(cfg: RunConfig):
         (_, metrics), grads = jax.value_and_grad(loss, has_aux=True)(state.params)
         updates, opt_state = tx.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
-        metrics |= {"grad_norm": optax.global_norm(grads), "lr": schedule(state.step)}
+        grad_norm = optax.global_norm(grads)
+        finite = jnp.isfinite(metrics["loss/total"]) & jnp.isfinite(grad_norm)
+        finite &= jnp.isfinite(optax.global_norm(params))
+        metrics |= {"grad_norm": grad_norm, "lr": schedule(state.step), FINITE: finite}
         return TrainState(params=params, opt_state=opt_state, step=state.step + 1), metrics
 
     return step
+
+
+FINITE = "finite"  # the metrics entry: loss, gradients and new parameters all finite (bool [])
+
+
+class TrainingDiverged(RuntimeError):
+    """A training step produced a non-finite loss, gradient or parameter; nothing after it was saved."""
+
+    def __init__(self, step: int, where: str):
+        super().__init__(
+            f"training diverged at step {step}: a non-finite loss, gradient or parameter (train.lr, "
+            f"train.clip_norm or the data?); {where}"
+        )
+        self.step = step
+
+
+class FiniteWatch:
+    """Collects each step's `FINITE` flag without waiting for the device; `check` (before a checkpoint
+    and at each log) fetches them at once and raises `TrainingDiverged` at the first bad step."""
+
+    def __init__(self):
+        self._steps, self._flags = [], []
+
+    def add(self, step: int, metrics: dict) -> dict:
+        """Record step ``step``'s flag; returns the metrics without it (for the logs)."""
+        self._steps.append(step)
+        self._flags.append(metrics[FINITE])
+        return {k: v for k, v in metrics.items() if k != FINITE}
+
+    def check(self, ckpt) -> None:
+        """Raise `TrainingDiverged` if a step since the last check was not finite; ``ckpt`` (the run's
+        `train.checkpoint.Checkpointer`) names the newest checkpoint kept, all of which are finite."""
+        if not self._flags:
+            return
+        flags = np.asarray(jax.device_get(jnp.stack(self._flags)))
+        steps, self._steps, self._flags = self._steps, [], []
+        if not flags.all():
+            last = ckpt.latest_step()
+            kept = f"newest checkpoint: step {last} in {ckpt.directory}" if last else "no checkpoint kept"
+            raise TrainingDiverged(steps[int(np.argmin(flags))], f"{kept}; no parameters were exported")
 
 
 @functools.lru_cache(maxsize=8)
