@@ -8,9 +8,9 @@ import pytest
 from synthetic import write_synthetic  # tests/train/synthetic.py
 
 from trackvla_jax import policy as policy_lib
-from trackvla_jax.configs import get_config
+from trackvla_jax.configs import get_config, override
 from trackvla_jax.train.logs import read_jsonl
-from trackvla_jax.train.loop import batch_for_step, fit, load_policy_params
+from trackvla_jax.train.loop import batch_for_step, check_resume_config, config_json, fit, load_policy_params
 
 CFG = get_config(
     "tiny",
@@ -72,8 +72,18 @@ def test_killed_and_resumed_run_equals_uninterrupted(dataset, tmp_path):
     again = fit(CFG, dataset, tmp_path / "straight", progress=False)
     assert int(again.step) == 4
     other = get_config("tiny", ("model.history=2", "train.steps=4", "train.lr=0.5"))
-    with pytest.raises(ValueError, match="different config"):
+    with pytest.raises(ValueError, match=r"different config \(train\.lr: 0\.001 -> 0\.5\)"):
         fit(other, dataset, tmp_path / "straight", progress=False)
+
+
+def test_resume_config_check_names_fields_and_lets_steps_grow():
+    saved = config_json(CFG)
+    check_resume_config("w", saved, config_json(override(CFG, "train.steps=10")), 4)  # may grow
+    with pytest.raises(ValueError, match=r"train\.steps >= 4"):
+        check_resume_config("w", saved, config_json(override(CFG, "train.steps=2")), 4)
+    changed = override(override(CFG, "model.history=3"), "model.tim_tokens=16")
+    with pytest.raises(ValueError, match=r"model\.history: 2 -> 3, model\.tim_tokens: 4 -> 16\)"):
+        check_resume_config("w", saved, config_json(changed), 4)
 
 
 def test_batches_depend_only_on_seed_and_step(dataset):

@@ -266,7 +266,7 @@ def fit_online(
     """
     from trackvla_jax.train.checkpoint import Checkpointer, export_params
     from trackvla_jax.train.logs import MetricsLogger
-    from trackvla_jax.train.loop import config_json
+    from trackvla_jax.train.loop import check_resume_config, config_json
     from trackvla_jax.train.step import FiniteWatch, init_train_state
 
     t_call = time.perf_counter()
@@ -280,8 +280,7 @@ def fit_online(
     start = 0
     if ckpt.latest_step() is not None:
         state, saved = ckpt.restore(ckpt.latest_step(), target=state)
-        if saved.get("config") != meta["config"]:
-            raise ValueError(f"workdir: {workdir} holds checkpoints of a different config; use a fresh one")
+        check_resume_config(workdir, saved.get("config"), meta["config"], int(state.step))
         start = int(saved["round"]) + 1
         log.info("resumed after round %d (step %d) in %s", start - 1, int(state.step), workdir)
     (workdir / "config.json").write_text(__import__("json").dumps(meta["config"], indent=1))

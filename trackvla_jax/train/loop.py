@@ -47,6 +47,35 @@ def config_json(cfg: RunConfig) -> dict:
     return conv(cfg)
 
 
+GROWABLE = ("train.steps",)  # fields a resumed run may change: a finished run can be trained further
+
+
+def check_resume_config(workdir, saved: dict | None, now: dict, step: int) -> None:
+    """Refuse to resume ``workdir`` (at ``step``) under a config other than the ``saved`` one, naming each
+    field that differs; only `GROWABLE` fields may change (``train.steps`` to no fewer than ``step``)."""
+
+    def flat(d, prefix=""):
+        out = {}
+        for k, v in (d or {}).items():
+            out.update(flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+        return out
+
+    a, b = flat(saved), flat(now)
+    diff = [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k) and k not in GROWABLE]
+    if diff:
+        shown = ", ".join(f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in diff[:6])
+        more = f" (and {len(diff) - 6} more)" if len(diff) > 6 else ""
+        raise ValueError(
+            f"workdir: {workdir} holds checkpoints of a different config ({shown}{more}); use a fresh "
+            "workdir, or the same config to resume"
+        )
+    if b.get("train.steps", step) < step:
+        raise ValueError(
+            f"train.steps: the run in {workdir} is at step {step}; expected train.steps >= {step}, got "
+            f"{b['train.steps']}"
+        )
+
+
 def batch_for_step(cfg: RunConfig, dataset, step: int) -> dict:
     """The batch of training step ``step`` (deterministic in (seed, step)): tracking + QA samples."""
     t = cfg.train
@@ -103,11 +132,7 @@ def fit(
     start = ckpt.latest_step() or 0
     if start:
         state, saved = ckpt.restore(start, target=state)
-        if saved.get("config") != meta["config"]:
-            raise ValueError(
-                f"workdir: {workdir} holds checkpoints of a different config; use a fresh workdir "
-                "(or the same config to resume)"
-            )
+        check_resume_config(workdir, saved.get("config"), meta["config"], start)
         log.info("resumed from step %d in %s", start, ckpt.directory)
     (workdir / "config.json").write_text(json.dumps(meta["config"], indent=1))
     end = t.steps if stop_at is None else min(stop_at, t.steps)
