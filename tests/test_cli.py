@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
 from trackvla_jax import cli
+
+CHECKPOINT = str(Path(__file__).resolve().parents[1] / "checkpoints" / "scratch64")
 
 BAD = [
     (["eval", "--episodes", "0"], "--episodes"),
@@ -24,6 +27,9 @@ BAD = [
     (["train", "--workdir", "w", "--set", "train.lr=1e999"], "train.lr"),
     (["train", "--workdir", "w", "--set", "model.nope=1"], "nope"),
     (["gen-data", "--out", "d", "--config", "huge"], "config"),
+    (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--set", "model.hfov=1.0"], "model.hfov"),
+    (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--config", "tiny"], "--config"),
+    (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--views", "4"], "--views"),
 ]
 
 

@@ -96,6 +96,12 @@ def _trained_policy(args):
     if args.config is not None and args.config != cfg.name:
         raise UsageError(f"--config: the checkpoint was trained with {cfg.name!r}, not {args.config!r}")
     for item in args.set:
+        key = item.partition("=")[0]
+        if key.startswith("model."):
+            raise UsageError(
+                f"--set {key}: the checkpoint's model is fixed by the config it was trained with "
+                f"({key} = {_field(cfg, key)!r}); only non-model fields may be overridden here"
+            )
         cfg = override(cfg, item)
     m = cfg.model
     args.views = m.num_views if args.views is None else args.views
@@ -106,6 +112,12 @@ def _trained_policy(args):
         )
     params = load_policy_params(params_dir, cfg)
     return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
+
+
+def _field(cfg, dotted: str):
+    for name in dotted.split("."):
+        cfg = getattr(cfg, name, None)
+    return cfg
 
 
 def _mesh(args):
