@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
+from trackvla_jax import backbones
 from trackvla_jax import model as model_lib
 from trackvla_jax.configs import get_config
 from trackvla_jax.nn import dinov2, qwen2, siglip
@@ -68,7 +69,7 @@ def folders(tmp_path_factory):
 def test_load_backbones_puts_the_checkpoints_in(folders):
     cfg = get_config("tiny").model
     fresh = model_lib.init_params(cfg, 0)
-    params = model_lib.load_backbones(fresh, cfg, **folders, key=jax.random.key(1))
+    params = backbones.load_backbones(fresh, cfg, **folders, key=jax.random.key(1))
     model = nnx.merge(model_lib.graphdef(cfg), params)
     x = jnp.asarray(np.random.default_rng(0).standard_normal((2, 64, 64, 3)), jnp.float32)
     np.testing.assert_allclose(model.siglip(x), siglip.from_pretrained(folders["siglip"])(x), atol=1e-5)
@@ -87,7 +88,7 @@ def test_load_backbones_size_mismatch(folders):
     cfg = get_config("tiny").model
     wrong = dataclasses.replace(cfg, llm=dataclasses.replace(cfg.llm, vocab_size=cfg.llm.vocab_size + 1))
     with pytest.raises(ValueError, match="llm: the checkpoint's vocabulary"):
-        model_lib.load_backbones(model_lib.init_params(wrong, 0), wrong, llm=folders["llm"])
+        backbones.load_backbones(model_lib.init_params(wrong, 0), wrong, llm=folders["llm"])
     bigger = dataclasses.replace(cfg, siglip=dataclasses.replace(cfg.siglip, intermediate_size=256))
     with pytest.raises(ValueError, match="siglip: checkpoint does not fit"):
-        model_lib.load_backbones(model_lib.init_params(bigger, 0), bigger, siglip=folders["siglip"])
+        backbones.load_backbones(model_lib.init_params(bigger, 0), bigger, siglip=folders["siglip"])

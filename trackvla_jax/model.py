@@ -1,25 +1,11 @@
 """TrackVLA++: dual vision encoder, grid pooling, projector, Qwen2 with Polar-CoT vocabulary, action head.
 
-Paper, "Architecture"; docs/design.md, section 4. One control step reads, in this order
-(``S = cfg.prefix_len``)::
-
-    [ TIM (n_tim) | history coarse, oldest first, views in order (k * N * c^2) | current fine (N * 64)
-      | instruction (L) | <cot> ]  ->  reasoning logits at <cot> (Eq. 2)
-    ... then [ emb(r_T), <act> ]   ->  hidden state at <act> -> ActionHead -> M waypoints (Eqs. 5-6)
-
-Visual and TIM tokens go through the shared projector P (Eq. 1); learned view and frame-age embeddings
-are added to visual tokens (age 0 = current frame, age a = a steps ago), a learned slot embedding to TIM
-tokens. Empty history slots, dropped views, instruction padding and a not-yet-initialised TIM are masked
-out of attention. RoPE positions count real tokens only, so a masked slot changes nothing downstream.
-
-Two ways through the same weights:
-  * training (`TrackVLA.forward`): one causal pass over ``S + 2`` tokens with the label token teacher-forced;
-  * inference (`TrackVLA.prefill` then `TrackVLA.act`): prefill S tokens into a KV cache, take r_T from the
-    reasoning logits, then decode the 2 tokens ``[emb(r_T), <act>]``. Both give the same numbers (tested).
-Without CoT (``use_cot=False``, the paper's base row) the query is ``<act>`` and there is no second pass.
-
-The LLM vocabulary is the text vocabulary, then ``<cot>``, ``<act>``, then the K Polar-CoT tokens; the
-reasoning loss and the confidence use the K reasoning rows of the LM head only (docs/design.md, section 3).
+Paper, "Architecture"; docs/design.md, section 4 (the token layout, the masks and the vocabulary). One
+control step reads ``[TIM | history coarse | current fine | instruction | <cot>]`` -> reasoning logits
+(Eq. 2), then ``[emb(r_T), <act>]`` -> ActionHead -> M waypoints (Eqs. 5-6). Training
+(`TrackVLA.forward`) runs one causal pass with the label token teacher-forced; inference
+(`TrackVLA.prefill` then `TrackVLA.act`) fills a KV cache and decodes the two tokens; both give the same
+numbers (tested). Without CoT the query is ``<act>`` and there is no second pass.
 """
 
 from __future__ import annotations
@@ -36,7 +22,7 @@ from trackvla_jax import tim
 from trackvla_jax._checks import check_rank, is_concrete
 from trackvla_jax.configs import ModelConfig
 from trackvla_jax.nn.dinov2 import Dinov2
-from trackvla_jax.nn.heads import ActionHead, Projector
+from trackvla_jax.nn.heads import ActionHead, Projector, init_reasoning_rows
 from trackvla_jax.nn.qwen2 import KVCache, Qwen2
 from trackvla_jax.nn.siglip import SiglipVision
 from trackvla_jax.polar_cot import decode
@@ -51,9 +37,6 @@ __all__ = [
     "count_params",
     "graphdef",
     "init_params",
-    "init_reasoning_rows",
-    "load_backbones",
-    "reasoning_row_features",
 ]
 
 _SIGLIP_MEAN, _SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
@@ -89,7 +72,7 @@ class TrackVLA(nnx.Module):
             cfg.llm, vocab_size=cfg.llm_vocab, dtype=cfg.dtype, param_dtype=jnp.float32, remat=cfg.remat
         )
         self.llm = Qwen2(llm_cfg, rngs=rngs)
-        init_reasoning_rows(self.llm, cfg, rngs.params())
+        init_reasoning_rows(self.llm, cfg.polar, cfg.reason_offset, rngs.params())
         d = llm_cfg.hidden_size
         self.projector = Projector(cfg.feature_dim, d, rngs=rngs)
         init = nnx.initializers.normal(_EMBED_STD)
@@ -365,46 +348,6 @@ class TrackVLA(nnx.Module):
         return self.llm.logits(h[:, n * f * f :], rows=slice(0, cfg.text_vocab))
 
 
-def reasoning_row_features(cfg: ModelConfig) -> np.ndarray:
-    """float32 [K, F]: smooth features of each Polar-CoT sector (angle Fourier terms, distance bumps).
-
-    Sector (a, d) gets cos/sin(j * theta_a) for j = 1..4 and Gaussian bumps over the distance bins
-    (width 2 bins, every 3rd bin a centre); ``<invalid>`` gets its own indicator feature.
-    """
-    p = cfg.polar
-    ids = np.arange(p.vocab_size - 1)
-    a, d = ids // p.num_dist_bins, ids % p.num_dist_bins
-    theta = -np.pi + (a + 0.5) * (2 * np.pi / p.num_angle_bins)
-    ang = np.concatenate([f(j * theta)[:, None] for j in range(1, 5) for f in (np.cos, np.sin)], 1)
-    centres = np.arange(0, p.num_dist_bins, 3)
-    dist = np.exp(-0.5 * ((d[:, None] - centres[None, :]) / 2.0) ** 2)
-    feats = np.concatenate([ang, dist, np.zeros((len(ids), 1))], 1)
-    invalid = np.zeros((1, feats.shape[1]))
-    invalid[0, -1] = 1.0
-    return np.concatenate([feats, invalid], 0).astype(np.float32)
-
-
-def init_reasoning_rows(llm: Qwen2, cfg: ModelConfig, key) -> None:
-    """Initialise the K reasoning rows of the embedding and the LM head with sector structure (in place).
-
-    Rows are a fixed random projection of `reasoning_row_features`, scaled to the usual init std, so that
-    neighbouring sectors start with similar embeddings and logits (each of the 1,801 rows is seen rarely in a
-    short run; independent random rows would have to be learnt one by one). Plain random rows otherwise: this
-    only changes the starting point, not the model. Used at construction and after `Qwen2.resize_vocab`.
-    """
-    feats = jnp.asarray(reasoning_row_features(cfg))
-    lo, k = cfg.reason_offset, cfg.polar.vocab_size
-    d = llm.config.hidden_size
-    for i, param in enumerate((llm.embed_tokens, llm.lm_head)):
-        if param is None:
-            continue
-        proj = jax.random.normal(jax.random.fold_in(key, i), (feats.shape[1], d), jnp.float32)
-        rows = feats @ proj
-        rows = rows / jnp.sqrt(jnp.mean(jnp.square(rows), axis=1, keepdims=True)) * _EMBED_STD
-        w = param.get_value()
-        param.set_value(w.at[lo : lo + k].set(rows.astype(w.dtype)))
-
-
 def _text_ids(ids, vocab_size: int) -> jax.Array:
     """Word ids [B, L] checked against the text vocabulary: out-of-range ids raise eagerly, read as
     ``<unk>`` under jit (they would otherwise index the reasoning rows or past the table)."""
@@ -478,66 +421,6 @@ def init_params(cfg: ModelConfig, key) -> nnx.State:
 @functools.lru_cache(maxsize=16)
 def _init_jit(cfg: ModelConfig):
     return jax.jit(lambda key: nnx.split(TrackVLA(cfg, rngs=nnx.Rngs(key)))[1])
-
-
-def _copy_state(
-    name: str, dst_module: nnx.Module, src_module: nnx.Module, skip: tuple[str, ...] = ()
-) -> None:
-    """Copy every parameter of ``dst_module`` from the same path in ``src_module`` (shapes must agree)."""
-    dst = nnx.to_flat_state(nnx.state(dst_module))
-    src = dict(nnx.to_flat_state(nnx.state(src_module)))
-    missing, shapes = [], []
-    for path, var in dst:
-        if path not in src:
-            missing.append("/".join(map(str, path)))
-            continue
-        got = src[path].get_value()
-        if tuple(got.shape) != tuple(var.get_value().shape):
-            shapes.append(f"{'/'.join(map(str, path))}: {tuple(got.shape)} vs {tuple(var.get_value().shape)}")
-            continue
-        var.set_value(jnp.asarray(got, var.get_value().dtype))
-    if missing or shapes:
-        raise ValueError(
-            f"{name}: checkpoint does not fit the config: missing {missing}, mis-shaped {shapes}"
-        )
-    nnx.update(dst_module, nnx.from_flat_state(dst))
-
-
-def load_backbones(params: nnx.State, cfg: ModelConfig, *, siglip=None, dinov2=None, llm=None, key=None):
-    """Parameters with the pretrained towers / LLM read from local Hugging Face folders put in.
-
-    Args:
-      params: model parameters (e.g. `init_params`); not modified. cfg: their config, whose tower and LLM
-        sizes must equal the checkpoints' (the LLM's ``vocab_size`` is the checkpoint's text vocabulary).
-      siglip, dinov2, llm: folders for `nn.siglip.from_pretrained`, `nn.dinov2.from_pretrained`,
-        `nn.qwen2.from_pretrained` (None = keep that part). A SigLIP pooling head or DINOv2 mask token in the
-        checkpoint that the config does not use is ignored.
-      key: PRNG key for the appended ``<cot>``/``<act>``/reasoning rows (`Qwen2.resize_vocab`, then
-        `init_reasoning_rows`).
-    Returns:
-      new params (float32 masters).
-    """
-    from trackvla_jax.nn import dinov2 as dinov2_lib
-    from trackvla_jax.nn import qwen2 as qwen2_lib
-    from trackvla_jax.nn import siglip as siglip_lib
-
-    model = nnx.merge(graphdef(cfg), jax.tree.map(jnp.asarray, params))
-    if siglip is not None:
-        _copy_state("siglip", model.siglip, siglip_lib.from_pretrained(siglip))
-    if dinov2 is not None:
-        _copy_state("dinov2", model.dinov2, dinov2_lib.from_pretrained(dinov2))
-    if llm is not None:
-        loaded = qwen2_lib.from_pretrained(llm)
-        if loaded.config.vocab_size != cfg.text_vocab:
-            raise ValueError(
-                f"llm: the checkpoint's vocabulary has {loaded.config.vocab_size} rows but "
-                f"model.llm.vocab_size is {cfg.text_vocab}; set it to the checkpoint's size"
-            )
-        key = jax.random.key(0) if key is None else key
-        loaded = loaded.resize_vocab(cfg.llm_vocab, key)
-        init_reasoning_rows(loaded, cfg, jax.random.fold_in(key, 1))
-        _copy_state("llm", model.llm, loaded)
-    return nnx.state(model)
 
 
 def count_params(cfg: ModelConfig) -> dict[str, int]:
