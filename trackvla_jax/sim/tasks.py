@@ -223,18 +223,12 @@ def _route_heading(route, cum):
     return jnp.arctan2(d[1], d[0])
 
 
-def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
-    """Draw one episode of split ``cfg.split`` in ``scene`` (pure; vmap over worlds with their scenes)."""
-    grid = hu.plan_grid(scene)
-    n, g = cfg.max_humans, cfg.max_goals
-    keys = iter(jax.random.split(key, 32))
-    split = cfg.split
-    distracted = split in ("DT", "AT")
-
-    # --- target route -------------------------------------------------------------------------------
+def _target_route(keys, grid: hu.PlanGrid, cfg: TaskConfig):
+    """(start [2], route [P, 2], cum [P]) of the target: a spawn cell, then 1..max_goals goals, each at
+    least 3 m from the previous point where possible. Draws 2 + max_goals keys from ``keys``."""
+    g = cfg.max_goals
     start = grid.to_world(hu.sample_free_cell(next(keys), grid.spawn))
     n_goals = jax.random.randint(next(keys), (), 1, g + 1)
-    # goals at least 3 m from the previous point, where possible
     centres = grid.centres()
     goal_list, prev = [], start
     for _ in range(g):
@@ -243,10 +237,14 @@ def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
         prev = grid.to_world(hu.sample_free_cell(next(keys), mask))
         goal_list.append(prev)
     route0, cum0 = hu.plan_route(grid, start, jnp.stack(goal_list), n_goals, cfg.points_per_leg)
-    heading0 = _route_heading(route0, cum0)
-    robot = _robot_start(next(keys), grid, route0, cum0, heading0, cfg)
+    return start, route0, cum0
 
-    # --- who is who ----------------------------------------------------------------------------------
+
+def _cast(keys, cfg: TaskConfig):
+    """(active, lookalike, tailgater): bool [H] humans in the episode (slot 0 the target), bool [H]
+    look-alikes, bool [] whether slot 2 tailgates. Draws 3 keys from ``keys``."""
+    n = cfg.max_humans
+    distracted = cfg.split in ("DT", "AT")
     n_others = jax.random.randint(next(keys), (), cfg.min_others, n)
     active = jnp.arange(n) <= n_others
     n_look = jnp.where(distracted, jax.random.randint(next(keys), (), 1, 3), 0)
@@ -254,60 +252,85 @@ def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
     tailgater = distracted & (n_others >= 2) & (jax.random.uniform(next(keys)) < cfg.tailgate_prob)
     # slot 1 crosses the target's path, slot 2 (when tailgating) walks right behind it
     lookalike = lookalike | ((jnp.arange(n) == 2) & tailgater)
-    app = _split_appearance(next(keys), cfg, lookalike)
+    return active, lookalike, tailgater
 
-    # --- other humans' routes -------------------------------------------------------------------------
-    length0 = cum0[-1]
-    robot_xy = robot[:2]
-    rel = centres - robot_xy
+
+def _other_spawn(grid: hu.PlanGrid, start, robot, split: str):
+    """(avoid, spawn) bool [Hg, Wg]: cells where nobody else starts (on top of the target or, in AT, in
+    front of the robot) and the spawn cells left for the others (all of them if none is left)."""
+    centres = grid.centres()
+    rel = centres - robot[:2]
     bearing = jnp.arctan2(rel[..., 1], rel[..., 0]) - robot[2]
     bearing = jnp.mod(bearing + math.pi, 2 * math.pi) - math.pi
     dist_r = jnp.linalg.norm(rel, axis=-1)
     near_target = jnp.linalg.norm(centres - start, axis=-1) < 1.2
     in_front = (jnp.abs(bearing) < math.radians(60)) & (dist_r < 6.0)
-    # nobody else starts on top of the target or (in AT) in front of the robot
     avoid = near_target | (in_front if split == "AT" else jnp.zeros_like(near_target))
-    other_spawn = jnp.where(jnp.any(grid.spawn & ~avoid), grid.spawn & ~avoid, grid.spawn)
+    return avoid, jnp.where(jnp.any(grid.spawn & ~avoid), grid.spawn & ~avoid, grid.spawn)
 
-    def other_plan(k, slot):
-        """(start [2], goals [g, 2], num_goals, trigger) of the human in ``slot``."""
-        k1, k2, k3, k4 = jax.random.split(k, 4)
-        o_start = grid.to_world(hu.sample_free_cell(k1, other_spawn))
-        o_goals = jax.vmap(lambda kk: grid.to_world(hu.sample_free_cell(kk, grid.spawn)))(
-            jax.random.split(k2, g)
-        )
-        o_n = jax.random.randint(k3, (), 1, g + 1)
-        trigger = jnp.float32(0.0)
-        if not distracted:
-            return o_start, o_goals, o_n, trigger
-        # slot 1: crosser -- waits 2.5 m to the side of a point 35-75% along the target's route and walks
-        # across to the other side once the target is 2 m before that point
-        frac = jax.random.uniform(k4, (), minval=0.35, maxval=0.75)
-        sk = frac * length0
-        p = hu.route_position(route0, cum0, sk)
-        d = hu.route_position(route0, cum0, sk + 0.5) - p
-        nrm = jnp.stack([-d[1], d[0]]) / (jnp.linalg.norm(d) + 1e-6)
-        c_start = _nearest_spawn(grid, p + 2.5 * nrm, avoid)
-        c_goals = jnp.broadcast_to(_nearest_spawn(grid, p - 2.5 * nrm), (g, 2))
-        # slot 2: tailgater -- steps onto the route at 25% of it, ~1 m behind the target (it starts when
-        # the target is 0.5 m before that point, 1.5 m away, at the target's own speeds), walks 6 m of it
-        s0 = 0.25 * length0
-        q0 = hu.route_position(route0, cum0, s0)
-        q1 = hu.route_position(route0, cum0, s0 + cfg.tailgate_len)
-        t_start = _nearest_spawn(grid, q0 + 1.5 * nrm, avoid)
-        t_goals = jnp.stack([q1] if g == 1 else [q0, q1, o_goals[0]][:g])
-        cross, tail = slot == 1, (slot == 2) & tailgater
-        pick = lambda a, b, c: jnp.where(cross, a, jnp.where(tail, b, c))
-        return (
-            pick(c_start, t_start, o_start),
-            pick(c_goals, t_goals, o_goals),
-            pick(1, g, o_n),
-            pick(jnp.maximum(sk - 2.0, 0.0), jnp.maximum(s0 - 0.5, 0.0), trigger),
-        )
 
-    o_start, o_goals, o_n, o_trig = jax.vmap(other_plan)(
-        jax.random.split(next(keys), n - 1), jnp.arange(1, n)
+def _other_plan(k, slot, grid: hu.PlanGrid, spawn, avoid, route0, cum0, tailgater, cfg: TaskConfig):
+    """(start [2], goals [g, 2], num_goals, trigger) of the human in ``slot`` (vmapped over slots)."""
+    g = cfg.max_goals
+    k1, k2, k3, k4 = jax.random.split(k, 4)
+    o_start = grid.to_world(hu.sample_free_cell(k1, spawn))
+    o_goals = jax.vmap(lambda kk: grid.to_world(hu.sample_free_cell(kk, grid.spawn)))(jax.random.split(k2, g))
+    o_n = jax.random.randint(k3, (), 1, g + 1)
+    trigger = jnp.float32(0.0)
+    if cfg.split not in ("DT", "AT"):
+        return o_start, o_goals, o_n, trigger
+    length0 = cum0[-1]
+    # slot 1: crosser -- waits 2.5 m to the side of a point 35-75% along the target's route and walks
+    # across to the other side once the target is 2 m before that point
+    frac = jax.random.uniform(k4, (), minval=0.35, maxval=0.75)
+    sk = frac * length0
+    p = hu.route_position(route0, cum0, sk)
+    d = hu.route_position(route0, cum0, sk + 0.5) - p
+    nrm = jnp.stack([-d[1], d[0]]) / (jnp.linalg.norm(d) + 1e-6)
+    c_start = _nearest_spawn(grid, p + 2.5 * nrm, avoid)
+    c_goals = jnp.broadcast_to(_nearest_spawn(grid, p - 2.5 * nrm), (g, 2))
+    # slot 2: tailgater -- steps onto the route at 25% of it, ~1 m behind the target (it starts when
+    # the target is 0.5 m before that point, 1.5 m away, at the target's own speeds), walks 6 m of it
+    s0 = 0.25 * length0
+    q0 = hu.route_position(route0, cum0, s0)
+    q1 = hu.route_position(route0, cum0, s0 + cfg.tailgate_len)
+    t_start = _nearest_spawn(grid, q0 + 1.5 * nrm, avoid)
+    t_goals = jnp.stack([q1] if g == 1 else [q0, q1, o_goals[0]][:g])
+    cross, tail = slot == 1, (slot == 2) & tailgater
+    pick = lambda a, b, c: jnp.where(cross, a, jnp.where(tail, b, c))
+    return (
+        pick(c_start, t_start, o_start),
+        pick(c_goals, t_goals, o_goals),
+        pick(1, g, o_n),
+        pick(jnp.maximum(sk - 2.0, 0.0), jnp.maximum(s0 - 0.5, 0.0), trigger),
     )
+
+
+def _walk(keys, cfg: TaskConfig, tailgater):
+    """(speed float32 [H, max_steps] m/s, wait int32 [H] steps); the tailgater keeps the target's pace
+    (DT / AT), so it stays right behind it. Draws 2 keys from ``keys``."""
+    n, v = cfg.max_humans, cfg.human_speed
+    speed = jax.random.uniform(next(keys), (n, cfg.max_steps), minval=v / 3, maxval=1.2 * v)
+    if cfg.split in ("DT", "AT"):
+        speed = speed.at[2].set(jnp.where(tailgater, speed[0], speed[2]))
+    wait = jax.random.randint(next(keys), (n,), cfg.wait_steps[0], cfg.wait_steps[1] + 1)
+    return speed, wait
+
+
+def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
+    """Draw one episode of split ``cfg.split`` in ``scene`` (pure; vmap over worlds with their scenes)."""
+    grid = hu.plan_grid(scene)
+    n = cfg.max_humans
+    keys = iter(jax.random.split(key, 32))  # drawn in order by the helpers below
+    start, route0, cum0 = _target_route(keys, grid, cfg)
+    heading0 = _route_heading(route0, cum0)
+    robot = _robot_start(next(keys), grid, route0, cum0, heading0, cfg)
+    active, lookalike, tailgater = _cast(keys, cfg)
+    app = _split_appearance(next(keys), cfg, lookalike)
+
+    avoid, other_spawn = _other_spawn(grid, start, robot, cfg.split)
+    plan = lambda k, slot: _other_plan(k, slot, grid, other_spawn, avoid, route0, cum0, tailgater, cfg)
+    o_start, o_goals, o_n, o_trig = jax.vmap(plan)(jax.random.split(next(keys), n - 1), jnp.arange(1, n))
     o_route, o_cum = jax.vmap(lambda a, b, c: hu.plan_route(grid, a, b, c, cfg.points_per_leg))(
         o_start, o_goals, o_n
     )
@@ -315,11 +338,7 @@ def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
     cum = jnp.concatenate([cum0[None], o_cum])
     trigger = jnp.concatenate([jnp.zeros((1,)), o_trig])
 
-    v = cfg.human_speed
-    speed = jax.random.uniform(next(keys), (n, cfg.max_steps), minval=v / 3, maxval=1.2 * v)
-    if distracted:  # the tailgater keeps the target's pace, so it stays right behind it
-        speed = speed.at[2].set(jnp.where(tailgater, speed[0], speed[2]))
-    wait = jax.random.randint(next(keys), (n,), cfg.wait_steps[0], cfg.wait_steps[1] + 1)
+    speed, wait = _walk(keys, cfg, tailgater)
     xy = route[:, 0]
     heading = jax.vmap(_route_heading)(route, cum)
     humans = hu.Humans(
@@ -331,7 +350,7 @@ def sample_episode(key, scene: Scene, cfg: TaskConfig) -> Episode:
     return Episode(
         humans=humans,
         robot_pose=robot,
-        instruction=instruction_ids(app, 0, ambiguous=split == "AT"),
+        instruction=instruction_ids(app, 0, ambiguous=cfg.split == "AT"),
         reference_len=ref.astype(jnp.int32),
         lookalikes=jnp.sum(lookalike).astype(jnp.int32),
         tailgater=jnp.asarray(tailgater),
