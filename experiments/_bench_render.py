@@ -18,13 +18,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trackvla_jax.sim import camera, mjcf, prisms, scene
+from trackvla_jax.sim import apartment, camera, mjcf, prisms, render_columns, render_pixels, scene
 
 
 def _worlds(num_worlds: int, humans: int, scfg: scene.SceneConfig, seed: int = 0):
     """Batched scenes, human prisms [B, 7 * humans] and robot poses [B, 3] on spawnable cells."""
     keys = jax.random.split(jax.random.key(seed), num_worlds)
-    scenes = jax.vmap(lambda k: scene.generate_scene(k, scfg))(keys)
+    scenes = jax.vmap(lambda k: apartment.generate_scene(k, scfg))(keys)
     rng = np.random.default_rng(seed)
     poses, hums = [], []
     for b in range(num_worlds):
@@ -111,7 +111,7 @@ def bench_render(
             best_images_per_s=n_obs * views / best_s,
         )
 
-    fast = jax.jit(jax.vmap(lambda s, h, p: camera.render(s, h, p, ccfg)))
+    fast = jax.jit(jax.vmap(lambda s, h, p: render_columns.render(s, h, p, ccfg)))
     out["fast"] = rates(*_time(fast, (scenes, hums, poses), reps), worlds)
 
     if reference:
@@ -120,7 +120,7 @@ def bench_render(
         sub = jax.tree_util.tree_map(
             lambda x: x[: nb * chunk].reshape(nb, chunk, *x.shape[1:]), (scenes, hums, poses)
         )
-        one = jax.vmap(lambda s, h, p: camera.render_reference(s, h, p, ccfg))
+        one = jax.vmap(lambda s, h, p: render_pixels.render_reference(s, h, p, ccfg))
         ref = jax.jit(lambda s, h, p: jax.lax.map(lambda a: one(*a), (s, h, p)))
         out["reference"] = rates(*_time(ref, sub, max(1, reps // 2)), nb * chunk)
 

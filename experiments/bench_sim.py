@@ -30,7 +30,7 @@ if __package__ in (None, ""):
 
 import common
 
-from trackvla_jax.sim import camera, humans, physics
+from trackvla_jax.sim import humans, physics, render_columns, render_pixels
 from trackvla_jax.sim.env import EnvConfig, make_env
 
 # Candidates read off the profile tables; none of them is measured yet.
@@ -66,7 +66,7 @@ def bench_config(worlds: int, views: int, size: int, split: str = "DT", referenc
     cam = env.cfg.camera
     parts = jax.vmap(humans.human_prisms)(states.sim.humans)
     poses = states.info["robot_pose"]
-    render = jax.jit(jax.vmap(lambda sc, p, q: camera.render(sc, p, q, cam)))
+    render = jax.jit(jax.vmap(lambda sc, p, q: render_columns.render(sc, p, q, cam)))
     render_s, _ = common.best_time(render, states.sim.scene, parts, poses)
 
     def phys(s):
@@ -89,7 +89,7 @@ def bench_config(worlds: int, views: int, size: int, split: str = "DT", referenc
     }  # fmt: skip
     if reference_worlds:
         r = reference_worlds
-        ref = jax.jit(jax.vmap(lambda sc, p, q: camera.render_reference(sc, p, q, cam)))
+        ref = jax.jit(jax.vmap(lambda sc, p, q: render_pixels.render_reference(sc, p, q, cam)))
         sl = lambda x: x[:r]
         ref_s, _ = common.best_time(
             ref, jax.tree.map(sl, states.sim.scene), jax.tree.map(sl, parts), poses[:r], repeats=2

@@ -31,8 +31,8 @@ if __package__ in (None, ""):
 
 import common
 
-from trackvla_jax.sim import camera, physics
 from trackvla_jax.sim import humans as hu
+from trackvla_jax.sim import physics, render_columns
 from trackvla_jax.sim.env import EnvConfig, make_env
 
 
@@ -57,7 +57,7 @@ def profile(worlds: int, views: int, size: int) -> dict:
     def render_stage(sim):
         poses = jax.vmap(physics.robot_pose)(sim.data)
         parts = jax.vmap(hu.human_prisms)(sim.humans)
-        return jax.vmap(lambda sc, p, q: camera.render(sc, p, q, cam)[:2])(sim.scene, parts, poses)
+        return jax.vmap(lambda sc, p, q: render_columns.render(sc, p, q, cam)[:2])(sim.scene, parts, poses)
 
     def freeze_stage(old, new):  # as at the end of `Env.step`, one world at a time
         return jax.vmap(lambda o, n: jax.tree.map(lambda x, y: jnp.where(o.done, x, y), o, n))(old, new)

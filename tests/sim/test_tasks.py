@@ -10,7 +10,7 @@ import pytest
 
 from trackvla_jax.sim import humans as hu
 from trackvla_jax.sim import tasks
-from trackvla_jax.sim.scene import generate_scene
+from trackvla_jax.sim.apartment import generate_scene
 from trackvla_jax.tokenizer import COLOR_NAMES
 
 WORLDS = 8

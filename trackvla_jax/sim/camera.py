@@ -1,4 +1,7 @@
-"""Pure-JAX multi-view cameras for prism worlds: column ray casting and a per-pixel reference.
+"""Camera rigs of MJX-EVT: pixel conventions, static and per-world rig parameters, render input checks.
+
+The renderers are `sim.render_columns` (`render`, `render_full`: fast column ray casting) and
+`sim.render_pixels` (`render_reference`, `render_reference_full`: one 3-D ray per pixel).
 
 Camera conventions (shared with `trackvla_jax.polar_cot` / `trackvla_jax.tim.candidate`):
   * The robot pose is (x, y, yaw) in the world frame (metres, radians CCW from +x). Every camera sits at
@@ -12,7 +15,7 @@ Camera conventions (shared with `trackvla_jax.polar_cot` / `trackvla_jax.tim.can
     is forward + u_c T * left + v_r T * up. Inversely a bearing `a` (robot frame) lands at
     u = tan(a - yaw_v) / T, continuous column x = (1 - u) / 2 * W - 0.5, as Polar-CoT assumes.
 
-Outputs of `render` / `render_reference` (per world):
+Outputs of every renderer (per world):
   rgb    uint8   [N, H, W, 3]  Lambertian shading (fixed light, face normals), procedural patterns, fog.
   seg    int32   [N, H, W]     the hit prism's `body` (0 = static world, 1 = target, 2.. = others); floor
                                and ceiling are 0 (static world); -1 where a ray hits nothing (only possible
@@ -20,40 +23,7 @@ Outputs of `render` / `render_reference` (per world):
   depth  float32 [N, H, W]     Euclidean distance from the camera centre to the hit along the ray, metres;
                                `max_depth` where nothing is hit.
 `render_full` / `render_reference_full` also return ``index`` int32 [N, H, W]: the hit prism's index into
-the concatenation (static prisms, then dynamic ones), -1 floor, -2 ceiling, -3 nothing.
-
-Fast path (`render`). Every object is a vertical prism, so the 3-D ray of pixel (r, c) is the 2-D ray of
-column c, parameterised by horizontal distance t, with height z(t) = h + s_rc t (slope s_rc = v_r T / |h_c|,
-|h_c| = sqrt(1 + (u_c T)^2)). The 2-D ray meets prism g on [t_in, t_out]; the 3-D ray hits it iff
-z(t_in) in [z0, z1] (side face, at t_in), or z(t_in) > z1 >= z(t_out) (top face, at (z1 - h) / s), or
-z(t_in) < z0 <= z(t_out) (bottom face, at (z0 - h) / s). Equivalently the prism covers the slope interval
-[(z0 - h) / t_{in or out}, (z1 - h) / t_{in or out}] (t_in for a bound on the camera's side of the
-height, t_out otherwise) at horizontal distance max(t_in, z_face / s). This is exact, not an approximation.
-
-Per world: (0) optionally (`cull_budget`), each view keeps only the prisms whose bounding circle overlaps
-its wedge of azimuths, at most `cull_budget` of them, nearest first (exact while the budget suffices);
-(1) every prism is intersected with every column's 2-D ray; (2) the `k_nearest` prisms with the smallest
-t_in are kept per column (`lax.top_k`); (3) every pixel takes the nearest of those k candidates and of the
-floor / ceiling plane.
-
-Failure mode of (2): if more than k prisms' footprints cross one column, the farthest (by t_in) are
-dropped. Pixels whose true first hit is a dropped prism show what lies behind it (the floor, the ceiling,
-or nothing). Nearer objects are never dropped, so a human in front is always drawn; a wall dropped this
-way has k nearer objects in the same column in front of it. At k = 8 this needs e.g. two humans in line
-plus furniture in one column (about 7 human parts can share a column). `render_reference` has no limit.
-Failure mode of (0): when more than `cull_budget` prisms are in a view's wedge, the farthest (by distance
-to the bounding circle) are dropped from that view, with the same consequence.
-
-Exactness: up to float32 rounding at exact silhouette edges, the fast path equals the reference, with one
-documented tie rule: the per-pixel depth comparison uses t rounded to 2^(b - 24) relative (b = bits of
-the candidate number + 1, i.e. 5 for k = 8: about 2e-6), so two surfaces closer than that along one ray
-go to the candidate with the smaller t_in, and a prism wins ties with the floor / ceiling. Depth itself is
-recomputed exactly from the winner.
-
-Implementation notes (XLA:CPU): intermediate tables are materialised with an identity dot (see
-`_materialize`), the per-pixel winner is one packed float key, and RGB is computed as one packed uint32 per
-pixel, because XLA otherwise re-evaluates shared per-column work for every pixel and the pixel pipeline
-for every channel.
+the concatenation (static prisms, then dynamic ones), `FLOOR`, `CEILING` or `NOTHING`.
 
 Everything is jittable (`cfg` is static and hashable) and vmaps over worlds; views are batched inside.
 
@@ -73,6 +43,7 @@ The traced path builds its per-pixel tables at run time instead of folding const
 `CameraParams.from_config(cfg)` it gives the static path's images up to float32 rounding of those tables
 (tan and atan are evaluated in float32 instead of float64).
 `CameraJitter` describes ranges to draw per-episode params from (`sample_camera_params`).
+Both renderers check their inputs with `prepare_render_inputs` and blank a frame with `blank_if_bad`.
 """
 
 from __future__ import annotations
@@ -86,7 +57,7 @@ import numpy as np
 from flax import struct
 
 from trackvla_jax._checks import check_positive_int, is_concrete
-from trackvla_jax.sim.prisms import BANDS, BOX, CHECKER, STRIPES, Prisms, check_prisms, concat_prisms
+from trackvla_jax.sim.prisms import check_prisms, concat_prisms
 from trackvla_jax.sim.scene import Scene
 
 __all__ = [
@@ -96,12 +67,12 @@ __all__ = [
     "CameraConfig",
     "CameraJitter",
     "CameraParams",
+    "blank_if_bad",
+    "camera_origin",
     "check_camera_params",
     "pixel_rays",
-    "render",
-    "render_full",
-    "render_reference",
-    "render_reference_full",
+    "pixel_tangents",
+    "prepare_render_inputs",
     "sample_camera_params",
     "view_yaws",
 ]
@@ -115,10 +86,10 @@ class CameraConfig:
 
     num_views: N >= 1 cameras at yaw offsets v * 2pi / N. image_size: square images, >= 16 px.
     hfov: horizontal (= vertical) field of view, radians in (0, pi). height: camera height, metres, > 0.
-    k_nearest: prisms kept per column by the fast path (see the module docstring for what happens when
+    k_nearest: prisms kept per column by the fast path (see `sim.render_columns` for what happens when
     more overlap; at most 127). cull_budget: None (default) tests every prism in every view; an int enables
-    per-view frustum culling keeping at most that many prisms per view (faster; see the module
-    docstring for its failure mode). max_depth: depth reported where nothing is hit.
+    per-view frustum culling keeping at most that many prisms per view (faster; see `sim.render_columns`
+    for its failure mode). max_depth: depth reported where nothing is hit.
     fog_distance: metres, colour fades to
     `fog_color` as exp(-depth / fog_distance). light_dir: world direction towards the light (normalised
     here). ambient: fraction of light on faces turned away from it.
@@ -276,7 +247,8 @@ def view_yaws(cfg: CameraConfig) -> np.ndarray:
     return (np.arange(cfg.num_views) * (2.0 * np.pi / cfg.num_views)).astype(np.float32)
 
 
-def _tangents(cfg: CameraConfig):
+def pixel_tangents(cfg: CameraConfig):
+    """(u [W], v [H], T): float64 column and row tangents (+1 at the left / top edge), T = tan(hfov / 2)."""
     n = cfg.image_size
     t = math.tan(cfg.hfov / 2.0)
     u = 1.0 - (np.arange(n, dtype=np.float64) + 0.5) * 2.0 / n  # [W], +1 left edge
@@ -286,16 +258,27 @@ def _tangents(cfg: CameraConfig):
 
 def pixel_rays(cfg: CameraConfig, dtype=np.float32) -> np.ndarray:
     """[H, W, 3] (float32 by default): unit camera-frame ray of every pixel, axes (forward, left, up)."""
-    u, v, t = _tangents(cfg)
+    u, v, t = pixel_tangents(cfg)
     d = np.stack(np.broadcast_arrays(np.ones((len(v), len(u))), (u * t)[None, :], (v * t)[:, None]), -1)
     return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(dtype)
 
 
+def camera_origin(pose, params):
+    """(x, y, yaw) of the camera centre: the robot's (x, y) + R(yaw) @ params.offset, same yaw."""
+    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
+    ox, oy = params.offset[0], params.offset[1]
+    return jnp.stack([pose[0] + c * ox - s * oy, pose[1] + s * ox + c * oy, pose[2]])
+
+
 # ----------------------------------------------------------------------------------------------------
-# Checks and shared pieces
+# Render inputs and the blank frame (shared by the renderers)
 
 
-def _prepare(scene, prisms_dynamic, cam_pose, cfg, params=None, dtype=jnp.float32):
+def prepare_render_inputs(scene, prisms_dynamic, cam_pose, cfg, params=None, dtype=jnp.float32):
+    """Checked renderer inputs: (scene, static + dynamic prisms, pose, cfg, params), cast to `dtype`.
+
+    Raises ValueError naming the argument; with params, the static rig fields of `cfg` are normalised.
+    """
     if not isinstance(cfg, CameraConfig):
         raise ValueError(f"cfg: expected a CameraConfig, got {type(cfg).__name__}")
     if params is not None:
@@ -336,92 +319,13 @@ def _prepare(scene, prisms_dynamic, cam_pose, cfg, params=None, dtype=jnp.float3
     return scene, prisms, jnp.asarray(cam_pose, dtype), cfg, params
 
 
-def _pattern_factor(pattern, scale, ta, tb):
-    """Brightness factor of the procedural patterns at texture coordinates (ta, tb), metres."""
-    scale = jnp.maximum(scale, 1e-3)
-    m1 = jnp.floor(ta / scale).astype(jnp.int32) & 1
-    m2 = jnp.floor(tb / scale).astype(jnp.int32) & 1
-    dark = jnp.where(
-        pattern == STRIPES, m1, jnp.where(pattern == CHECKER, m1 ^ m2, jnp.where(pattern == BANDS, m2, 0))
-    )
-    return 1.0 - 0.28 * dark.astype(jnp.float32)
-
-
-def _shade(cfg, color, pattern, scale, nrm_dot_l, ta, tb, depth):
-    """float32 [..., 3] -> uint8 [..., 3]: base colour x pattern x Lambert, faded by fog."""
-    light = cfg.ambient + (1.0 - cfg.ambient) * jnp.maximum(nrm_dot_l, 0.0)
-    factor = _pattern_factor(pattern, scale, ta, tb) * light
-    fog = jnp.exp(-depth / cfg.fog_distance)
-    rgb = color * (factor * fog)[..., None] + jnp.asarray(cfg.fog_color, jnp.float32) * (1.0 - fog)[..., None]
-    return jnp.round(jnp.clip(rgb, 0.0, 1.0) * 255.0).astype(jnp.uint8)
-
-
-def _light(cfg):
-    ld = np.asarray(cfg.light_dir, np.float64)
-    return (ld / np.linalg.norm(ld)).astype(np.float32)
-
-
-# ----------------------------------------------------------------------------------------------------
-# Fast path: one 2-D ray per column
-
-
-_BIG = 3.0e38  # stands in for +inf inside materialised tables (0 * inf would be NaN in the identity dot)
-
-
-def _materialize(x):
-    """Identity on the last axis that XLA:CPU does not fuse through: a dot with the identity matrix.
-
-    XLA duplicates cheap elementwise producers into every consumer fusion (and into broadcasts): without
-    this, the per-candidate table below, with its gather, divisions and atan2, is recomputed for every
-    one of the H rows of a column. `lax.optimization_barrier` is dropped before fusion on CPU and a
-    scatter-based copy is slow under vmap. Values must be finite (0 * inf is NaN); the product with
-    exact zeros and ones is exact in float32.
-    """
-    eye = jnp.eye(x.shape[-1], dtype=x.dtype)
-    return jnp.matmul(x, eye, precision=jax.lax.Precision.HIGHEST)
-
-
-def _slab(o_, d_, h_):
-    tiny = 1e-12
-    d_ = jnp.where(jnp.abs(d_) < tiny, jnp.where(d_ < 0, -tiny, tiny), d_)
-    inv = 1.0 / d_
-    a, b = (-h_ - o_) * inv, (h_ - o_) * inv
-    return jnp.minimum(a, b), jnp.maximum(a, b)
-
-
-def _footprint_interval(olx, oly, hx, hy, is_box, dlx, dly):
-    """Entry/exit distances (t_near, t_far) of unit 2-D rays (local frame) with box / disc footprints."""
-    nx, fx = _slab(olx, dlx, hx)
-    ny, fy = _slab(oly, dly, hy)
-    b = olx * dlx + oly * dly
-    disc = b * b - (olx * olx + oly * oly - hx * hx)
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    tn = jnp.where(is_box, jnp.maximum(nx, ny), -b - sq)
-    tf = jnp.where(is_box, jnp.minimum(fx, fy), jnp.where(disc >= 0, -b + sq, -jnp.inf))
-    return tn, tf
-
-
-def _u32_to_rgb(packed):
-    """uint32 [...] holding r | g << 8 | b << 16 -> uint8 [..., 3] (byte order independent)."""
-    if np.little_endian:
-        return jax.lax.bitcast_convert_type(packed, jnp.uint8)[..., :3]
-    return jnp.stack([(packed >> (8 * i)).astype(jnp.uint8) for i in range(3)], -1)
-
-
 def _bad_params(params):
     """bool []: traced params outside their domain (non-finite, hfov not in (0, pi), height <= 0)."""
     finite = jnp.isfinite(params.height) & jnp.isfinite(params.hfov) & jnp.all(jnp.isfinite(params.offset))
     return ~(finite & (params.hfov > 0) & (params.hfov < jnp.pi) & (params.height > 0))
 
 
-def _camera_origin(pose, params):
-    """(x, y, yaw) of the camera centre: the robot's (x, y) + R(yaw) @ params.offset, same yaw."""
-    c, s = jnp.cos(pose[2]), jnp.sin(pose[2])
-    ox, oy = params.offset[0], params.offset[1]
-    return jnp.stack([pose[0] + c * ox - s * oy, pose[1] + s * ox + c * oy, pose[2]])
-
-
-def _blank_if_bad(pose, out, cfg, params=None):
+def blank_if_bad(pose, out, cfg, params=None):
     """A non-finite pose or, with params, params outside their domain (only possible under jit, where
     they cannot raise) render a blank frame: rgb 0, seg -1, depth max_depth, index NOTHING; never NaN."""
     bad = ~jnp.all(jnp.isfinite(pose))
@@ -433,445 +337,3 @@ def _blank_if_bad(pose, out, cfg, params=None):
         "depth": jnp.where(bad, jnp.asarray(cfg.max_depth, out["depth"].dtype), out["depth"]),
         "index": jnp.where(bad, NOTHING, out["index"]),
     }
-
-
-def _ray_tables(cfg: CameraConfig, params):
-    """Per-pixel slope, 1 / slope (0 where level), distance factor sqrt(1 + slope^2) [H, W], the
-    downward mask [H, W], the camera height, the cos / sin of every column's azimuth offset [V, W] and
-    the half field of view. params None: compile-time constants from cfg (float64, rounded once);
-    otherwise float32 arrays computed from the (possibly traced) params."""
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    u, v, tt = _tangents(cfg)
-    if params is None:
-        hnorm = np.sqrt(1.0 + (u * tt) ** 2)  # [W]
-        slope_np = (v[:, None] * tt) / hnorm[None, :]  # [H, W]
-        with np.errstate(divide="ignore"):
-            inv_np = np.where(slope_np != 0, 1.0 / np.where(slope_np != 0, slope_np, 1.0), 0.0)
-        az = view_yaws(cfg)[:, None].astype(np.float64) + np.arctan(u * tt)[None, :]  # [V, W] offsets
-        return dict(
-            slope=f32(slope_np),
-            inv_s=f32(inv_np),
-            dist_factor=f32(np.sqrt(1.0 + slope_np**2)),
-            down=jnp.asarray(slope_np < 0),
-            zc=jnp.float32(cfg.height),
-            ca=f32(np.cos(az)),
-            sa=f32(np.sin(az)),
-            half_fov=cfg.hfov / 2,
-        )
-    t = jnp.tan(params.hfov / 2)
-    ut = f32(u) * t  # [W]
-    slope = f32(v)[:, None] * (t / jnp.sqrt(1.0 + ut * ut))[None, :]  # [H, W]
-    level = v[:, None] == 0  # exact zero slopes, static (odd sizes only)
-    az = f32(view_yaws(cfg))[:, None] + jnp.arctan(ut)[None, :]
-    return dict(
-        slope=slope,
-        inv_s=jnp.where(level, 0.0, 1.0 / jnp.where(level, 1.0, slope)),
-        dist_factor=jnp.sqrt(1.0 + slope * slope),
-        down=jnp.asarray(np.broadcast_to(v[:, None] < 0, (len(v), len(u)))),
-        zc=params.height,
-        ca=jnp.cos(az),
-        sa=jnp.sin(az),
-        half_fov=params.hfov / 2,
-    )
-
-
-def _render_fast(scene: Scene, p: Prisms, pose, cfg: CameraConfig, params=None):
-    n, nv = cfg.image_size, cfg.num_views
-    k = min(cfg.k_nearest, p.num)
-    f32 = lambda a: jnp.asarray(a, jnp.float32)
-    robot_pose = pose
-    if params is not None:
-        pose = _camera_origin(pose, params)  # from here on pose[:2] is the camera centre
-    tab = _ray_tables(cfg, params)
-    slope, inv_s, dist_factor, down, zc = (tab[f] for f in ("slope", "inv_s", "dist_factor", "down", "zc"))
-    ceil = scene.ceiling_height
-    light = _light(cfg)
-
-    # --- column stage: every prism against the 2-D ray of every column, [V, W, G]
-    ca, sa = tab["ca"], tab["sa"]
-    cyaw, syaw = jnp.cos(pose[2]), jnp.sin(pose[2])
-    dirs = _materialize(jnp.stack([cyaw * ca - syaw * sa, syaw * ca + cyaw * sa], -1))  # [V, W, 2] unit
-    dx, dy = dirs[..., 0], dirs[..., 1]
-    c, s = jnp.cos(p.yaw), jnp.sin(p.yaw)
-    rx, ry = pose[0] - p.center[:, 0], pose[1] - p.center[:, 1]
-    live = p.active & (p.z1 > p.z0)
-    table = _materialize(
-        jnp.stack(
-            [
-                c,
-                s,
-                c * rx + s * ry,
-                -s * rx + c * ry,
-                p.half[:, 0],
-                p.half[:, 1],
-                p.z0,
-                p.z1,
-                f32(p.kind == BOX),
-                p.color[:, 0],
-                p.color[:, 1],
-                p.color[:, 2],
-                f32(p.pattern),
-                p.scale,
-                f32(p.body),
-                f32(jnp.arange(p.num)),
-                f32(live),
-            ],
-            -1,
-        )
-    )  # [G, 17]
-    (
-        P_COS,
-        P_SIN,
-        P_OLX,
-        P_OLY,
-        P_HX,
-        P_HY,
-        P_Z0,
-        P_Z1,
-        P_BOX,
-        P_R,
-        P_G,
-        P_B,
-        P_PAT,
-        P_SCALE,
-        P_BODY,
-        P_INDEX,
-        P_LIVE,
-    ) = range(17)
-    gv = p.num if cfg.cull_budget is None else min(cfg.cull_budget, p.num)
-    if gv < p.num:
-        # Frustum culling: keep, per view, the `gv` live prisms nearest to the camera whose bounding circle
-        # overlaps the view's wedge of azimuths (exact: a culled prism cannot meet any column ray).
-        q = p.center - pose[:2]
-        dist = jnp.hypot(q[:, 0], q[:, 1])
-        rho = jnp.where(p.kind == BOX, jnp.hypot(p.half[:, 0], p.half[:, 1]), p.half[:, 0])
-        alpha = jnp.where(dist > rho, jnp.arcsin(jnp.clip(rho / jnp.maximum(dist, 1e-9), 0.0, 1.0)), jnp.pi)
-        psi = pose[2] + jnp.asarray(view_yaws(cfg))
-        delta = jnp.mod(jnp.arctan2(q[:, 1], q[:, 0])[None, :] - psi[:, None] + jnp.pi, 2 * jnp.pi) - jnp.pi
-        vis = live & (jnp.abs(delta) <= tab["half_fov"] + alpha + 1e-3)  # [V, G]
-        score, sel = jax.lax.top_k(-jnp.where(vis, dist - rho, jnp.inf), gv)  # [V, gv]
-        vtable = table[sel]  # [V, gv, 17]
-        vtable = vtable.at[..., P_LIVE].set(jnp.where(jnp.isfinite(score), vtable[..., P_LIVE], 0.0))
-    else:
-        vtable = jnp.broadcast_to(table, (nv, *table.shape))
-    col = lambda i: vtable[:, None, :, i]  # [V, 1, gv]
-    dlx = col(P_COS) * dx[..., None] + col(P_SIN) * dy[..., None]  # [V, W, gv]
-    dly = -col(P_SIN) * dx[..., None] + col(P_COS) * dy[..., None]
-    tn, tf = _footprint_interval(col(P_OLX), col(P_OLY), col(P_HX), col(P_HY), col(P_BOX) > 0, dlx, dly)
-    t_in = jnp.where((col(P_LIVE) > 0) & (tn <= tf) & (tf > 0), jnp.maximum(tn, 0.0), jnp.inf)
-    # Nearest k by t_in. (Dropping prisms behind the first full-height one first would not change this set.)
-    neg, idx = jax.lax.top_k(-t_in, k)  # [V, W, k]
-
-    # --- the k candidates of each column, laid out [V, k, W] (W minor, as the pixel loop wants): re-intersect
-    # (cheap) for t_out, the side-face normal and texture coordinate.
-    idx_t, tin = jnp.swapaxes(idx, 1, 2), -jnp.swapaxes(neg, 1, 2)  # [V, k, W]
-    valid = jnp.isfinite(tin)
-    rows = jax.vmap(lambda t, i: t[i])(vtable, idx_t)  # [V, k, W, 17]
-    r = lambda i: rows[..., i]
-    dxk, dyk = dx[:, None, :], dy[:, None, :]
-    cdlx = r(P_COS) * dxk + r(P_SIN) * dyk
-    cdly = -r(P_SIN) * dxk + r(P_COS) * dyk
-    is_box = r(P_BOX) > 0
-    _, tout = _footprint_interval(r(P_OLX), r(P_OLY), r(P_HX), r(P_HY), is_box, cdlx, cdly)
-    tin0 = jnp.where(valid, tin, 0.0)
-    lx, ly = r(P_OLX) + tin0 * cdlx, r(P_OLY) + tin0 * cdly  # side hit point, local frame
-    # Box face: the local axis the hit point is extreme along; discs use the same rule (hx = hy) for
-    # their texture coordinate and the radial normal.
-    on_x = jnp.abs(lx) * r(P_HY) >= jnp.abs(ly) * r(P_HX)
-    rad = jnp.maximum(r(P_HX), 1e-6)
-    nlx = jnp.where(is_box, jnp.where(on_x, jnp.sign(lx), 0.0), lx / rad)
-    nly = jnp.where(is_box, jnp.where(on_x, 0.0, jnp.sign(ly)), ly / rad)
-    nwx = r(P_COS) * nlx - r(P_SIN) * nly
-    nwy = r(P_SIN) * nlx + r(P_COS) * nly
-    side_light = cfg.ambient + (1.0 - cfg.ambient) * jnp.maximum(nwx * light[0] + nwy * light[1], 0.0)
-    tex_a = jnp.where(on_x, ly, lx)
-    z0k, z1k = r(P_Z0), r(P_Z1)
-    tin_safe = jnp.maximum(tin0, 1e-9)
-    # Slope interval [lo, hi] in which the candidate is hit; empty for invalid slots.
-    lo = jnp.where(z0k <= zc, (z0k - zc) / tin_safe, (z0k - zc) / jnp.maximum(tout, tin_safe))
-    hi = jnp.where(z1k >= zc, (z1k - zc) / tin_safe, (z1k - zc) / jnp.maximum(tout, tin_safe))
-    lo = jnp.clip(jnp.where(valid, lo, _BIG), -_BIG, _BIG)
-    hi = jnp.clip(jnp.where(valid, hi, -_BIG), -_BIG, _BIG)
-    ids = r(P_INDEX) + 1024.0 * r(P_BODY) + 262144.0 * r(P_PAT)  # exact integers < 2^24
-    fields = [lo, hi, tin0, z1k - zc, z0k - zc, r(P_R), r(P_G), r(P_B), side_light, r(P_SCALE), tex_a, ids]
-    LO, HI, TIN, ZDN, ZUP, CR, CG, CB, SL, SC, TEX, IDS = range(len(fields))
-    # [F, V, k, W], materialised by an identity dot.
-    eye = jnp.eye(len(fields), dtype=jnp.float32)
-    cand = jnp.einsum("fg,vkwg->fvkw", eye, jnp.stack(fields, -1), precision=jax.lax.Precision.HIGHEST)
-
-    # --- row stage, per pixel [V, H, W]: nearest of the k candidates and the floor/ceiling plane.
-    # Each candidate's hit distance t is packed with (candidate number, side-face flag) into the low
-    # mantissa bits of a positive float, so one elementwise min chain finds the winner (nearer t first,
-    # then the lower number = the nearer t_in; the plane has the highest number so prisms win its ties).
-    # The packed key is then materialised once and every output decodes it; the exact t is recomputed
-    # from the winner's fields, the quantised t (relative error < 2^(bits - 24)) only feeds shading.
-    cj = lambda f, j: cand[f, :, j, None, :]  # [V, 1, W]
-    shape = (nv, n, n)
-    nbits = (k + 1).bit_length() + 1
-    low = (1 << nbits) - 1
-    as_int = lambda x: jax.lax.bitcast_convert_type(x, jnp.int32)
-    as_float = lambda x: jax.lax.bitcast_convert_type(x, jnp.float32)
-    pack = lambda t, j, side: as_float((as_int(jnp.clip(t, 1e-30, _BIG)) & ~low) | (j << 1) | side)
-    t_plane = jnp.where(down, -zc * inv_s, jnp.where(slope > 0, (ceil - zc) * inv_s, _BIG))
-    key = jnp.broadcast_to(pack(t_plane, k, 0), shape)
-    for j in range(k):
-        tface = jnp.where(down, cj(ZDN, j), cj(ZUP, j)) * inv_s
-        tin_j = cj(TIN, j)
-        inside = (slope >= cj(LO, j)) & (slope <= cj(HI, j))
-        kj = pack(jnp.maximum(tin_j, tface), j, (tin_j >= tface).astype(jnp.int32))
-        key = jnp.minimum(key, jnp.where(inside, kj, _BIG))
-    key = _materialize(key)
-    kbits = as_int(key)
-    bj = (kbits >> 1) & ((1 << (nbits - 1)) - 1)
-    plane = bj == k
-    side = (kbits & 1) > 0
-    t_quant = as_float(kbits & ~low)
-    hit = t_quant < 0.5 * _BIG
-
-    def winner(f, plane_value):
-        acc = jnp.broadcast_to(jnp.asarray(plane_value, jnp.float32), shape)
-        for j in range(k):
-            acc = jnp.where(bj == j, cj(f, j), acc)
-        return acc
-
-    fcol, ccol = scene.floor_color, scene.ceiling_color
-    tface_b = jnp.where(down, winner(ZDN, 0.0), winner(ZUP, 0.0)) * inv_s
-    best = jnp.where(plane, t_plane, jnp.maximum(winner(TIN, 0.0), tface_b))
-    depth = jnp.where(hit, best * dist_factor, cfg.max_depth)
-    tb_ = jnp.where(hit, t_quant, 0.0)
-    cap_light = jnp.where(
-        down,
-        cfg.ambient + (1.0 - cfg.ambient) * max(light[2], 0.0),
-        cfg.ambient + (1.0 - cfg.ambient) * max(-light[2], 0.0),
-    )
-    lit = jnp.where(side, winner(SL, 0.0), cap_light)
-    wx = pose[0] + tb_ * dx[:, None, :]
-    wy = pose[1] + tb_ * dy[:, None, :]
-    ta = jnp.where(side, winner(TEX, 0.0), wx)
-    tb = jnp.where(side, zc + tb_ * slope, wy)
-    ids = winner(IDS, 0.0).astype(jnp.int32)
-    pattern = jnp.where(plane, jnp.where(down, scene.floor_pattern, 0), ids >> 18)
-    scale = winner(SC, jnp.where(down, scene.floor_scale, 1.0))
-    factor = _pattern_factor(pattern, scale, ta, tb) * lit
-    fog = jnp.where(hit, jnp.exp(-tb_ * dist_factor / cfg.fog_distance), 0.0)
-    # Channels packed into one uint32 per pixel, then viewed as bytes: a channel-minor stack would make
-    # XLA evaluate the whole pixel pipeline once per channel.
-    packed = jnp.zeros(shape, jnp.uint32)
-    for i, f in enumerate((CR, CG, CB)):
-        base = winner(f, jnp.where(down, fcol[i], ccol[i]))
-        val = base * factor * fog + cfg.fog_color[i] * (1.0 - fog)
-        packed = packed | (jnp.round(jnp.clip(val, 0.0, 1.0) * 255.0).astype(jnp.uint32) << (8 * i))
-    # Materialise the 24-bit value once (exact in float32): the byte view below is per output byte.
-    packed = _materialize(packed.astype(jnp.float32)).astype(jnp.uint32)
-    rgb = _u32_to_rgb(packed)
-    seg = jnp.where(hit, jnp.where(plane, 0, (ids >> 10) & 255), -1)
-    index = jnp.where(hit, jnp.where(plane, jnp.where(down, FLOOR, CEILING), ids & 1023), NOTHING)
-    out = {"rgb": rgb, "seg": seg, "depth": depth, "index": index}
-    return _blank_if_bad(robot_pose, out, cfg, params)
-
-
-_render_fast_jit = jax.jit(_render_fast, static_argnums=3)
-
-
-def render_full(
-    scene: Scene,
-    prisms_dynamic: Prisms | None,
-    cam_pose,
-    cfg: CameraConfig,
-    params: CameraParams | None = None,
-) -> dict:
-    """Fast column renderer; dict with rgb, seg, depth and index (see the module docstring)."""
-    scene, p, pose, cfg, params = _prepare(scene, prisms_dynamic, cam_pose, cfg, params)
-    return _render_fast_jit(scene, p, pose, cfg, params)
-
-
-def render(
-    scene: Scene,
-    prisms_dynamic: Prisms | None,
-    cam_pose,
-    cfg: CameraConfig,
-    params: CameraParams | None = None,
-):
-    """Render N views of one world from the robot pose (fast column ray casting).
-
-    Args:
-      scene: `Scene` (unbatched; vmap this function over worlds).
-      prisms_dynamic: `Prisms` [G_dyn] posed this step (humans; never the robot itself), or None. They are
-        appended after the static prisms (their indices start at scene.prisms.num).
-      cam_pose: float [3] robot (x, y, yaw), metres / radians; must be finite (a ValueError when concrete;
-        under jit a non-finite pose renders a blank frame: rgb 0, seg -1, depth max_depth).
-      cfg: `CameraConfig` (static).
-      params: None (the static rig of `cfg`, camera at the robot's (x, y)), or `CameraParams` of this world
-        (arrays, may be traced): its height, hfov and robot-frame offset replace cfg.height / cfg.hfov
-        (see the module docstring).
-    Returns:
-      (rgb uint8 [N, H, W, 3], seg int32 [N, H, W], depth float32 [N, H, W]).
-    """
-    out = render_full(scene, prisms_dynamic, cam_pose, cfg, params)
-    return out["rgb"], out["seg"], out["depth"]
-
-
-# ----------------------------------------------------------------------------------------------------
-# Reference: one 3-D ray per pixel against every prism
-
-
-def _reference_rays(cfg: CameraConfig, params, dt):
-    """[H, W, 3] unit camera-frame pixel rays: constants from cfg, or computed from params.hfov."""
-    if params is None:
-        return jnp.asarray(pixel_rays(cfg, np.float64), dt)
-    u, v, _ = _tangents(cfg)
-    t = jnp.tan(params.hfov / 2)
-    one = jnp.ones((len(v), len(u)), dt)
-    d = jnp.stack([one, one * (jnp.asarray(u, dt) * t)[None, :], one * (jnp.asarray(v, dt) * t)[:, None]], -1)
-    return d / jnp.linalg.norm(d, axis=-1, keepdims=True)
-
-
-def _render_reference(scene: Scene, p: Prisms, pose, cfg: CameraConfig, params=None):
-    dt = pose.dtype  # float32, or float64 for precision checks
-    robot_pose = pose
-    if params is not None:
-        pose = _camera_origin(pose, params)  # from here on pose[:2] is the camera centre
-    cam = _reference_rays(cfg, params, dt)  # [H, W, 3] (forward, left, up)
-    yaw = pose[2] + jnp.asarray(np.arange(cfg.num_views) * (2.0 * np.pi / cfg.num_views), dt)  # [V]
-    cy, sy = jnp.cos(yaw)[:, None, None], jnp.sin(yaw)[:, None, None]
-    d = jnp.stack(
-        [
-            cy * cam[..., 0] - sy * cam[..., 1],
-            sy * cam[..., 0] + cy * cam[..., 1],
-            jnp.broadcast_to(cam[..., 2], (cfg.num_views, *cam.shape[:2])),
-        ],
-        -1,
-    )  # [V, H, W, 3]
-    origin = jnp.stack([pose[0], pose[1], jnp.asarray(cfg.height if params is None else params.height, dt)])
-
-    # Rays in every prism's local frame: [V, H, W, G].
-    gc, gs = jnp.cos(p.yaw), jnp.sin(p.yaw)
-    zmid, hz = (p.z0 + p.z1) / 2, (p.z1 - p.z0) / 2
-    rel = jnp.stack([origin[0] - p.center[:, 0], origin[1] - p.center[:, 1], origin[2] - zmid], -1)  # [G, 3]
-    o = jnp.stack([gc * rel[:, 0] + gs * rel[:, 1], -gs * rel[:, 0] + gc * rel[:, 1], rel[:, 2]], -1)
-    dd = d[..., None, :]
-    dl = jnp.stack(
-        [
-            gc * dd[..., 0] + gs * dd[..., 1],
-            -gs * dd[..., 0] + gc * dd[..., 1],
-            jnp.broadcast_to(dd[..., 2], (*d.shape[:-1], p.num)),
-        ],
-        -1,
-    )  # [V, H, W, G, 3]
-    size = jnp.stack([p.half[:, 0], p.half[:, 1], hz], -1)  # [G, 3]
-
-    safe = jnp.where(jnp.abs(dl) < 1e-12, jnp.where(dl < 0, -1e-12, 1e-12), dl)
-    ta, tb = (-size - o) / safe, (size - o) / safe
-    near3, far3 = jnp.minimum(ta, tb), jnp.maximum(ta, tb)  # [V, H, W, G, 3]
-    box_near = jnp.max(near3, -1)
-    box_far = jnp.min(far3, -1)
-
-    a = dl[..., 0] ** 2 + dl[..., 1] ** 2
-    b = o[:, 0] * dl[..., 0] + o[:, 1] * dl[..., 1]
-    c = o[:, 0] ** 2 + o[:, 1] ** 2 - p.half[:, 0] ** 2
-    disc = b * b - a * c
-    sq = jnp.sqrt(jnp.maximum(disc, 0.0))
-    a_safe = jnp.maximum(a, 1e-12)
-    side_near, side_far = (-b - sq) / a_safe, (-b + sq) / a_safe
-    side_far = jnp.where(disc >= 0, side_far, -jnp.inf)
-    cyl_near = jnp.maximum(side_near, near3[..., 2])
-    cyl_far = jnp.minimum(side_far, far3[..., 2])
-
-    is_box = p.kind == BOX
-    t_near = jnp.where(is_box, box_near, cyl_near)
-    t_far = jnp.where(is_box, box_far, cyl_far)
-    hit = p.active & (t_near <= t_far) & (t_far > 0)
-    t_hit = jnp.where(hit, jnp.maximum(t_near, 0.0), jnp.inf)
-    g_best = jnp.argmin(t_hit, axis=-1)  # [V, H, W]
-    t_best = jnp.take_along_axis(t_hit, g_best[..., None], -1)[..., 0]
-
-    dz = d[..., 2]
-    with np.errstate(divide="ignore"):
-        t_floor = jnp.where(dz < 0, -origin[2] / jnp.where(dz < 0, dz, -1.0), jnp.inf)
-        t_ceil = jnp.where(dz > 0, (scene.ceiling_height - origin[2]) / jnp.where(dz > 0, dz, 1.0), jnp.inf)
-    t_plane = jnp.minimum(t_floor, t_ceil)
-    on_prism = t_best <= t_plane
-    t_all = jnp.where(on_prism, t_best, t_plane)
-    hit_any = jnp.isfinite(t_all)
-    index = jnp.where(on_prism & jnp.isfinite(t_best), g_best, jnp.where(t_floor < t_ceil, FLOOR, CEILING))
-    index = jnp.where(hit_any, index, NOTHING).astype(jnp.int32)
-
-    # Face and texture of the hit.
-    g = jnp.maximum(index, 0)
-    pick = lambda arr: jnp.take_along_axis(arr, g[..., None], -1)[..., 0]
-    pick3 = lambda arr: jnp.take_along_axis(arr, g[..., None, None], -2)[..., 0, :]
-    nearv = pick3(near3)  # [V, H, W, 3]
-    tsel = jnp.where(hit_any, t_all, 0.0)
-    pw = origin + tsel[..., None] * d  # world hit point
-    gyaw, gcen = p.yaw[g], p.center[g]
-    cgy, sgy = jnp.cos(gyaw), jnp.sin(gyaw)
-    qx, qy = pw[..., 0] - gcen[..., 0], pw[..., 1] - gcen[..., 1]
-    lx, ly = cgy * qx + sgy * qy, -sgy * qx + cgy * qy
-    g_box = p.kind[g] == BOX
-    via = jnp.argmax(nearv, -1)  # slab that gave the entry
-    cyl_cap = nearv[..., 2] >= pick(side_near)
-    vertical = jnp.where(g_box, via == 2, cyl_cap) | (index < 0)
-    rad = jnp.maximum(p.half[g, 0], 1e-6)
-    nwx = jnp.where(
-        g_box,
-        jnp.where(via == 0, cgy * -jnp.sign(pick(dl[..., 0])), -sgy * -jnp.sign(pick(dl[..., 1]))),
-        qx / rad,
-    )
-    nwy = jnp.where(
-        g_box,
-        jnp.where(via == 0, sgy * -jnp.sign(pick(dl[..., 0])), cgy * -jnp.sign(pick(dl[..., 1]))),
-        qy / rad,
-    )
-    light = _light(cfg)
-    ndl = jnp.where(vertical, jnp.where(dz < 0, light[2], -light[2]), nwx * light[0] + nwy * light[1])
-    tex_side = jnp.where(g_box, jnp.where(via == 0, ly, lx), jnp.where(jnp.abs(lx) >= jnp.abs(ly), ly, lx))
-    tex_a = jnp.where(vertical, pw[..., 0], tex_side)
-    tex_b = jnp.where(vertical, pw[..., 1], pw[..., 2])
-
-    is_floor, is_ceil = index == FLOOR, index == CEILING
-    color = jnp.where(
-        is_floor[..., None], scene.floor_color, jnp.where(is_ceil[..., None], scene.ceiling_color, p.color[g])
-    )
-    color = jnp.where((index == NOTHING)[..., None], jnp.asarray(cfg.fog_color, jnp.float32), color)
-    pattern = jnp.where(is_floor, scene.floor_pattern, jnp.where(index >= 0, p.pattern[g], 0))
-    scale = jnp.where(is_floor, scene.floor_scale, jnp.where(index >= 0, p.scale[g], 1.0))
-    depth = jnp.where(hit_any, t_all, cfg.max_depth)
-    rgb = _shade(cfg, color, pattern, scale, ndl, tex_a, tex_b, jnp.where(hit_any, t_all, jnp.inf))
-    seg = jnp.where(index >= 0, p.body[g], jnp.where(hit_any, 0, -1)).astype(jnp.int32)
-    out = {"rgb": rgb, "seg": seg, "depth": depth.astype(dt), "index": index}
-    return _blank_if_bad(robot_pose, out, cfg, params)
-
-
-_render_reference_jit = jax.jit(_render_reference, static_argnums=3)
-
-
-def render_reference_full(
-    scene: Scene,
-    prisms_dynamic: Prisms | None,
-    cam_pose,
-    cfg: CameraConfig,
-    dtype=jnp.float32,
-    *,
-    params: CameraParams | None = None,
-) -> dict:
-    """Brute-force reference; same outputs as `render_full`. `dtype=jnp.float64` (inside
-    ``jax.enable_x64(True)``) casts every input (params too) to float64 for precision checks (depth then
-    float64). `params` as for `render`."""
-    scene, p, pose, cfg, params = _prepare(scene, prisms_dynamic, cam_pose, cfg, params, dtype)
-    # The fast-path knobs do not affect the reference: normalise them so its compilations are shared.
-    cfg = dataclasses.replace(cfg, k_nearest=8, cull_budget=None)
-    return _render_reference_jit(scene, p, pose, cfg, params)
-
-
-def render_reference(
-    scene: Scene,
-    prisms_dynamic: Prisms | None,
-    cam_pose,
-    cfg: CameraConfig,
-    params: CameraParams | None = None,
-):
-    """Brute-force reference renderer: every pixel's 3-D ray against every prism (exact slab test for
-    boxes, quadratic + caps for cylinders), the floor and the ceiling. Same arguments and outputs as
-    `render`; memory grows as N * H * W * G, so keep it to tests and small batches."""
-    out = render_reference_full(scene, prisms_dynamic, cam_pose, cfg, params=params)
-    return out["rgb"], out["seg"], out["depth"]

@@ -7,8 +7,8 @@
 
 A world is a procedural apartment (`scene`), walking humans (`humans`, the target in slot 0), and the
 robot in MJX (`physics`). Each step: the command is clipped (`robot.clip_command`), the robot moves for 0.1 s
-under MJX contacts, the humans walk, the cameras render (`camera.render`), and the Polar-CoT label and the
-EVT-Bench metrics are updated.
+under MJX contacts, the humans walk, the cameras render (`render_columns.render`), and the Polar-CoT label
+and the EVT-Bench metrics are updated.
 
 `State` fields:
   obs          uint8 [N, H, W, 3] the camera views (what a policy may look at, with `instruction`).
@@ -41,10 +41,11 @@ from flax import struct
 from mujoco import mjx
 
 from trackvla_jax.polar_cot import PolarCoTConfig, encode, wrap_angle
-from trackvla_jax.sim import camera, metrics, physics, tasks
+from trackvla_jax.sim import camera, metrics, physics, render_columns, tasks
 from trackvla_jax.sim import humans as hu
+from trackvla_jax.sim.apartment import generate_scene
 from trackvla_jax.sim.robot import RobotConfig, clip_command
-from trackvla_jax.sim.scene import Scene, SceneConfig, generate_scene
+from trackvla_jax.sim.scene import Scene, SceneConfig
 
 __all__ = ["LABEL_PIXEL_FRAC", "Env", "EnvConfig", "SimState", "State", "make_env"]
 
@@ -155,7 +156,7 @@ class Env:
         rig = camera.CameraParams.from_config(self._cam) if sim.camera is None else sim.camera
         # Jitter off: the static (constant-table) renderer, whatever the state holds.
         params = None if cfg.camera_jitter is None else rig
-        rgb, seg, _ = camera.render(sim.scene, parts, pose, self._cam, params)
+        rgb, seg, _ = render_columns.render(sim.scene, parts, pose, self._cam, params)
         # Keep XLA from re-running the per-pixel row resolution inside the label reductions below (it
         # duplicates cheap producers into every consumer fusion): on a GPU that more than doubled the cost
         # of a 4-view observation. An identity; XLA:CPU drops it (no such duplication measured there).
