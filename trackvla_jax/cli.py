@@ -115,12 +115,12 @@ def _gen_data(args: argparse.Namespace) -> int:
 
     from trackvla_jax import agent
     from trackvla_jax.configs import get_config
-    from trackvla_jax.train import data as data_lib
+    from trackvla_jax.train.record import generate
 
     _setup_logging()
     cfg = get_config(args.config, args.set)
     d = cfg.data
-    manifest = data_lib.generate(
+    manifest = generate(
         agent.env_config(cfg), args.out, d.episodes, jax.random.PRNGKey(d.seed),
         num_worlds=d.worlds, shard_episodes=d.shard_episodes, steps=d.steps,
     )  # fmt: skip
@@ -130,7 +130,7 @@ def _gen_data(args: argparse.Namespace) -> int:
 
 def _train(args: argparse.Namespace) -> int:
     from trackvla_jax.configs import get_config
-    from trackvla_jax.train import data as data_lib
+    from trackvla_jax.train.data import Dataset
     from trackvla_jax.train.loop import fit
 
     _setup_logging()
@@ -142,7 +142,7 @@ def _train(args: argparse.Namespace) -> int:
         print(f"trained {cfg.name} online to step {int(state.step)} of {cfg.train.steps} in {args.workdir}")
         return 0
     mesh = _mesh(args)
-    state = fit(cfg, data_lib.Dataset(args.data), args.workdir, mesh=mesh)
+    state = fit(cfg, Dataset(args.data), args.workdir, mesh=mesh)
     print(f"trained {cfg.name} to step {int(state.step)}; parameters in {args.workdir}/params")
     return 0
 

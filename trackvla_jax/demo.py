@@ -54,8 +54,9 @@ def run_demo(
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, metrics, policies
     from trackvla_jax.sim.env import make_env
-    from trackvla_jax.train import data as data_lib
+    from trackvla_jax.train.data import Dataset
     from trackvla_jax.train.loop import fit
+    from trackvla_jax.train.record import generate
 
     cfg = get_config(config, (*overrides, f"train.seed={seed}", f"data.seed={seed}"))
     workdir, results = Path(workdir), Path(results)
@@ -69,7 +70,7 @@ def run_demo(
         "1/4 generating %d expert episodes of %s (%s)", cfg.data.episodes, cfg.data.split, workdir / "data"
     )
     env_train = agent.env_config(cfg)
-    manifest = data_lib.generate(
+    manifest = generate(
         env_train,
         workdir / "data",
         cfg.data.episodes,
@@ -78,7 +79,7 @@ def run_demo(
         shard_episodes=cfg.data.shard_episodes,
         steps=cfg.data.steps,
     )
-    dataset = data_lib.Dataset(workdir / "data")
+    dataset = Dataset(workdir / "data")
     timings["data_s"] = time.perf_counter() - t0
 
     # 2. training

@@ -7,18 +7,20 @@ from pathlib import Path
 import numpy as np
 
 from trackvla_jax.sim.env import EnvConfig
-from trackvla_jax.train import data
+from trackvla_jax.train.data import Dataset
+from trackvla_jax.train.record import future_waypoints
+from trackvla_jax.train.shards import new_manifest, write_shard
 
 
 def write_synthetic(out, *, episodes=3, frames=12, views=3, size=16, humans=4, lengths=None, seed=0):
-    """A dataset of random frames and labels (no simulation) in ``out``; returns its `data.Dataset`.
+    """A dataset of random frames and labels (no simulation) in ``out``; returns its `Dataset`.
 
     Frames are never 0 (zeros mark padding in batches); episode i has ``lengths[i]`` alive frames.
     """
     rng = np.random.default_rng(seed)
     Path(out).mkdir(parents=True, exist_ok=True)
     cfg = EnvConfig(num_views=views, image_size=size, max_humans=humans)
-    manifest = data._new_manifest(cfg, episodes, episodes, frames - 1, np.zeros(2, np.uint32))
+    manifest = new_manifest(cfg, episodes, episodes, frames - 1, np.zeros(2, np.uint32))
     lengths = np.asarray(lengths if lengths is not None else [frames - 1] * episodes, np.int32)
     pose = rng.normal(size=(episodes, frames, 3)).astype(np.float32)
     rows = {}
@@ -32,7 +34,7 @@ def write_synthetic(out, *, episodes=3, frames=12, views=3, size=16, humans=4, l
             "alive": np.arange(frames) < lengths[i],
             "human_pixels": rng.integers(0, 20, (frames, views, humans)).astype(np.int32),
             "human_col": rng.uniform(0, size - 1, (frames, views, humans)).astype(np.float32),
-            "waypoints": data.future_waypoints(pose[i : i + 1], lengths[i : i + 1])[0],
+            "waypoints": future_waypoints(pose[i : i + 1], lengths[i : i + 1])[0],
             "episode": np.int64(i),
             "instruction": np.full(16, i + 2, np.int32),
             "shirt": (np.arange(humans) % 11).astype(np.int32),
@@ -50,5 +52,5 @@ def write_synthetic(out, *, episodes=3, frames=12, views=3, size=16, humans=4, l
             "lookalikes": np.int32(0),
             "tailgater": np.bool_(False),
         }
-    data._write_shard(out, manifest, 0, rows)
-    return data.Dataset(out)
+    write_shard(out, manifest, 0, rows)
+    return Dataset(out)

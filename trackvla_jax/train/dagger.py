@@ -73,7 +73,7 @@ class Buffer:
 
 def round_keys(cfg: RunConfig, round_index: int):
     """(reset keys [W], act keys [W]) of round ``round_index``: a function of ``data.seed`` and the round."""
-    from trackvla_jax.train.data import episode_keys
+    from trackvla_jax.train.record import episode_keys
 
     base = jax.random.fold_in(jax.random.PRNGKey(cfg.data.seed), round_index)
     return episode_keys(base, np.arange(cfg.dagger.worlds))
@@ -214,10 +214,10 @@ def online_step(cfg: RunConfig):
 
 
 def _save_round(path: Path, actions) -> None:
-    from trackvla_jax.train.data import _atomic_write
+    from trackvla_jax.train.atomic import atomic_write
 
     arr = np.asarray(actions, np.float32)
-    _atomic_write(path, lambda f: np.savez(f, actions=arr))
+    atomic_write(path, lambda f: np.savez(f, actions=arr))
 
 
 def _load_round(path: Path, cfg: RunConfig) -> np.ndarray:
