@@ -1,31 +1,16 @@
-"""Checkpoints of the training state, and parameter exports for inference, stored with orbax.
+"""Checkpoints of a training state, and parameter exports for inference, stored with orbax.
 
-A training state is any pytree of arrays, for example ``{"params": nnx.State, "opt_state": optax state,
-"step": int32 [], "rng": jax.random.key_data(key)}``. `Checkpointer` keeps one directory per saved step,
-``<directory>/<step>/``, holding three orbax items:
+    with Checkpointer("runs/x/checkpoints", save_every=100, max_to_keep=3) as ckpt:
+        ckpt.maybe_save(step, state, {"config": config})          # at steps 0, 100, 200, ...
+        state, meta = ckpt.restore(target=jax.eval_shape(init))   # the latest complete step
+    export_params("runs/x/params", params, meta)
 
-* ``state``: the pytree itself (orbax ``StandardSave``);
-* ``meta``: a JSON dict chosen by the caller (the config, the data cursor, ...);
-* ``layout``: a JSON list of every leaf's key path, shape and dtype, written by this module. `restore` checks
-  a target against it, so a mismatch names the first disagreeing leaf instead of failing deep in orbax,
-  and a step directory only counts as a checkpoint when its layout can be read.
-
-Crash safety: orbax writes a step into ``<step>.orbax-checkpoint-tmp-<n>/`` and renames it to ``<step>/``
-only once every item is on disk, so a save that dies midway leaves a temporary directory that is never
-listed as a step (opening a `Checkpointer` on the directory deletes such leftovers). A directory that is
-named like a step but misses one of the three items (say a copy that was cut short) is skipped with a
-warning, and replaced when that step is saved again.
-
-`export_params` / `load_params` write and read a parameters-only orbax checkpoint for inference (items
-``params``, ``meta`` and ``layout``), also through a temporary directory and a rename.
-
-Restoring onto a target: pass an abstract pytree of ``jax.ShapeDtypeStruct`` (``jax.eval_shape``,
-``nnx.eval_shape``) or a concrete example. The result then has the target's pytree structure (named tuples
-of optax states and ``nnx.State`` included), its dtypes (orbax casts when the stored dtype differs) and its
-shardings; a ``ShapeDtypeStruct`` without a sharding is placed on the first local device. Concrete numpy
-leaves come back as numpy arrays, Python scalars as Python scalars. Without a target the stored tree comes
-back as orbax rebuilds it: nested dicts and lists, named tuples turned into dicts and empty nodes into
-``None``.
+A step ``<directory>/<step>/`` and an export hold three orbax items: the pytree (``state`` | ``params``),
+``meta`` (the caller's JSON dict) and ``layout`` (`train.layout`: each leaf's key path, shape and dtype; a
+restore target is checked against it). A restore target is an abstract pytree of ``jax.ShapeDtypeStruct``
+or a concrete example: the result has its structure, dtypes and shardings (a ``ShapeDtypeStruct`` without
+one goes to the first local device). Without one the tree comes back as orbax rebuilds it: nested dicts
+and lists, named tuples as dicts, empty nodes as ``None``.
 """
 
 from __future__ import annotations
@@ -44,19 +29,16 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from trackvla_jax._checks import check_positive_int
+from trackvla_jax.train.layout import Layout, check_against_layout, describe, layout_json, parse_layout
 
 __all__ = ["Checkpointer", "export_params", "load_export_meta", "load_params"]
 
 _STEP_ITEMS = ("state", "meta", "layout")
 _EXPORT_ITEMS = ("params", "meta", "layout")
-_LAYOUT_FORMAT = "trackvla_jax.train.checkpoint/1"
-
-# (key path, shape, dtype name) of one leaf.
-_Leaf = tuple[str, tuple[int, ...], str]
 
 
 # ---------------------------------------------------------------------------------------------------------
-# argument checks and pytree descriptions
+# argument checks and orbax arguments
 
 
 def _as_path(name: str, value) -> Path:
@@ -97,64 +79,6 @@ def _as_json_meta(name: str, meta) -> dict:
     return json.loads(text)
 
 
-def _describe(name: str, tree) -> list[_Leaf]:
-    """Key path, shape and dtype of every leaf; rejects leaves orbax cannot store as arrays."""
-    described = []
-    for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
-        key = jax.tree_util.keystr(path) or "<root>"
-        if isinstance(leaf, jax.core.Tracer):
-            raise TypeError(
-                f"{name}: the leaf at {key} is a traced value; save and restore outside jit/grad/vmap"
-            )
-        if isinstance(leaf, jax.Array | np.ndarray | np.generic | jax.ShapeDtypeStruct):
-            described.append((key, tuple(int(d) for d in leaf.shape), str(leaf.dtype)))
-        elif isinstance(leaf, bool | int | float | complex):
-            described.append((key, (), type(leaf).__name__))
-        else:
-            raise TypeError(
-                f"{name}: the leaf at {key} is a {type(leaf).__name__}; expected jax/numpy arrays, "
-                "jax.ShapeDtypeStruct or Python numbers"
-            )
-    return described
-
-
-def _layout_json(leaves: list[_Leaf]) -> dict:
-    return {"format": _LAYOUT_FORMAT, "leaves": [[key, list(shape), dtype] for key, shape, dtype in leaves]}
-
-
-def _parse_layout(raw, where: str) -> dict[str, tuple[tuple[int, ...], str]]:
-    if not isinstance(raw, Mapping) or raw.get("format") != _LAYOUT_FORMAT or "leaves" not in raw:
-        raise ValueError(f"{where}: the layout item was not written by trackvla_jax.train.checkpoint")
-    return {key: (tuple(shape), dtype) for key, shape, dtype in raw["leaves"]}
-
-
-def _check_against_layout(
-    name: str, target: list[_Leaf], saved: dict[str, tuple[tuple[int, ...], str]], where: str
-) -> None:
-    """Raise on the first leaf where `target` and the stored layout disagree in key path or shape."""
-    seen = set()
-    for key, shape, _ in target:
-        if key not in saved:
-            preview = ", ".join(list(saved)[:3]) or "nothing"
-            raise ValueError(
-                f"{name}: the target has a leaf at {key} that the checkpoint {where} does not hold "
-                f"(its first leaves: {preview})"
-            )
-        stored_shape = saved[key][0]
-        if stored_shape != shape:
-            raise ValueError(
-                f"{name}: the leaf at {key} has shape {shape} in the target but {stored_shape} in the "
-                f"checkpoint {where}"
-            )
-        seen.add(key)
-    extra = [key for key in saved if key not in seen]
-    if extra:
-        more = f" (and {len(extra) - 1} more)" if len(extra) > 1 else ""
-        raise ValueError(
-            f"{name}: the checkpoint {where} holds a leaf at {extra[0]}{more} that the target lacks"
-        )
-
-
 def _abstract_target(target):
     """The target as orbax restores onto it: jax arrays become ShapeDtypeStructs with their sharding."""
     device_sharding = None
@@ -181,16 +105,16 @@ def _abstract_target(target):
 def _restore_args(name: str, target, saved_layout, where: str):
     if target is None:
         return ocp.args.StandardRestore()
-    _check_against_layout(name, _describe(name, target), saved_layout, where)
+    check_against_layout(name, describe(name, target), saved_layout, where)
     return ocp.args.StandardRestore(_abstract_target(target))
 
 
 def _save_args(tree_name: str, item: str, tree, meta) -> ocp.args.Composite:
-    leaves = _describe(tree_name, tree)
+    leaves = describe(tree_name, tree)
     if not leaves:
         raise ValueError(f"{tree_name}: expected a pytree with at least one array leaf, got none")
     items = {item: ocp.args.StandardSave(tree), "meta": ocp.args.JsonSave(meta)}
-    items["layout"] = ocp.args.JsonSave(_layout_json(leaves))
+    items["layout"] = ocp.args.JsonSave(layout_json(leaves))
     return ocp.args.Composite(**items)
 
 
@@ -199,16 +123,14 @@ def _save_args(tree_name: str, item: str, tree, meta) -> ocp.args.Composite:
 
 
 class Checkpointer:
-    """Periodic, crash-safe checkpoints of a training state pytree plus a JSON `meta` dict.
+    """Crash-safe checkpoints of a training state pytree plus a JSON `meta` dict, one per saved step.
 
-    Wraps ``orbax.checkpoint.CheckpointManager``: `maybe_save` writes every `save_every` steps, the newest
-    `max_to_keep` steps are kept (``None`` keeps all) and `restore` reads the latest complete step. Saving
-    is synchronous by default: when `save` returns the step is on disk. With ``asynchronous=True`` orbax
-    copies the arrays to host memory, returns, and writes in a background thread; `wait` (and `close`,
-    `restore` and the next `save`) block until that write is done.
-
-    The steps listed are those found when the directory was opened plus those saved since; steps written
-    by another process later are not seen. Use as a context manager, or call `close` when done.
+    `maybe_save` writes at the steps orbax's ``FixedIntervalPolicy(save_every)`` picks (multiples of
+    `save_every`, each after the latest saved step) or when forced; orbax keeps the newest `max_to_keep`
+    steps (``None``: all). Saving is synchronous unless ``asynchronous=True``: then orbax copies the arrays
+    to host memory, returns and writes in a background thread; `wait` (and `close`, `restore` and the next
+    save) block until that write is done. Steps written later by another process are not seen. Use as a
+    context manager, or call `close` when done.
     """
 
     def __init__(
@@ -223,6 +145,7 @@ class Checkpointer:
             raise NotADirectoryError(f"directory: expected a directory, but {self._directory} is a file")
         self._asynchronous = asynchronous
         options = ocp.CheckpointManagerOptions(
+            save_decision_policy=ocp.checkpoint_managers.FixedIntervalPolicy(self._save_every),
             max_to_keep=self._max_to_keep,
             create=True,
             cleanup_tmp_directories=True,
@@ -231,10 +154,7 @@ class Checkpointer:
         self._manager = ocp.CheckpointManager(self._directory, options=options, item_names=_STEP_ITEMS)
         self._complete: set[int] = set()
         self._warned: set[int] = set()
-        self._in_flight: int | None = None
         self._closed = False
-
-    # -- properties ------------------------------------------------------------------------------------
 
     @property
     def directory(self) -> Path:
@@ -243,12 +163,10 @@ class Checkpointer:
 
     @property
     def save_every(self) -> int:
-        """`maybe_save` writes when ``step % save_every == 0``."""
         return self._save_every
 
     @property
     def max_to_keep(self) -> int | None:
-        """How many of the newest steps are kept (``None``: all)."""
         return self._max_to_keep
 
     def __repr__(self) -> str:
@@ -257,8 +175,6 @@ class Checkpointer:
             f"max_to_keep={self._max_to_keep}, asynchronous={self._asynchronous})"
         )
 
-    # -- step bookkeeping ------------------------------------------------------------------------------
-
     def _check_open(self) -> None:
         if self._closed:
             raise RuntimeError(f"Checkpointer for {self._directory} is closed")
@@ -266,15 +182,16 @@ class Checkpointer:
     def _where(self, step: int) -> str:
         return f"{self._directory / str(step)}"
 
-    def _read_layout(self, step: int) -> dict[str, tuple[tuple[int, ...], str]]:
+    def _read_layout(self, step: int) -> Layout:
         raw = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
-        return _parse_layout(raw, self._where(step))
+        return parse_layout(raw, self._where(step))
 
     def _is_complete(self, step: int) -> bool:
+        """Whether the directory of a step orbax lists holds every item and a readable layout."""
         if step in self._complete:
             return True
         step_dir = self._directory / str(step)
-        if step == self._in_flight and not step_dir.exists():
+        if not step_dir.exists() and self._manager.is_saving_in_progress():
             return False  # an asynchronous save still writing into its temporary directory
         missing = [item for item in _STEP_ITEMS if not (step_dir / item).is_dir()]
         reason = f"missing {', '.join(missing)}" if missing else ""
@@ -283,17 +200,13 @@ class Checkpointer:
                 self._read_layout(step)
             except Exception as err:  # any unreadable layout means the directory is not a checkpoint
                 reason = f"unreadable layout ({type(err).__name__}: {err})"
-        if reason:
-            if step not in self._warned:
-                self._warned.add(step)
-                warnings.warn(
-                    f"Checkpointer: skipping incomplete checkpoint directory {step_dir} ({reason})",
-                    RuntimeWarning,
-                    stacklevel=3,
-                )
-            return False
-        self._complete.add(step)
-        return True
+        if not reason:
+            self._complete.add(step)
+        elif step not in self._warned:
+            self._warned.add(step)
+            message = f"Checkpointer: skipping incomplete checkpoint directory {step_dir} ({reason})"
+            warnings.warn(message, RuntimeWarning, stacklevel=3)
+        return not reason
 
     def all_steps(self) -> list[int]:
         """Steps with a complete checkpoint, ascending."""
@@ -308,13 +221,12 @@ class Checkpointer:
         return steps[-1] if steps else None
 
     def should_save(self, step: int) -> bool:
-        """Whether `maybe_save` writes at `step` (``step % save_every == 0``)."""
-        return _as_step("step", step) % self._save_every == 0
-
-    # -- saving ----------------------------------------------------------------------------------------
+        """Whether `maybe_save` writes at `step` unforced (orbax's ``CheckpointManager.should_save``)."""
+        self._check_open()
+        return self._manager.should_save(_as_step("step", step))
 
     def maybe_save(self, step: int, state, meta: dict | None = None, *, force: bool = False) -> bool:
-        """Save when ``step % save_every == 0`` or `force`; returns whether a checkpoint was written.
+        """Save when `should_save` or `force`; returns whether a checkpoint was written.
 
         A step that already has a complete checkpoint is left alone (returns ``False``), so a loop that
         resumes at a saved step does not fail.
@@ -323,25 +235,24 @@ class Checkpointer:
         step = _as_step("step", step)
         if not isinstance(force, bool):
             raise TypeError(f"force: expected a bool, got {type(force).__name__}")
-        if not (force or step % self._save_every == 0):
+        if not (force or self._manager.should_save(step)):
             return False
         self.wait()
-        if step in self._manager.all_steps() and self._is_complete(step):
+        if step in self.all_steps():
             return False
         self.save(step, state, meta)
         return True
 
     def save(self, step: int, state, meta: dict | None = None) -> None:
-        """Write `state` (a pytree of arrays) and `meta` (a JSON dict) as checkpoint `step`.
+        """Write `state` (a pytree of arrays) and `meta` (a JSON dict) as checkpoint `step`, unconditionally.
 
         Raises ``FileExistsError`` if `step` already has a complete checkpoint (checkpoints are never
-        overwritten); an incomplete directory of that step is replaced. After the save only the newest
-        `max_to_keep` steps remain, so saving a step older than those deletes it again right away.
+        overwritten); an incomplete directory of that step is replaced. After the save orbax keeps only the
+        newest `max_to_keep` steps, so saving a step older than those deletes it again right away.
         """
         self._check_open()
         step = _as_step("step", step)
-        meta = _as_json_meta("meta", meta)
-        args = _save_args("state", "state", state, meta)
+        args = _save_args("state", "state", state, _as_json_meta("meta", meta))
         self.wait()
         if step in self._manager.all_steps():
             if self._is_complete(step):
@@ -349,11 +260,8 @@ class Checkpointer:
                     f"step: a checkpoint for step {step} already exists at {self._where(step)}; "
                     "checkpoints are never overwritten"
                 )
-            warnings.warn(
-                f"Checkpointer: replacing the incomplete checkpoint directory {self._where(step)}",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+            message = f"Checkpointer: replacing the incomplete checkpoint directory {self._where(step)}"
+            warnings.warn(message, RuntimeWarning, stacklevel=2)
             self._manager.delete(step)
         elif (self._directory / str(step)).exists():
             raise FileExistsError(
@@ -362,47 +270,35 @@ class Checkpointer:
             )
         if not self._manager.save(step, args=args, force=True):
             raise RuntimeError(f"orbax declined to save step {step} in {self._directory}")
-        if self._asynchronous:
-            self._in_flight = step
-
-    # -- restoring -------------------------------------------------------------------------------------
 
     def restore(self, step: int | None = None, target=None) -> tuple[Any, dict]:
         """Read checkpoint `step` (default: the latest complete one); returns ``(state, meta)``.
 
-        `target` is an abstract pytree (``jax.ShapeDtypeStruct`` leaves, e.g. from ``jax.eval_shape``) or a
-        concrete example; the restored state then has its structure, dtypes and shardings (see the module
-        docstring). Its key paths and shapes must match the stored tree; the first difference is named in
-        a ``ValueError``. Raises ``FileNotFoundError`` when there is no (such) complete checkpoint.
+        `target`: an abstract or concrete pytree (module docstring) whose key paths and shapes must match
+        the stored tree; the first difference is named in a ``ValueError``. Raises ``FileNotFoundError``
+        when there is no (such) complete checkpoint.
         """
         self._check_open()
         self.wait()
         steps = self.all_steps()
-        if step is None:
-            if not steps:
-                raise FileNotFoundError(f"restore: no complete checkpoint in {self._directory}")
-            step = steps[-1]
-        else:
-            step = _as_step("step", step)
-            if step not in steps:
-                raise FileNotFoundError(
-                    f"step: no complete checkpoint for step {step} in {self._directory} "
-                    f"(complete steps: {steps or 'none'})"
-                )
+        if step is None and not steps:
+            raise FileNotFoundError(f"restore: no complete checkpoint in {self._directory}")
+        step = steps[-1] if step is None else _as_step("step", step)
+        if step not in steps:
+            raise FileNotFoundError(
+                f"step: no complete checkpoint for step {step} in {self._directory} "
+                f"(complete steps: {steps or 'none'})"
+            )
         state_args = _restore_args("target", target, self._read_layout(step), self._where(step))
         restored = self._manager.restore(
             step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore())
         )
         return restored["state"], dict(restored["meta"] or {})
 
-    # -- lifetime --------------------------------------------------------------------------------------
-
     def wait(self) -> None:
         """Block until an asynchronous save in progress is on disk (no-op when saving synchronously)."""
-        if self._closed:
-            return
-        self._manager.wait_until_finished()
-        self._in_flight = None
+        if not self._closed:
+            self._manager.wait_until_finished()
 
     def close(self) -> None:
         """Finish pending work and release orbax's resources; further calls raise. Safe to call twice."""
@@ -424,7 +320,7 @@ class Checkpointer:
 # parameter exports
 
 
-def _read_export_layout(checkpointer, path: Path) -> dict[str, tuple[tuple[int, ...], str]]:
+def _read_export_layout(checkpointer, path: Path) -> Layout:
     if not path.exists():
         raise FileNotFoundError(f"path: no parameter export at {path}")
     if not path.is_dir():
@@ -436,7 +332,7 @@ def _read_export_layout(checkpointer, path: Path) -> dict[str, tuple[tuple[int, 
             "expected a directory written by export_params"
         )
     raw = checkpointer.restore(path, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
-    return _parse_layout(raw, str(path))
+    return parse_layout(raw, str(path))
 
 
 def export_params(path, params, meta: dict | None = None, *, overwrite: bool = False) -> Path:
