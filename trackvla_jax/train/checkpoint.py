@@ -131,6 +131,11 @@ class Checkpointer:
     to host memory, returns and writes in a background thread; `wait` (and `close`, `restore` and the next
     save) block until that write is done. Steps written later by another process are not seen. Use as a
     context manager, or call `close` when done.
+
+    Crash safety: orbax writes a step into a temporary directory and renames it to ``<step>/`` once every
+    item is on disk (opening a `Checkpointer` deletes temporary leftovers). A step directory that lacks an
+    item or a readable layout (a copy cut short) is skipped with a warning and replaced when that step is
+    saved again.
     """
 
     def __init__(
@@ -163,10 +168,12 @@ class Checkpointer:
 
     @property
     def save_every(self) -> int:
+        """The interval of the save policy."""
         return self._save_every
 
     @property
     def max_to_keep(self) -> int | None:
+        """How many of the newest steps are kept (``None``: all)."""
         return self._max_to_keep
 
     def __repr__(self) -> str:
