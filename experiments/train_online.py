@@ -148,10 +148,13 @@ def oracle(horizon: int):
 
 
 def evaluate_policy(
-    cfg, workdir: Path | None, episodes: int, worlds: int, splits, out_dir: Path, horizons=(1,), oracles=False
-) -> dict:
+    cfg, workdir: Path | None, episodes: int, worlds: int, splits, out_dir: Path, horizons=(1,),
+    oracles=False, oracle_reasoning=False, tag=None,
+) -> dict:  # fmt: skip
     """The trained policy of ``workdir`` (None: the reference rows only) beside the expert and the colour
-    servo (and, with ``oracles``, the expert's plan through the waypoint controller) on each split's bank."""
+    servo on each split's bank; with ``oracles`` also the expert's plan through the waypoint controller,
+    with ``oracle_reasoning`` also the trained policy acting on the true Polar-CoT token (perception
+    vs action). ``tag`` names the output file (default: the config's name)."""
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, metrics, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
@@ -180,6 +183,11 @@ def evaluate_policy(
             agent.sim_policy(params, cfg.model, name=f"{cfg.name}_h{h}", command_horizon=h)
             for h in (horizons if params is not None else ())
         ]
+        if params is not None and oracle_reasoning:
+            pols += [
+                agent.sim_policy(params, cfg.model, f"{cfg.name}_h{h}_true_token", h, oracle_reasoning=True)
+                for h in horizons
+            ]
         pols += [policies.expert(), policies.color_servo()]
         if oracles:
             pols += [oracle(h)(env) for h in horizons]
@@ -201,7 +209,7 @@ def evaluate_policy(
                 s["success"]["n"], time.perf_counter() - t0,
             )  # fmt: skip
     res = {"config": cfg.name, "card": common.card(), "episodes": episodes, "params": source, "rows": rows}
-    tag = "reference" if params is None else cfg.name
+    tag = "reference" if params is None else (tag or cfg.name)
     common.write_json(out_dir / f"online_eval_{tag}_{common.slug(common.card())}.json", res)
     return res
 
@@ -221,6 +229,10 @@ def main(argv=None) -> int:
     p.add_argument("--splits", nargs="*", default=["STT", "DT"])
     p.add_argument("--horizons", nargs="*", type=int, default=[1], help="eval: command horizons")
     p.add_argument("--oracles", action="store_true", help="eval: also the expert plan through the controller")
+    p.add_argument(
+        "--oracle-reasoning", action="store_true", help="eval: also the policy on the true Polar-CoT token"
+    )
+    p.add_argument("--tag", default=None, help="eval: the output file's name part (default: the config's)")
     p.add_argument(
         "--variant",
         action="append",
@@ -242,8 +254,7 @@ def main(argv=None) -> int:
         elif mode == "eval":
             evaluate_policy(
                 cfg, None if args.reference_only else Path(args.workdir), args.episodes, args.worlds,
-                args.splits, out, args.horizons,
-                args.oracles,
+                args.splits, out, args.horizons, args.oracles, args.oracle_reasoning, args.tag,
             )  # fmt: skip
         elif mode == "steptime":
             steptime(cfg, [[x for x in v.split(",") if x] for v in (args.variant or [""])], out)

@@ -239,3 +239,20 @@ def test_vmapped_policy_step_with_each_attention_impl(tiny, impl):
             np.testing.assert_allclose(np.asarray(out.waypoints[r]), np.asarray(want.waypoints), atol=5e-2)
             if impl == "xla":
                 np.testing.assert_array_equal(np.asarray(out.token[r]), np.asarray(want.token))
+
+
+def test_a_given_reasoning_token_is_acted_on_and_remembered(tiny):
+    """reasoning_token = the argmax reproduces the policy; another token changes the plan and is carried."""
+    cfg, params = tiny
+    obs, instr = _frames(1, 5)
+    carry = policy_lib.init_carry(cfg)
+    step = jax.jit(policy_lib.policy_step)
+    _, out = step(params, carry, obs[0], instr)
+    same_carry, same = step(params, carry, obs[0], instr, reasoning_token=out.token)
+    np.testing.assert_array_equal(np.asarray(same.waypoints), np.asarray(out.waypoints))
+    other = (int(out.token) + 37) % (cfg.polar.vocab_size - 1)
+    new_carry, forced = step(params, carry, obs[0], instr, reasoning_token=jnp.int32(other))
+    assert int(forced.token) == other and int(new_carry.prev_token) == other
+    assert not np.allclose(np.asarray(forced.waypoints), np.asarray(out.waypoints))
+    _, invalid = step(params, carry, obs[0], instr, reasoning_token=jnp.int32(cfg.polar.invalid_id))
+    assert float(invalid.confidence) == 0.0 and not bool(invalid.valid)

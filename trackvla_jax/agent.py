@@ -44,11 +44,19 @@ def episode_rig(state) -> tuple[jax.Array, jax.Array]:
     return rig.hfov, rig.offset
 
 
-def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla", command_horizon: int = 1):
+def sim_policy(
+    params: nnx.State,
+    cfg: ModelConfig,
+    name: str = "trackvla",
+    command_horizon: int = 1,
+    oracle_reasoning: bool = False,
+):
     """The model as an MJX-EVT `Policy` (for `sim.evaluate.run_episodes`, `sim.video.record_episode`).
 
     It reads only ``state.obs``, ``state.instruction`` and the camera calibration (`episode_rig`), and
-    drives towards its waypoint number ``command_horizon`` (`sim.robot.waypoints_to_command`).
+    drives towards its waypoint number ``command_horizon`` (`sim.robot.waypoints_to_command`). With
+    ``oracle_reasoning`` it acts on the true Polar-CoT token (``info["label"]``) instead of its own (a
+    privileged diagnostic: what the action head and the TIM do with perfect reasoning).
     """
     robot = RobotConfig()
 
@@ -57,7 +65,10 @@ def sim_policy(params: nnx.State, cfg: ModelConfig, name: str = "trackvla", comm
 
     def act(carry, state, key):
         del key
-        carry, out = policy_lib.policy_step(params, carry, state.obs, state.instruction, *episode_rig(state))
+        token = state.info["label"] if oracle_reasoning else None
+        carry, out = policy_lib.policy_step(
+            params, carry, state.obs, state.instruction, *episode_rig(state), reasoning_token=token
+        )
         return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
 
-    return Policy(name=name, init=init, act=act)
+    return Policy(name=name, init=init, act=act, privileged=oracle_reasoning)

@@ -145,7 +145,7 @@ def _check_rig(hfov, offset) -> tuple[jax.Array | None, jax.Array | None]:
 
 
 def policy_step(
-    params: nnx.State, carry: PolicyCarry, obs, instruction, hfov=None, offset=None
+    params: nnx.State, carry: PolicyCarry, obs, instruction, hfov=None, offset=None, reasoning_token=None
 ) -> tuple[PolicyCarry, PolicyOutput]:
     """One control step of the TrackVLA++ policy (module docstring: the six stages).
 
@@ -158,6 +158,9 @@ def policy_step(
         camera-jittered episode's: `agent.episode_rig`): hfov float [] the horizontal field of view in radians
         (None = ``cfg.hfov``); offset float [2] their centre in the robot frame, (forward, left) metres
         (None = at the robot centre).
+      reasoning_token: None (the policy: r_T = argmax), or int [] a Polar-CoT token the step acts on and
+        remembers instead (teacher forcing, to tell perception from action in an evaluation); the
+        confidence stays the model's (0 for ``<invalid>``).
     Returns:
       (the next carry, `PolicyOutput`). Pure and jit/vmap-able.
     """
@@ -185,6 +188,9 @@ def policy_step(
         logits = logits[0]
         token = jnp.argmax(logits).astype(jnp.int32)
         conf = polar_cot.confidence(cfg.polar, logits)
+        if reasoning_token is not None:
+            token = jnp.asarray(reasoning_token, jnp.int32)
+            conf = jnp.where(token == cfg.polar.invalid_id, 0.0, conf)
         waypoints = model.act(cache, token[None])[0]
     else:
         h, _ = model.llm.forward_embeds(embeds, mask)
