@@ -248,7 +248,7 @@ def test_a_given_reasoning_token_is_acted_on_and_remembered(tiny):
     carry = policy_lib.init_carry(cfg)
     step = jax.jit(policy_lib.policy_step)
     _, out = step(params, carry, obs[0], instr)
-    same_carry, same = step(params, carry, obs[0], instr, reasoning_token=out.token)
+    _, same = step(params, carry, obs[0], instr, reasoning_token=out.token)
     np.testing.assert_array_equal(np.asarray(same.waypoints), np.asarray(out.waypoints))
     other = (int(out.token) + 37) % (cfg.polar.vocab_size - 1)
     new_carry, forced = step(params, carry, obs[0], instr, reasoning_token=jnp.int32(other))

@@ -80,7 +80,7 @@ def _trained_policy(args):
 
     from trackvla_jax import agent
     from trackvla_jax.configs import from_json, override
-    from trackvla_jax.train.checkpoint import load_export_meta
+    from trackvla_jax.train.export import load_export_meta
     from trackvla_jax.train.loop import export_dir, load_policy_params
 
     if not getattr(args, "checkpoint", None):

@@ -9,7 +9,8 @@ import optax
 import pytest
 from flax import nnx
 
-from trackvla_jax.train.checkpoint import Checkpointer, export_params, load_export_meta, load_params
+from trackvla_jax.train.checkpoint import Checkpointer
+from trackvla_jax.train.export import export_params, load_export_meta, load_params
 
 
 def make_params(seed: int = 0) -> dict:
@@ -282,7 +283,7 @@ def test_shipped_checkpoint_is_the_named_config_and_loads():
 
     from trackvla_jax.configs import CONFIGS, from_json
     from trackvla_jax.model import count_params
-    from trackvla_jax.train.checkpoint import load_export_meta
+    from trackvla_jax.train.export import load_export_meta
     from trackvla_jax.train.loop import load_policy_params
 
     path = Path(__file__).resolve().parents[2] / "checkpoints" / "scratch64"
@@ -294,3 +295,39 @@ def test_shipped_checkpoint_is_the_named_config_and_loads():
     leaves = jax.tree.leaves(params)
     assert sum(x.size for x in leaves) == count_params(cfg.model)["total"]
     assert all(x.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+
+
+def _damage(step_dir, kind: str) -> None:
+    """What a crash, a full disk or bad storage does to a checkpoint's files."""
+    data = max((p for p in (step_dir / "state").rglob("*") if p.is_file() and p.parent.name == "d"),
+               key=lambda p: p.stat().st_size)  # fmt: skip
+    if kind == "metadata deleted":
+        (step_dir / "state" / "manifest.ocdbt").unlink()  # the array store's root
+    elif kind == "data truncated":
+        data.write_bytes(data.read_bytes()[: data.stat().st_size // 2])
+    else:  # bytes flipped in the middle of the largest data file
+        raw = bytearray(data.read_bytes())
+        mid = len(raw) // 2
+        raw[mid : mid + 16] = bytes(b ^ 0xFF for b in raw[mid : mid + 16])
+        data.write_bytes(bytes(raw))
+
+
+@pytest.mark.parametrize("kind", ["metadata deleted", "data truncated", "bytes flipped"])
+def test_restore_falls_back_past_a_damaged_newest_checkpoint(tmp_path, kind):
+    """The newest readable checkpoint is restored, with a warning naming the damaged one, which is set aside
+    (kept, renamed) so the resumed run writes that step again."""
+    older, newer = {"x": jnp.arange(600.0)}, {"x": jnp.arange(600.0) * 2 + 1}
+    with Checkpointer(tmp_path, save_every=1) as ckpt:
+        ckpt.save(1, older, {"step": 1})
+        ckpt.save(2, newer, {"step": 2})
+    _damage(tmp_path / "2", kind)
+    with Checkpointer(tmp_path, save_every=1) as ckpt:
+        with pytest.warns(RuntimeWarning, match=r"checkpoint .*2 is unreadable"):
+            state, meta = ckpt.restore(target=older)
+        assert_identical(state, older)
+        assert meta == {"step": 1}
+        assert ckpt.all_steps() == [1] and (tmp_path / "2.unreadable").is_dir()
+        ckpt.save(2, newer, {"step": 2})
+        assert_identical(ckpt.restore(target=older)[0], newer)
+        with pytest.raises(ValueError, match="target"):  # a target that does not fit is no damage
+            ckpt.restore(target={"y": jnp.zeros(3)})

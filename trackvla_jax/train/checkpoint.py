@@ -18,7 +18,6 @@ from __future__ import annotations
 import json
 import operator
 import os
-import shutil
 import warnings
 from collections.abc import Mapping
 from pathlib import Path
@@ -29,19 +28,26 @@ import numpy as np
 import orbax.checkpoint as ocp
 
 from trackvla_jax._checks import check_positive_int
-from trackvla_jax.train.layout import Layout, check_against_layout, describe, layout_json, parse_layout
+from trackvla_jax.train.layout import (
+    Layout,
+    check_against_layout,
+    check_digests,
+    describe,
+    digests,
+    layout_json,
+    parse_layout,
+)
 
-__all__ = ["Checkpointer", "export_params", "load_export_meta", "load_params"]
+__all__ = ["Checkpointer", "as_json_meta", "as_path", "as_step", "restore_args", "save_args"]
 
 _STEP_ITEMS = ("state", "meta", "layout")
-_EXPORT_ITEMS = ("params", "meta", "layout")
 
 
 # ---------------------------------------------------------------------------------------------------------
 # argument checks and orbax arguments
 
 
-def _as_path(name: str, value) -> Path:
+def as_path(name: str, value) -> Path:
     if not isinstance(value, str | os.PathLike):
         raise TypeError(f"{name}: expected a str or os.PathLike path, got {type(value).__name__}")
     text = os.fspath(value)
@@ -50,7 +56,7 @@ def _as_path(name: str, value) -> Path:
     return Path(text).expanduser().resolve()
 
 
-def _as_step(name: str, value) -> int:
+def as_step(name: str, value) -> int:
     if isinstance(value, bool):
         raise TypeError(f"{name}: expected a non-negative int, got {value!r}")
     try:
@@ -64,7 +70,7 @@ def _as_step(name: str, value) -> int:
     return step
 
 
-def _as_json_meta(name: str, meta) -> dict:
+def as_json_meta(name: str, meta) -> dict:
     """`meta` as it will read back: JSON-encoded and decoded once (tuples become lists, int keys strings)."""
     if meta is None:
         return {}
@@ -102,24 +108,30 @@ def _abstract_target(target):
     return jax.tree.map(convert, target)
 
 
-def _restore_args(name: str, target, saved_layout, where: str):
+def restore_args(name: str, target, saved_layout, where: str):
     if target is None:
         return ocp.args.StandardRestore()
     check_against_layout(name, describe(name, target), saved_layout, where)
     return ocp.args.StandardRestore(_abstract_target(target))
 
 
-def _save_args(tree_name: str, item: str, tree, meta) -> ocp.args.Composite:
+def save_args(tree_name: str, item: str, tree, meta) -> ocp.args.Composite:
     leaves = describe(tree_name, tree)
     if not leaves:
         raise ValueError(f"{tree_name}: expected a pytree with at least one array leaf, got none")
     items = {item: ocp.args.StandardSave(tree), "meta": ocp.args.JsonSave(meta)}
-    items["layout"] = ocp.args.JsonSave(layout_json(leaves))
+    items["layout"] = ocp.args.JsonSave(layout_json(leaves, digests(tree)))
     return ocp.args.Composite(**items)
 
 
 # ---------------------------------------------------------------------------------------------------------
 # training checkpoints
+
+
+class _Unreadable(Exception):
+    def __init__(self, where: str, err: Exception):
+        first = str(err).splitlines()[0][:200] if str(err) else ""
+        super().__init__(f"Checkpointer: checkpoint {where} is unreadable ({type(err).__name__}: {first})")
 
 
 class Checkpointer:
@@ -141,7 +153,7 @@ class Checkpointer:
     def __init__(
         self, directory, save_every: int, max_to_keep: int | None = 3, *, asynchronous: bool = False
     ):
-        self._directory = _as_path("directory", directory)
+        self._directory = as_path("directory", directory)
         self._save_every = check_positive_int("save_every", save_every)
         self._max_to_keep = None if max_to_keep is None else check_positive_int("max_to_keep", max_to_keep)
         if not isinstance(asynchronous, bool):
@@ -189,9 +201,10 @@ class Checkpointer:
     def _where(self, step: int) -> str:
         return f"{self._directory / str(step)}"
 
-    def _read_layout(self, step: int) -> Layout:
-        raw = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
-        return parse_layout(raw, self._where(step))
+    def _read_layout(self, step: int, raw: bool = False) -> Layout:
+        stored = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
+        layout = parse_layout(stored, self._where(step))
+        return stored if raw else layout
 
     def _is_complete(self, step: int) -> bool:
         """Whether the directory of a step orbax lists holds every item and a readable layout."""
@@ -230,7 +243,7 @@ class Checkpointer:
     def should_save(self, step: int) -> bool:
         """Whether `maybe_save` writes at `step` unforced (orbax's ``CheckpointManager.should_save``)."""
         self._check_open()
-        return self._manager.should_save(_as_step("step", step))
+        return self._manager.should_save(as_step("step", step))
 
     def maybe_save(self, step: int, state, meta: dict | None = None, *, force: bool = False) -> bool:
         """Save when `should_save` or `force`; returns whether a checkpoint was written.
@@ -239,7 +252,7 @@ class Checkpointer:
         resumes at a saved step does not fail.
         """
         self._check_open()
-        step = _as_step("step", step)
+        step = as_step("step", step)
         if not isinstance(force, bool):
             raise TypeError(f"force: expected a bool, got {type(force).__name__}")
         if not (force or self._manager.should_save(step)):
@@ -258,8 +271,8 @@ class Checkpointer:
         newest `max_to_keep` steps, so saving a step older than those deletes it again right away.
         """
         self._check_open()
-        step = _as_step("step", step)
-        args = _save_args("state", "state", state, _as_json_meta("meta", meta))
+        step = as_step("step", step)
+        args = save_args("state", "state", state, as_json_meta("meta", meta))
         self.wait()
         if step in self._manager.all_steps():
             if self._is_complete(step):
@@ -279,27 +292,73 @@ class Checkpointer:
             raise RuntimeError(f"orbax declined to save step {step} in {self._directory}")
 
     def restore(self, step: int | None = None, target=None) -> tuple[Any, dict]:
-        """Read checkpoint `step` (default: the latest complete one); returns ``(state, meta)``.
+        """Read checkpoint `step` (default: the newest readable one); returns ``(state, meta)``.
 
         `target`: an abstract or concrete pytree (module docstring) whose key paths and shapes must match
         the stored tree; the first difference is named in a ``ValueError``. Raises ``FileNotFoundError``
-        when there is no (such) complete checkpoint.
+        when there is no (such) complete checkpoint. Without `step`, a checkpoint that cannot be read
+        (a file deleted, truncated or damaged) is skipped with a warning naming it and the error, and the
+        next older one is tried; the error of the newest is raised when none can be read.
         """
         self._check_open()
         self.wait()
         steps = self.all_steps()
-        if step is None and not steps:
+        if step is not None:
+            step = as_step("step", step)
+            if step not in steps:
+                raise FileNotFoundError(
+                    f"step: no complete checkpoint for step {step} in {self._directory} "
+                    f"(complete steps: {steps or 'none'})"
+                )
+            return self._restore_step(step, target, fallback=False)
+        if not steps:
             raise FileNotFoundError(f"restore: no complete checkpoint in {self._directory}")
-        step = steps[-1] if step is None else _as_step("step", step)
-        if step not in steps:
-            raise FileNotFoundError(
-                f"step: no complete checkpoint for step {step} in {self._directory} "
-                f"(complete steps: {steps or 'none'})"
+        first_error, broken = None, []
+        for candidate in reversed(steps):
+            try:
+                restored = self._restore_step(candidate, target, fallback=True)
+            except _Unreadable as err:
+                first_error, broken = first_error or err.__cause__, [*broken, candidate]
+                warnings.warn(f"{err}; trying the previous one", RuntimeWarning, stacklevel=2)
+                continue
+            self._set_aside(broken)
+            return restored
+        raise first_error
+
+    def _set_aside(self, steps: list[int]) -> None:
+        """Rename unreadable newer checkpoints to ``<step>.unreadable[-n]`` (kept for inspection, no longer
+        steps), so a resumed run writes those steps afresh."""
+        for step in steps:
+            src, n = self._directory / str(step), 0
+            dst = src.with_name(f"{step}.unreadable")
+            while dst.exists():
+                n += 1
+                dst = src.with_name(f"{step}.unreadable-{n}")
+            src.rename(dst)
+            self._complete.discard(step)
+            warnings.warn(f"Checkpointer: moved the unreadable {src} to {dst}", RuntimeWarning, stacklevel=3)
+        if steps:
+            self._manager.reload()
+
+    def _restore_step(self, step: int, target, fallback: bool) -> tuple[Any, dict]:
+        """Checkpoint ``step``; with ``fallback`` a read failure (not a target mismatch) is `_Unreadable`."""
+        where = self._where(step)
+        try:
+            stored = self._read_layout(step, raw=True)
+        except Exception as err:
+            if not fallback:
+                raise
+            raise _Unreadable(where, err) from err
+        state_args = restore_args("target", target, parse_layout(stored, where), where)  # a mismatch: raise
+        try:
+            restored = self._manager.restore(
+                step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore())
             )
-        state_args = _restore_args("target", target, self._read_layout(step), self._where(step))
-        restored = self._manager.restore(
-            step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore())
-        )
+            check_digests(restored["state"], stored, where)
+        except Exception as err:
+            if not fallback:
+                raise
+            raise _Unreadable(self._where(step), err) from err
         return restored["state"], dict(restored["meta"] or {})
 
     def wait(self) -> None:
@@ -321,77 +380,3 @@ class Checkpointer:
 
     def __exit__(self, *exc_info) -> None:
         self.close()
-
-
-# ---------------------------------------------------------------------------------------------------------
-# parameter exports
-
-
-def _read_export_layout(checkpointer, path: Path) -> Layout:
-    if not path.exists():
-        raise FileNotFoundError(f"path: no parameter export at {path}")
-    if not path.is_dir():
-        raise NotADirectoryError(f"path: expected an export directory, but {path} is a file")
-    missing = [item for item in _EXPORT_ITEMS if not (path / item).is_dir()]
-    if missing:
-        raise ValueError(
-            f"path: {path} is not a complete parameter export (missing {', '.join(missing)}); "
-            "expected a directory written by export_params"
-        )
-    raw = checkpointer.restore(path, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
-    return parse_layout(raw, str(path))
-
-
-def export_params(path, params, meta: dict | None = None, *, overwrite: bool = False) -> Path:
-    """Write `params` (a pytree of arrays) and `meta` (a JSON dict) as a standalone orbax checkpoint.
-
-    The export is written to a temporary directory and renamed to `path`, so `path` never holds a partial
-    export. An existing `path` raises ``FileExistsError`` unless `overwrite`; then the new export is
-    written beside it first and swapped in by two renames. Returns the absolute path.
-    """
-    path = _as_path("path", path)
-    if not isinstance(overwrite, bool):
-        raise TypeError(f"overwrite: expected a bool, got {type(overwrite).__name__}")
-    meta = _as_json_meta("meta", meta)
-    args = _save_args("params", "params", params, meta)
-    replacing = path.exists() or path.is_symlink()
-    if replacing and not overwrite:
-        raise FileExistsError(f"path: {path} already exists; pass overwrite=True to replace it")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = path.with_name(f"{path.name}.incoming-{os.getpid()}") if replacing else path
-    if staging.exists():
-        shutil.rmtree(staging)
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
-        checkpointer.save(staging, args=args)
-    if replacing:
-        retired = path.with_name(f"{path.name}.outgoing-{os.getpid()}")
-        os.replace(path, retired)
-        os.replace(staging, path)
-        if retired.is_dir() and not retired.is_symlink():
-            shutil.rmtree(retired)
-        else:
-            retired.unlink()
-    return path
-
-
-def load_params(path, target=None):
-    """Read the parameters written by `export_params` at `path`.
-
-    With `target` (abstract or concrete pytree) the result has its structure, dtypes and shardings, and a
-    key path or shape that differs from the export raises a ``ValueError`` naming it; without, the stored
-    tree comes back as orbax rebuilds it (nested dicts of arrays).
-    """
-    path = _as_path("path", path)
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
-        layout = _read_export_layout(checkpointer, path)
-        params_args = _restore_args("target", target, layout, str(path))
-        return checkpointer.restore(path, args=ocp.args.Composite(params=params_args))["params"]
-
-
-def load_export_meta(path) -> dict:
-    """The `meta` dict stored by `export_params` at `path`."""
-    path = _as_path("path", path)
-    with ocp.Checkpointer(ocp.CompositeCheckpointHandler()) as checkpointer:
-        _read_export_layout(checkpointer, path)
-        meta = checkpointer.restore(path, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-    return dict(meta or {})

@@ -264,7 +264,8 @@ def fit_online(
     round is assumed to take as long as this call's shortest so far, the first one compiling), so a run
     split over several time-limited jobs ends each one on a checkpoint.
     """
-    from trackvla_jax.train.checkpoint import Checkpointer, export_params
+    from trackvla_jax.train.checkpoint import Checkpointer
+    from trackvla_jax.train.export import export_params
     from trackvla_jax.train.logs import MetricsLogger
     from trackvla_jax.train.loop import check_resume_config, config_json
     from trackvla_jax.train.step import FiniteWatch, init_train_state
@@ -279,7 +280,7 @@ def fit_online(
     ckpt = Checkpointer(workdir / "checkpoints", save_every=1, max_to_keep=t.keep_checkpoints)
     start = 0
     if ckpt.latest_step() is not None:
-        state, saved = ckpt.restore(ckpt.latest_step(), target=state)
+        state, saved = ckpt.restore(target=state)  # the newest readable one
         check_resume_config(workdir, saved.get("config"), meta["config"], int(state.step))
         start = int(saved["round"]) + 1
         log.info("resumed after round %d (step %d) in %s", start - 1, int(state.step), workdir)

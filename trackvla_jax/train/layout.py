@@ -1,10 +1,13 @@
-"""Layouts of pytrees: every leaf's key path, shape and dtype, to check a restore target against.
+"""Layouts of pytrees: every leaf's key path, shape and dtype, to check a restore target against, and
+a checksum of every array leaf, to tell a damaged checkpoint from a good one.
 
-    stored = layout_json(describe("state", state))      # JSON: [[key path, shape, dtype name], ...]
+    stored = layout_json(describe("state", state), digests(state))   # JSON: leaves [[path, shape, dtype]]
     check_against_layout("target", describe("target", target), parse_layout(stored, where), where)
+    check_digests(restored, stored, where)                            # after reading the arrays back
 
 `checkpoint` stores `layout_json` as the ``layout`` item beside every saved tree, so that a target that
-does not fit names the first leaf that differs instead of failing deep in orbax.
+does not fit names the first leaf that differs instead of failing deep in orbax, and bytes changed on
+disk are noticed instead of restored.
 """
 
 from __future__ import annotations
@@ -12,6 +15,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
@@ -19,7 +23,9 @@ __all__ = [
     "Layout",
     "Leaf",
     "check_against_layout",
+    "check_digests",
     "describe",
+    "digests",
     "layout_json",
     "parse_layout",
 ]
@@ -53,9 +59,55 @@ def describe(name: str, tree) -> list[Leaf]:
     return described
 
 
-def layout_json(leaves: list[Leaf]) -> dict:
-    """The JSON form of ``leaves`` that `parse_layout` reads back."""
-    return {"format": LAYOUT_FORMAT, "leaves": [[key, list(shape), dtype] for key, shape, dtype in leaves]}
+def layout_json(leaves: list[Leaf], sums: dict[str, int] | None = None) -> dict:
+    """The JSON form of ``leaves`` (and their `digests`) that `parse_layout` / `check_digests` read."""
+    out = {"format": LAYOUT_FORMAT, "leaves": [[key, list(shape), dtype] for key, shape, dtype in leaves]}
+    if sums is not None:
+        out["digests"] = sums
+    return out
+
+
+def _digest(x: jax.Array) -> jax.Array:
+    """uint32 []: the leaf's bytes as unsigned words, each times an odd multiplier of its index, summed
+    mod 2^32 (any change of a word, or of where it is, moves the sum; computed where the array lives)."""
+    x = jnp.asarray(x)
+    if x.dtype == jnp.bool_:
+        x = x.astype(jnp.uint8)
+    if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+        x = jax.random.key_data(x)
+    width = {1: jnp.uint8, 2: jnp.uint16, 4: jnp.uint32}.get(x.dtype.itemsize)
+    if width is None:  # 8-byte words: their two halves
+        x, width = jax.lax.bitcast_convert_type(x, jnp.uint32), jnp.uint32
+    words = jax.lax.bitcast_convert_type(x, width).astype(jnp.uint32).ravel()
+    weights = jnp.arange(words.size, dtype=jnp.uint32) * jnp.uint32(2654435761) + jnp.uint32(1)
+    return jnp.sum(words * weights, dtype=jnp.uint32)
+
+
+def _array_leaves(tree) -> dict:
+    flat = jax.tree_util.tree_flatten_with_path(tree)[0]
+    return {jax.tree_util.keystr(p) or "<root>": v for p, v in flat if isinstance(v, jax.Array | np.ndarray)}
+
+
+def _sums(keyed: dict) -> dict[str, int]:
+    return {k: int(v) for k, v in jax.device_get({k: _digest(v) for k, v in keyed.items()}).items()}
+
+
+def digests(tree) -> dict[str, int]:
+    """Key path -> `_digest` of every array leaf of ``tree`` (one transfer of the sums)."""
+    return _sums(_array_leaves(tree))
+
+
+def check_digests(tree, raw, where: str) -> None:
+    """Raise ValueError naming the first leaf of a restored ``tree`` whose bytes differ from those saved
+    (leaves restored at their saved dtype; a layout without digests checks nothing)."""
+    saved = raw.get("digests") if isinstance(raw, Mapping) else None
+    if not saved:
+        return
+    dtypes = {key: dtype for key, _, dtype in raw["leaves"]}
+    keyed = {k: v for k, v in _array_leaves(tree).items() if k in saved and str(v.dtype) == dtypes.get(k)}
+    for key, value in _sums(keyed).items():
+        if value != saved[key]:
+            raise ValueError(f"{where}: the stored bytes of {key} do not match their checksum (damaged)")
 
 
 def parse_layout(raw, where: str) -> Layout:

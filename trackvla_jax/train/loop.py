@@ -23,7 +23,8 @@ import numpy as np
 from trackvla_jax import model as model_lib
 from trackvla_jax.configs import RunConfig
 from trackvla_jax.train import step as step_lib
-from trackvla_jax.train.checkpoint import Checkpointer, export_params, load_params
+from trackvla_jax.train.checkpoint import Checkpointer
+from trackvla_jax.train.export import export_params, load_params
 from trackvla_jax.train.logs import MetricsLogger
 from trackvla_jax.train.step import TrainState, init_train_state, make_train_step
 
@@ -129,9 +130,10 @@ def fit(
     else:
         state = step_lib.init_sharded_train_state(cfg, mesh)
     ckpt = Checkpointer(workdir / "checkpoints", save_every=t.save_every, max_to_keep=t.keep_checkpoints)
-    start = ckpt.latest_step() or 0
-    if start:
-        state, saved = ckpt.restore(start, target=state)
+    start = 0
+    if ckpt.latest_step():
+        state, saved = ckpt.restore(target=state)  # the newest readable one
+        start = int(state.step)
         check_resume_config(workdir, saved.get("config"), meta["config"], start)
         log.info("resumed from step %d in %s", start, ckpt.directory)
     (workdir / "config.json").write_text(json.dumps(meta["config"], indent=1))
