@@ -31,7 +31,8 @@ from flax import nnx
 if __package__ in (None, ""):  # run as a script from anywhere: make the package importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from trackvla_jax.nn.qwen2 import QWEN2_7B, Qwen2, Qwen2Config, count_params, init_cache
+from trackvla_jax.nn.qwen2 import Qwen2, count_params, init_cache
+from trackvla_jax.nn.qwen2_config import QWEN2_7B, Qwen2Config
 
 TINY = Qwen2Config(
     vocab_size=256, hidden_size=64, intermediate_size=128, num_hidden_layers=2,

@@ -32,11 +32,11 @@ if __package__ in (None, ""):
 
 import common
 
-from trackvla_jax.nn import compiler_options, qwen2
+from trackvla_jax.nn import compiler_options, qwen2, qwen2_config
 
 
 def _small_qwen2(dtype, attn_impl="xla"):
-    cfg = qwen2.Qwen2Config(
+    cfg = qwen2_config.Qwen2Config(
         vocab_size=512, hidden_size=256, intermediate_size=512, num_hidden_layers=3,
         num_attention_heads=4, num_key_value_heads=2, rope_theta=1e6, dtype=dtype, param_dtype=dtype,
         attn_impl=attn_impl,
@@ -183,7 +183,7 @@ def main(argv=None):
     def qwen2_rows(label, unroll, attn_impl, options):
         try:
             q = bench_qwen2(
-                qwen2.QWEN2_7B, seq_len=800, cache_len=1024, repeats=10, scan_unroll=unroll,
+                qwen2_config.QWEN2_7B, seq_len=800, cache_len=1024, repeats=10, scan_unroll=unroll,
                 attn_impl=attn_impl, compiler_options=options,
             )  # fmt: skip
         except Exception as e:  # one variant failing (e.g. out of memory) must not lose the rest

@@ -142,7 +142,7 @@ def piece_attention(tiny: bool) -> dict:
     import jax
     import jax.numpy as jnp
 
-    from trackvla_jax.nn import qwen2
+    from trackvla_jax.nn import decoder
 
     s = _shapes(tiny)
     b, t, m, h, kv, hd = 1, s["tokens"], s["slots"], s["heads"], s["kv"], s["hd"]
@@ -154,7 +154,7 @@ def piece_attention(tiny: bool) -> dict:
     out = {"layers": s["layers"]}
     ref = None
     for impl in ("xla", "cudnn"):
-        fn = jax.jit(lambda q, k, v, a, impl=impl: qwen2._attention(q, k, v, a, impl))
+        fn = jax.jit(lambda q, k, v, a, impl=impl: decoder.attention(q, k, v, a, impl))
         try:
             y = fn(q, k, v, allowed)
             out[f"{impl}_ms"] = s["layers"] * _median_ms(fn, q, k, v, allowed)
@@ -172,7 +172,7 @@ def piece_model(tiny: bool, variant: str, out_dir: Path) -> dict:
     import jax.numpy as jnp
     from _bench_qwen2 import TINY, bench_qwen2
 
-    from trackvla_jax.nn.qwen2 import QWEN2_7B
+    from trackvla_jax.nn.qwen2_config import QWEN2_7B
 
     kwargs = dict(MODEL_VARIANTS[variant])
     hlo = out_dir / "hlo" / variant.replace("+", "_") if variant in ("scan", "scan+dsf") else None

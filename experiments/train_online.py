@@ -169,7 +169,7 @@ def evaluate_policy(
         from trackvla_jax.train.step import init_train_state
 
         ckpt = Checkpointer(workdir / "checkpoints", save_every=1)
-        state, _ = ckpt.restore(ckpt.latest_step(), target=init_train_state(cfg))
+        state, _ = ckpt.restore(target=init_train_state(cfg))
         params, source = state.params, f"checkpoint at step {int(state.step)} of {cfg.train.steps}"
         ckpt.close()
     log.info("evaluating %s (%s)", cfg.name, source)

@@ -14,7 +14,7 @@ from flax import nnx
 from trackvla_jax import model as model_lib
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import CONFIGS, get_config, override
-from trackvla_jax.nn import dinov2, qwen2, siglip
+from trackvla_jax.nn import dinov2, qwen2, qwen2_config, siglip
 from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.data import random_batch
 
@@ -226,7 +226,7 @@ def test_paper_7b_builds_abstractly_with_expected_sizes():
     assert 8.3e9 < counts["total"] < 8.5e9
     # tokens per step: 4 TIM + 32 history x 4 views x 4 + 4 views x 64 + 16 instruction + <cot> + 2
     assert cfg.tokens_per_step == 4 + 32 * 4 * 4 + 4 * 64 + 16 + 1 + 2 == 791
-    assert qwen2.count_params(qwen2.QWEN2_7B) == 7_615_616_512
+    assert qwen2.count_params(qwen2_config.QWEN2_7B) == 7_615_616_512
     assert siglip.count_params(dataclasses.replace(cfg.siglip, use_head=True)) == 428_225_600
     assert dinov2.count_params(cfg.dinov2) == 304_368_640
 

@@ -21,7 +21,7 @@ import jax.numpy as jnp
 
 from trackvla_jax.nn.dinov2 import CONFIGS as DINOV2_CONFIGS
 from trackvla_jax.nn.dinov2 import Dinov2Config
-from trackvla_jax.nn.qwen2 import QWEN2_0_5B, QWEN2_7B, Qwen2Config
+from trackvla_jax.nn.qwen2_config import QWEN2_0_5B, QWEN2_7B, Qwen2Config
 from trackvla_jax.nn.siglip import CONFIGS as SIGLIP_CONFIGS
 from trackvla_jax.nn.siglip import SiglipVisionConfig
 from trackvla_jax.polar_cot import PolarCoTConfig

@@ -13,11 +13,12 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from trackvla_jax.nn import GPU_COMPILER_OPTIONS, compiler_options
+from trackvla_jax.nn import GPU_COMPILER_OPTIONS, compiler_options, decoder
 from trackvla_jax.nn import qwen2 as q
+from trackvla_jax.nn import qwen2_config as qc
 from trackvla_jax.nn.loading import CheckpointError, KeyMismatchError, write_safetensors
 
-TINY = q.Qwen2Config(
+TINY = qc.Qwen2Config(
     vocab_size=61, hidden_size=24, intermediate_size=40, num_hidden_layers=2,
     num_attention_heads=6, num_key_value_heads=2, head_dim=6, rope_theta=1e4,
 )  # fmt: skip
@@ -54,7 +55,7 @@ def _step(model, ids, mask, cache):
     return model.forward(ids, mask, cache=cache)
 
 
-def random_model(cfg: q.Qwen2Config, seed: int = 0, scale: float = 0.1) -> q.Qwen2:
+def random_model(cfg: qc.Qwen2Config, seed: int = 0, scale: float = 0.1) -> q.Qwen2:
     """A model with every parameter random: norm weights 1 + noise, all others (biases too) noise.
 
     Values come from numpy and fill an abstract module, so no JAX random kernel is compiled (on a busy
@@ -173,7 +174,7 @@ def test_param_counts_match_transformers():
     torch, transformers = _hf_modules(
         "the expected counts are re-derived from transformers on the meta device"
     )
-    for name, cfg in q.CONFIGS.items():
+    for name, cfg in qc.CONFIGS.items():
         hf_cfg = transformers.Qwen2Config(**cfg.to_hf_dict())
         with torch.device("meta"):
             hf = transformers.Qwen2ForCausalLM(hf_cfg)
@@ -187,24 +188,24 @@ def test_param_counts_match_transformers():
 
 def test_param_counts_without_allocation():
     # 7B in float32 is 30 GB: only shapes are evaluated, so this runs in well under a second anywhere
-    for name, cfg in q.CONFIGS.items():
+    for name, cfg in qc.CONFIGS.items():
         assert q.count_params(cfg) == PUBLISHED[name], name
-    assert q.CONFIGS["qwen2-7b"].head_dim == 128 and not q.QWEN2_7B.tie_word_embeddings
-    assert q.QWEN2_0_5B.tie_word_embeddings and q.QWEN2_1_5B.tie_word_embeddings
+    assert qc.CONFIGS["qwen2-7b"].head_dim == 128 and not qc.QWEN2_7B.tie_word_embeddings
+    assert qc.QWEN2_0_5B.tie_word_embeddings and qc.QWEN2_1_5B.tie_word_embeddings
 
 
 def test_config_from_hf_dict_variants():
     base = dict(
         vocab_size=10, hidden_size=8, intermediate_size=16, num_hidden_layers=1, num_attention_heads=2
     )
-    assert q.Qwen2Config.from_hf_dict({**base, "rope_theta": 5e5}).rope_theta == 5e5
+    assert qc.Qwen2Config.from_hf_dict({**base, "rope_theta": 5e5}).rope_theta == 5e5
     v5 = {**base, "rope_parameters": {"rope_type": "default", "rope_theta": 2e5}}
-    assert q.Qwen2Config.from_hf_dict(v5).rope_theta == 2e5
+    assert qc.Qwen2Config.from_hf_dict(v5).rope_theta == 2e5
     per_type = {**base, "rope_parameters": {"full_attention": {"rope_type": "default", "rope_theta": 3e5}}}
-    assert q.Qwen2Config.from_hf_dict(per_type).rope_theta == 3e5
-    cfg = q.Qwen2Config.from_hf_dict({**base, "num_key_value_heads": None, "head_dim": 6}, remat=True)
+    assert qc.Qwen2Config.from_hf_dict(per_type).rope_theta == 3e5
+    cfg = qc.Qwen2Config.from_hf_dict({**base, "num_key_value_heads": None, "head_dim": 6}, remat=True)
     assert (cfg.num_key_value_heads, cfg.head_dim, cfg.rope_theta, cfg.remat) == (2, 6, 1e4, True)
-    assert q.Qwen2Config.from_hf_dict(q.QWEN2_7B.to_hf_dict()) == q.QWEN2_7B
+    assert qc.Qwen2Config.from_hf_dict(qc.QWEN2_7B.to_hf_dict()) == qc.QWEN2_7B
     for bad, match in [
         ({**base, "rope_scaling": {"type": "yarn", "factor": 4.0}}, "RoPE type 'yarn'"),
         ({**base, "rope_parameters": {"rope_type": "linear", "rope_theta": 1e4}}, "RoPE type 'linear'"),
@@ -213,7 +214,7 @@ def test_config_from_hf_dict_variants():
         ({k: v for k, v in base.items() if k != "hidden_size"}, "hidden_size"),
     ]:
         with pytest.raises(ValueError, match=match):
-            q.Qwen2Config.from_hf_dict(bad)
+            qc.Qwen2Config.from_hf_dict(bad)
     with pytest.raises(ValueError, match="num_key_value_heads"):
         dataclasses.replace(TINY, num_key_value_heads=4)
     with pytest.raises(ValueError, match="head_dim"):
@@ -276,7 +277,7 @@ def test_left_padding_matches_unpadded_sequences():
 
 
 def test_bf16_close_to_float32():
-    cfg = q.Qwen2Config(
+    cfg = qc.Qwen2Config(
         vocab_size=97, hidden_size=64, intermediate_size=128, num_hidden_layers=4,
         num_attention_heads=4, num_key_value_heads=2, rope_theta=1e6,
     )  # fmt: skip
@@ -460,7 +461,8 @@ def test_attention_impl_choice():
     k, v = (jnp.asarray(rng.normal(size=(2, 5, 2, 8)), jnp.float32) for _ in range(2))
     allowed = jnp.asarray(rng.random((2, 1, 5)) < 0.7).at[:, :, 0].set(True)
     np.testing.assert_array_equal(
-        np.asarray(q._attention(qy, k, v, allowed, "cudnn")), np.asarray(q._attention(qy, k, v, allowed))
+        np.asarray(decoder.attention(qy, k, v, allowed, "cudnn")),
+        np.asarray(decoder.attention(qy, k, v, allowed)),
     )
 
 

@@ -1,13 +1,6 @@
 """Qwen2 decoder (the language backbone of TrackVLA++) as a Flax NNX module, loadable from HF folders.
 
-The computation follows transformers' ``Qwen2ForCausalLM`` with eager attention:
-
-    h      = E[ids]                                  (or embeddings given by the caller)
-    x      = RMSNorm(h);  q, k, v = x Wq + bq, x Wk + bk, x Wv + bv      (no bias on Wo)
-    q, k   = RoPE(q, pos), RoPE(k, pos)              (rotate-half form, inv_freq = theta^(-2i/hd))
-    h     += softmax(q k^T / sqrt(hd) + mask) v Wo    (GQA: query head j reads kv head j // (H / Kv))
-    x      = RMSNorm(h);  h += (silu(x Wg) * (x Wu)) Wd
-    out    = RMSNorm(h);  logits = out W^T           (W = E when the head is tied)
+The layer math (`nn.decoder`) follows transformers' ``Qwen2ForCausalLM`` with eager attention.
 
 Layout. The per-layer parameters are stacked along a leading layer axis (``layers.o_kernel`` is
 [L, H*hd, D], ...) and the layers run under ``jax.lax.scan``, so one layer is traced and compiled
@@ -41,9 +34,7 @@ import dataclasses
 import json
 import math
 import os
-from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -51,6 +42,7 @@ import numpy as np
 from flax import nnx, struct
 
 from trackvla_jax._checks import check_axis, check_positive_int, check_rank, is_concrete
+from trackvla_jax.nn.decoder import rms_norm, rope_tables, run_layers
 from trackvla_jax.nn.loading import (
     Rule,
     SafetensorsFolder,
@@ -59,17 +51,12 @@ from trackvla_jax.nn.loading import (
     transpose,
     write_safetensors,
 )
-from trackvla_jax.nn.vit import ATTENTION_IMPLS
+from trackvla_jax.nn.qwen2_config import Qwen2Config
 
 __all__ = [
-    "CONFIGS",
-    "QWEN2_0_5B",
-    "QWEN2_1_5B",
-    "QWEN2_7B",
     "DecoderStack",
     "KVCache",
     "Qwen2",
-    "Qwen2Config",
     "count_params",
     "from_pretrained",
     "hf_rules",
@@ -78,191 +65,7 @@ __all__ = [
     "save_pretrained",
 ]
 
-_NEG = float(np.finfo(np.float32).min)  # score of a masked (query, key) pair, before the softmax
 _INIT_STD = 0.02  # std of freshly initialised kernels and embeddings (HF's initializer_range)
-
-
-# --------------------------------------------------------------------------------------------------
-# Configuration
-
-
-@dataclasses.dataclass(frozen=True)
-class Qwen2Config:
-    """Hyper-parameters of a Qwen2 decoder.
-
-    Attributes:
-      vocab_size, hidden_size (D), intermediate_size (F), num_hidden_layers (L),
-      num_attention_heads (H), num_key_value_heads (Kv, divides H): the architecture.
-      head_dim: per-head size (hd, even); ``None`` means ``hidden_size // num_attention_heads``.
-      rope_theta: RoPE base.
-      rms_norm_eps: RMSNorm epsilon.
-      tie_word_embeddings: the LM head reuses the embedding matrix.
-      max_position_embeddings: kept from the HF config for reference; nothing here depends on it.
-      remat: recompute each layer in the backward pass (``jax.checkpoint`` on the scanned body).
-      scan_unroll: layers per iteration of the layer scan (``True``: all of them). Unrolling lets XLA
-        see static per-layer weight slices, at the price of compiling every layer.
-      attn_impl: ``"xla"`` (explicit einsums, float32 scores) or ``"cudnn"`` (cuDNN's fused attention
-        through `jax.nn.dot_product_attention`: NVIDIA GPUs, float16/bfloat16). Not part of a checkpoint.
-      dtype: compute dtype. param_dtype: storage dtype of the parameters.
-    """
-
-    vocab_size: int
-    hidden_size: int
-    intermediate_size: int
-    num_hidden_layers: int
-    num_attention_heads: int
-    num_key_value_heads: int
-    head_dim: int | None = None
-    rope_theta: float = 10000.0
-    rms_norm_eps: float = 1e-6
-    tie_word_embeddings: bool = False
-    max_position_embeddings: int = 32768
-    remat: bool = False
-    scan_unroll: int | bool = 1
-    attn_impl: str = "xla"
-    dtype: Any = jnp.float32
-    param_dtype: Any = jnp.float32
-
-    def __post_init__(self):
-        for name in (
-            "vocab_size",
-            "hidden_size",
-            "intermediate_size",
-            "num_hidden_layers",
-            "num_attention_heads",
-            "num_key_value_heads",
-        ):
-            check_positive_int(name, getattr(self, name))
-        if self.head_dim is None:
-            if self.hidden_size % self.num_attention_heads:
-                raise ValueError(
-                    f"head_dim: not given and hidden_size {self.hidden_size} is not a multiple of "
-                    f"num_attention_heads {self.num_attention_heads}"
-                )
-            object.__setattr__(self, "head_dim", self.hidden_size // self.num_attention_heads)
-        check_positive_int("head_dim", self.head_dim)
-        if self.head_dim % 2:
-            raise ValueError(f"head_dim: expected an even size (RoPE rotates halves), got {self.head_dim}")
-        if self.num_attention_heads % self.num_key_value_heads:
-            raise ValueError(
-                f"num_key_value_heads: expected a divisor of num_attention_heads {self.num_attention_heads}, "
-                f"got {self.num_key_value_heads}"
-            )
-        if not isinstance(self.scan_unroll, bool):
-            check_positive_int("scan_unroll", self.scan_unroll)
-        if self.attn_impl not in ATTENTION_IMPLS:
-            raise ValueError(f"attn_impl: expected one of {ATTENTION_IMPLS}, got {self.attn_impl!r}")
-        if not self.rope_theta > 0:
-            raise ValueError(f"rope_theta: expected a positive base, got {self.rope_theta}")
-        if not self.rms_norm_eps >= 0:
-            raise ValueError(f"rms_norm_eps: expected >= 0, got {self.rms_norm_eps}")
-        object.__setattr__(self, "dtype", jnp.dtype(self.dtype))
-        object.__setattr__(self, "param_dtype", jnp.dtype(self.param_dtype))
-
-    @property
-    def q_dim(self) -> int:
-        return self.num_attention_heads * self.head_dim
-
-    @property
-    def kv_dim(self) -> int:
-        return self.num_key_value_heads * self.head_dim
-
-    @classmethod
-    def from_hf_dict(cls, d: Mapping[str, Any], **overrides) -> Qwen2Config:
-        """Read a HF ``config.json`` dict; ``overrides`` (e.g. ``dtype``, ``remat``) replace fields.
-
-        RoPE base: ``rope_parameters["rope_theta"]`` (transformers 5) or top-level ``rope_theta``
-        (transformers 4), default 10000. Only the default RoPE type, SiLU and full attention on every
-        layer are supported; anything else raises ValueError rather than loading a different model.
-        """
-        required = (
-            "vocab_size",
-            "hidden_size",
-            "intermediate_size",
-            "num_hidden_layers",
-            "num_attention_heads",
-        )
-        absent = [k for k in required if k not in d]
-        if absent:
-            raise ValueError(f"config: missing required key(s) {absent}")
-        act = d.get("hidden_act", "silu")
-        if act != "silu":
-            raise ValueError(f"config: hidden_act {act!r} is not supported (expected 'silu')")
-        if d.get("use_sliding_window"):
-            raise ValueError("config: use_sliding_window=true is not supported (full attention only)")
-        kinds = set(d.get("layer_types") or ["full_attention"])
-        if kinds != {"full_attention"}:
-            raise ValueError(f"config: layer_types {sorted(kinds)} not supported (expected 'full_attention')")
-        fields = dict(
-            vocab_size=d["vocab_size"],
-            hidden_size=d["hidden_size"],
-            intermediate_size=d["intermediate_size"],
-            num_hidden_layers=d["num_hidden_layers"],
-            num_attention_heads=d["num_attention_heads"],
-            num_key_value_heads=d.get("num_key_value_heads") or d["num_attention_heads"],
-            head_dim=d.get("head_dim"),
-            rope_theta=_rope_theta(d),
-            rms_norm_eps=float(d.get("rms_norm_eps", 1e-6)),
-            tie_word_embeddings=bool(d.get("tie_word_embeddings", False)),
-            max_position_embeddings=int(d.get("max_position_embeddings", 32768)),
-        )
-        fields.update(overrides)
-        return cls(**fields)
-
-    def to_hf_dict(self) -> dict[str, Any]:
-        """The HF ``config.json`` dict of this architecture (transformers-4 style RoPE keys)."""
-        return {
-            "architectures": ["Qwen2ForCausalLM"],
-            "model_type": "qwen2",
-            "vocab_size": self.vocab_size,
-            "hidden_size": self.hidden_size,
-            "intermediate_size": self.intermediate_size,
-            "num_hidden_layers": self.num_hidden_layers,
-            "num_attention_heads": self.num_attention_heads,
-            "num_key_value_heads": self.num_key_value_heads,
-            "head_dim": self.head_dim,
-            "hidden_act": "silu",
-            "rope_theta": self.rope_theta,
-            "rms_norm_eps": self.rms_norm_eps,
-            "tie_word_embeddings": self.tie_word_embeddings,
-            "max_position_embeddings": self.max_position_embeddings,
-            "use_sliding_window": False,
-        }
-
-
-def _rope_theta(d: Mapping[str, Any]) -> float:
-    params = d.get("rope_parameters")
-    if params is not None:
-        if "rope_theta" not in params and isinstance(params.get("full_attention"), Mapping):
-            params = params["full_attention"]  # per-layer-type form
-        kind = params.get("rope_type", params.get("type", "default"))
-        theta = params.get("rope_theta", d.get("rope_theta", 10000.0))
-    else:
-        scaling = d.get("rope_scaling") or {}
-        kind = scaling.get("rope_type", scaling.get("type", "default"))
-        theta = d.get("rope_theta", 10000.0)
-    if kind != "default":
-        raise ValueError(f"config: RoPE type {kind!r} is not supported (expected 'default')")
-    return float(theta)
-
-
-# Published sizes (Hugging Face config.json of Qwen/Qwen2-0.5B, Qwen2-1.5B, Qwen2-7B).
-QWEN2_0_5B = Qwen2Config(
-    vocab_size=151936, hidden_size=896, intermediate_size=4864, num_hidden_layers=24,
-    num_attention_heads=14, num_key_value_heads=2, rope_theta=1e6, rms_norm_eps=1e-6,
-    tie_word_embeddings=True, max_position_embeddings=131072,
-)  # fmt: skip
-QWEN2_1_5B = Qwen2Config(
-    vocab_size=151936, hidden_size=1536, intermediate_size=8960, num_hidden_layers=28,
-    num_attention_heads=12, num_key_value_heads=2, rope_theta=1e6, rms_norm_eps=1e-6,
-    tie_word_embeddings=True, max_position_embeddings=131072,
-)  # fmt: skip
-QWEN2_7B = Qwen2Config(
-    vocab_size=152064, hidden_size=3584, intermediate_size=18944, num_hidden_layers=28,
-    num_attention_heads=28, num_key_value_heads=4, rope_theta=1e6, rms_norm_eps=1e-6,
-    tie_word_embeddings=False, max_position_embeddings=131072,
-)  # fmt: skip
-CONFIGS: dict[str, Qwen2Config] = {"qwen2-0.5b": QWEN2_0_5B, "qwen2-1.5b": QWEN2_1_5B, "qwen2-7b": QWEN2_7B}
 
 
 # --------------------------------------------------------------------------------------------------
@@ -367,117 +170,6 @@ class DecoderStack(nnx.Module):
     def arrays(self) -> dict[str, jax.Array]:
         """The stacked parameters as plain arrays, the ``xs`` of the layer scan."""
         return {name: getattr(self, name)[...] for name, _, _ in _LAYER_PARAMS}
-
-
-# --------------------------------------------------------------------------------------------------
-# Layer math (pure functions on arrays)
-
-
-def _rms_norm(x: jax.Array, weight: jax.Array, eps: float) -> jax.Array:
-    """[..., D] -> [..., D]; statistics in float32, result cast back to x's dtype, then scaled."""
-    x32 = x.astype(jnp.float32)
-    normed = x32 * jax.lax.rsqrt(jnp.mean(x32 * x32, axis=-1, keepdims=True) + eps)
-    return weight * normed.astype(x.dtype)
-
-
-def _rope_tables(positions: jax.Array, head_dim: int, theta: float, dtype) -> tuple[jax.Array, jax.Array]:
-    """int [B, T] -> cos, sin [B, T, hd]: angles in float32, both halves repeat the hd/2 frequencies."""
-    inv_freq = 1.0 / (theta ** (jnp.arange(0, head_dim, 2, dtype=jnp.float32) / head_dim))
-    angles = positions.astype(jnp.float32)[..., None] * inv_freq
-    angles = jnp.concatenate([angles, angles], axis=-1)
-    return jnp.cos(angles).astype(dtype), jnp.sin(angles).astype(dtype)
-
-
-def _rope(x: jax.Array, cos: jax.Array, sin: jax.Array) -> jax.Array:
-    """x [B, T, heads, hd] rotated by cos/sin [B, T, hd] (pairs are (i, i + hd/2))."""
-    half = x.shape[-1] // 2
-    rotated = jnp.concatenate([-x[..., half:], x[..., :half]], axis=-1)
-    return x * cos[:, :, None, :] + rotated * sin[:, :, None, :]
-
-
-def _attention(q: jax.Array, k: jax.Array, v: jax.Array, allowed: jax.Array, impl: str = "xla") -> jax.Array:
-    """Grouped-query attention.
-
-    Args: q [B, T, H, hd]; k, v [B, S, Kv, hd]; allowed bool [B, T, S]; impl as `Qwen2Config.attn_impl`.
-    Returns: [B, T, H*hd]. ``"xla"``: scores and softmax in float32; a row with nothing allowed averages
-    the values. ``"cudnn"``: the fused kernel, the mask applied as a large negative bias; a single query
-    (one-token decoding, scores of only [H, S]) keeps the einsum path.
-    """
-    b, t, h, hd = q.shape
-    if impl == "cudnn" and t > 1:
-        # the mask spelled out per head: a [B, 1, T, S] mask is reshaped to [B, H, T, S] inside the kernel's
-        # wrapper, which fails once vmap adds a batch axis in front (the vmapped policy step)
-        mask = jnp.broadcast_to(allowed[:, None], (b, h, t, k.shape[1]))
-        out = jax.nn.dot_product_attention(q, k, v, mask=mask, scale=hd**-0.5, implementation="cudnn")
-        return out.reshape(b, t, h * hd)
-    kv = k.shape[2]
-    q = q.reshape(b, t, kv, h // kv, hd)
-    scores = jnp.einsum("btkgd,bskd->bkgts", q, k, preferred_element_type=jnp.float32) * (hd**-0.5)
-    scores = jnp.where(allowed[:, None, None], scores, _NEG)
-    probs = jax.nn.softmax(scores, axis=-1).astype(v.dtype)
-    return jnp.einsum("bkgts,bskd->btkgd", probs, v).reshape(b, t, h * hd)
-
-
-def _layer(config: Qwen2Config, p: dict, h: jax.Array, rope, allowed: jax.Array, kv):
-    """One decoder layer on h [B, T, D].
-
-    ``kv`` is None (attend within the chunk) or ``(k_all, v_all, layer, start)``: the cache buffers
-    [L, B, M, Kv, hd], this layer's index and the first slot to write. Returns (h, None or (k_all, v_all)).
-    """
-    b, t, _ = h.shape
-    eps, hd = config.rms_norm_eps, config.head_dim
-    x = _rms_norm(h, p["attn_norm"], eps)
-    qkv = x @ p["qkv_kernel"] + p["qkv_bias"]
-    nq, nkv = config.q_dim, config.kv_dim
-    q = qkv[..., :nq].reshape(b, t, config.num_attention_heads, hd)
-    k = qkv[..., nq : nq + nkv].reshape(b, t, config.num_key_value_heads, hd)
-    v = qkv[..., nq + nkv :].reshape(b, t, config.num_key_value_heads, hd)
-    q, k = _rope(q, *rope), _rope(k, *rope)
-    if kv is not None:
-        k_all, v_all, layer, start = kv
-        at = (layer, 0, start, 0, 0)
-        k_all = jax.lax.dynamic_update_slice(k_all, k[None].astype(k_all.dtype), at)
-        v_all = jax.lax.dynamic_update_slice(v_all, v[None].astype(v_all.dtype), at)
-        k = jax.lax.dynamic_index_in_dim(k_all, layer, 0, keepdims=False).astype(h.dtype)
-        v = jax.lax.dynamic_index_in_dim(v_all, layer, 0, keepdims=False).astype(h.dtype)
-        kv = (k_all, v_all)
-    h = h + _attention(q, k, v, allowed, config.attn_impl) @ p["o_kernel"]
-    x = _rms_norm(h, p["mlp_norm"], eps)
-    gate, up = jnp.split(x @ p["gate_up_kernel"], 2, axis=-1)
-    h = h + (jax.nn.silu(gate) * up) @ p["down_kernel"]
-    return h, kv
-
-
-def _run_layers(config: Qwen2Config, stacked: dict, h: jax.Array, rope, allowed: jax.Array, cache_kv):
-    """Scan `_layer` over the stacked parameters. ``cache_kv``: None or (k_all, v_all, start)."""
-
-    def cast(p):
-        return jax.tree.map(lambda a: a.astype(h.dtype), p)
-
-    def maybe_remat(body):
-        return jax.checkpoint(body, prevent_cse=False) if config.remat else body
-
-    if cache_kv is None:
-
-        def body(h, p):
-            return _layer(config, cast(p), h, rope, allowed, None)[0], None
-
-        h, _ = jax.lax.scan(maybe_remat(body), h, stacked, unroll=config.scan_unroll)
-        return h, None
-
-    k_all, v_all, start = cache_kv
-
-    def cached_body(carry, xs):
-        h, k_all, v_all = carry
-        p, layer = xs
-        h, (k_all, v_all) = _layer(config, cast(p), h, rope, allowed, (k_all, v_all, layer, start))
-        return (h, k_all, v_all), None
-
-    layers = jnp.arange(config.num_hidden_layers, dtype=jnp.int32)
-    (h, k_all, v_all), _ = jax.lax.scan(
-        maybe_remat(cached_body), (h, k_all, v_all), (stacked, layers), unroll=config.scan_unroll
-    )
-    return h, (k_all, v_all)
 
 
 def _token_mask(attention_mask, batch: int, length: int) -> jax.Array:
@@ -602,23 +294,23 @@ class Qwen2(nnx.Module):
             raise ValueError(f"positions: expected shape {(b, t)} ([B, T] ints), got {np.shape(positions)}")
         positions = jnp.asarray(positions, jnp.int32)
         h = inputs_embeds.astype(cfg.dtype)
-        rope = _rope_tables(positions, cfg.head_dim, cfg.rope_theta, cfg.dtype)
+        rope = rope_tables(positions, cfg.head_dim, cfg.rope_theta, cfg.dtype)
         stacked = self.layers.arrays()
         if cache is None:
             causal = jnp.tril(jnp.ones((t, t), bool))
-            h, _ = _run_layers(cfg, stacked, h, rope, mask[:, None, :] & causal, None)
+            h, _ = run_layers(cfg, stacked, h, rope, mask[:, None, :] & causal, None)
             new_cache = None
         else:
             start = cache.length
             valid = jax.lax.dynamic_update_slice(cache.valid, mask, (0, start))
             query_slot = start + jnp.arange(t)
             causal = jnp.arange(cache.max_len)[None, :] <= query_slot[:, None]
-            h, (k, v) = _run_layers(
+            h, (k, v) = run_layers(
                 cfg, stacked, h, rope, valid[:, None, :] & causal, (cache.k, cache.v, start)
             )
             last = jnp.max(jnp.where(mask, positions + 1, 0), axis=1)
             new_cache = KVCache(k=k, v=v, valid=valid, length=start + t, next_pos=jnp.maximum(offset, last))
-        h = _rms_norm(h, self.norm[...].astype(cfg.dtype), cfg.rms_norm_eps)
+        h = rms_norm(h, self.norm[...].astype(cfg.dtype), cfg.rms_norm_eps)
         return h, new_cache
 
     def forward(
