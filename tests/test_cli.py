@@ -27,6 +27,7 @@ BAD = [
     (["train", "--workdir", "w", "--set", "train.lr=1e999"], "train.lr"),
     (["train", "--workdir", "w", "--set", "model.nope=1"], "nope"),
     (["gen-data", "--out", "d", "--config", "huge"], "config"),
+    (["train", "--workdir", "w", "--data", "."], "--data"),
     (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--set", "model.hfov=1.0"], "model.hfov"),
     (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--config", "tiny"], "--config"),
     (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--views", "4"], "--views"),

@@ -196,8 +196,13 @@ def _train(args: argparse.Namespace) -> int:
         state = fit_online(cfg, args.workdir, time_budget_s=args.time_budget)
         print(f"trained {cfg.name} online to step {int(state.step)} of {cfg.train.steps} in {args.workdir}")
         return 0
+    try:
+        dataset = Dataset(args.data)
+    except (OSError, ValueError) as e:
+        detail = str(e).split(": ", 1)[-1]  # the reader names its own argument; the user typed --data
+        raise UsageError(f"--data: {detail} (expected a folder written by gen-data)") from e
     mesh = _mesh(args)
-    state = fit(cfg, Dataset(args.data), args.workdir, mesh=mesh)
+    state = fit(cfg, dataset, args.workdir, mesh=mesh)
     print(f"trained {cfg.name} to step {int(state.step)}; parameters in {args.workdir}/params")
     return 0
 

@@ -21,6 +21,7 @@ restores the newest checkpoint (one per round) and re-simulates the buffer's rou
 from __future__ import annotations
 
 import functools
+import json
 import logging
 import math
 import time
@@ -267,8 +268,8 @@ def fit_online(
     from trackvla_jax.train.checkpoint import Checkpointer
     from trackvla_jax.train.export import export_params
     from trackvla_jax.train.logs import MetricsLogger
-    from trackvla_jax.train.loop import check_resume_config, config_json
-    from trackvla_jax.train.step import FiniteWatch, init_train_state
+    from trackvla_jax.train.loop import config_json
+    from trackvla_jax.train.step import FiniteWatch
 
     t_call = time.perf_counter()
     workdir = Path(workdir)
@@ -276,24 +277,16 @@ def fit_online(
     round_dir.mkdir(parents=True, exist_ok=True)
     d, t = cfg.dagger, cfg.train
     meta = {"config": config_json(cfg)}
-    state = init_train_state(cfg)
     ckpt = Checkpointer(workdir / "checkpoints", save_every=1, max_to_keep=t.keep_checkpoints)
-    start = 0
-    if ckpt.latest_step() is not None:
-        state, saved = ckpt.restore(target=state)  # the newest readable one
-        check_resume_config(workdir, saved.get("config"), meta["config"], int(state.step))
-        start = int(saved["round"]) + 1
-        log.info("resumed after round %d (step %d) in %s", start - 1, int(state.step), workdir)
-    (workdir / "config.json").write_text(__import__("json").dumps(meta["config"], indent=1))
+    state, start = _resume(cfg, workdir, ckpt, meta)
+    (workdir / "config.json").write_text(json.dumps(meta["config"], indent=1))
     per_round = math.ceil(t.steps / d.rounds)
     end = d.rounds if stop_at_round is None else min(stop_at_round, d.rounds)
     buffer = init_buffer(cfg)
     for r in range(max(0, start - d.buffer_rounds), start):  # the buffer as it was after round start - 1
         rows, _, _ = _round_rows(cfg, state.params, round_dir, r)
         buffer = insert(cfg, buffer, rows, r)
-    train = online_step(cfg)
     watch = FiniteWatch()
-    key = jax.random.PRNGKey(t.seed)
     round_s, done_round = [], start - 1
     with MetricsLogger(workdir / "logs") as logger:
         for r in range(start, end):
@@ -311,31 +304,14 @@ def fit_online(
                 t_collect, 100 * sr, 100 * tr,
             )  # fmt: skip
             steps = range(r * per_round, min((r + 1) * per_round, t.steps))
-            bar = None
-            if progress and len(steps):
-                from tqdm.auto import tqdm
-
-                bar = tqdm(total=len(steps), desc=f"round {r + 1}/{d.rounds}", unit="step", leave=False)
             t1 = time.perf_counter()
-            for s in steps:
-                state, m = train(state, buffer, jax.random.fold_in(key, s))
-                m = watch.add(s + 1, m)
-                if (s + 1) % t.log_every == 0 or s + 1 == steps[-1] + 1:
-                    watch.check(ckpt)
-                    values = {k: float(v) for k, v in m.items()}
-                    logger.scalars(s + 1, values)
-                    if bar is not None:
-                        bar.set_postfix(loss=f"{values['loss/total']:.3f}")
-                if bar is not None:
-                    bar.update(1)
-            if bar is not None:
-                bar.close()
-            t_train = time.perf_counter() - t1
+            state = _train_round(cfg, state, buffer, steps, (watch, ckpt, logger), progress, f"round {r + 1}")
             logger.scalars(
                 int(state.step),
                 {
                     "dagger/beta": d.beta(r), "dagger/collect_sr": sr, "dagger/collect_tr": tr,
-                    "perf/collect_s": t_collect, "perf/train_steps_per_s": len(steps) / max(t_train, 1e-9),
+                    "perf/collect_s": t_collect,
+                    "perf/train_steps_per_s": len(steps) / max(time.perf_counter() - t1, 1e-9),
                 },
             )  # fmt: skip
             ckpt.save(int(state.step), state, {**meta, "round": r})
@@ -344,4 +320,45 @@ def fit_online(
     ckpt.close()
     if done_round == d.rounds - 1:
         export_params(workdir / "params", state.params, meta, overwrite=True)
+    return state
+
+
+def _resume(cfg: RunConfig, workdir: Path, ckpt, meta: dict):
+    """(train state, first round to run): fresh, or the newest readable round checkpoint of ``workdir``."""
+    from trackvla_jax.train.loop import check_resume_config
+    from trackvla_jax.train.step import init_train_state
+
+    state = init_train_state(cfg)
+    if ckpt.latest_step() is None:
+        return state, 0
+    state, saved = ckpt.restore(target=state)  # the newest readable one
+    check_resume_config(workdir, saved.get("config"), meta["config"], int(state.step))
+    log.info("resumed after round %d (step %d) in %s", int(saved["round"]), int(state.step), workdir)
+    return state, int(saved["round"]) + 1
+
+
+def _train_round(cfg: RunConfig, state, buffer: Buffer, steps: range, sinks, progress: bool, label: str):
+    """``state`` after the updates ``steps`` (global indices), each on a batch drawn from ``buffer``;
+    ``sinks`` = (FiniteWatch, Checkpointer, MetricsLogger) get the flags, the divergence check and the
+    logged metrics (every ``train.log_every`` and at the round's end)."""
+    watch, ckpt, logger = sinks
+    train, key, every = online_step(cfg), jax.random.PRNGKey(cfg.train.seed), cfg.train.log_every
+    bar = None
+    if progress and len(steps):
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(steps), desc=f"{label}/{cfg.dagger.rounds}", unit="step", leave=False)
+    for s in steps:
+        state, m = train(state, buffer, jax.random.fold_in(key, s))
+        m = watch.add(s + 1, m)
+        if (s + 1) % every == 0 or s + 1 == steps[-1] + 1:
+            watch.check(ckpt)
+            values = {k: float(v) for k, v in m.items()}
+            logger.scalars(s + 1, values)
+            if bar is not None:
+                bar.set_postfix(loss=f"{values['loss/total']:.3f}")
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
     return state
