@@ -106,5 +106,5 @@ def test_cli_train_without_data_trains_online(tmp_path, capsys):
             "evaluating trackvla (tiny) on STT: 1 episodes, 1 worlds, 1 view(s) at 64 px"
             in capsys.readouterr().out
         )
-    with pytest.raises(SystemExit, match="trained with 'tiny', not 'small'"):
-        main(["eval", "--policy", "trackvla", "--checkpoint", str(tmp_path), "--config", "small"])
+    assert main(["eval", "--policy", "trackvla", "--checkpoint", str(tmp_path), "--config", "small"]) == 2
+    assert "trained with 'tiny', not 'small'" in capsys.readouterr().err

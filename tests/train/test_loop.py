@@ -71,7 +71,7 @@ def test_killed_and_resumed_run_equals_uninterrupted(dataset, tmp_path):
     # a finished run is a no-op when resumed; a different config refuses the workdir
     again = fit(CFG, dataset, tmp_path / "straight", progress=False)
     assert int(again.step) == 4
-    other = get_config("tiny", ("model.history=2", "train.steps=4", "train.lr=0.5"))
+    other = override(CFG, "train.lr=0.5")
     with pytest.raises(ValueError, match=r"different config \(train\.lr: 0\.001 -> 0\.5\)"):
         fit(other, dataset, tmp_path / "straight", progress=False)
 
