@@ -72,7 +72,7 @@ def test_killed_and_resumed_run_equals_uninterrupted(dataset, tmp_path):
     again = fit(CFG, dataset, tmp_path / "straight", progress=False)
     assert int(again.step) == 4
     other = override(CFG, "train.lr=0.5")
-    with pytest.raises(ValueError, match=r"different config \(train\.lr: 0\.001 -> 0\.5\)"):
+    with pytest.raises(ValueError, match=rf"different config \(train\.lr: {CFG.train.lr} -> 0\.5\)"):
         fit(other, dataset, tmp_path / "straight", progress=False)
 
 
