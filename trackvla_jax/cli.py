@@ -7,6 +7,7 @@ exit with status 2; ``--debug`` (or ``TRACKVLA_DEBUG=1``) shows the traceback in
 from __future__ import annotations
 
 import argparse
+import operator
 import os
 import sys
 
@@ -96,13 +97,14 @@ def _trained_policy(args):
     if args.config is not None and args.config != cfg.name:
         raise UsageError(f"--config: the checkpoint was trained with {cfg.name!r}, not {args.config!r}")
     for item in args.set:
-        key = item.partition("=")[0]
+        key = item.partition("=")[0].strip()
+        changed = override(cfg, item)  # a key the config does not have is named here
         if key.startswith("model."):
             raise UsageError(
                 f"--set {key}: the checkpoint's model is fixed by the config it was trained with "
-                f"({key} = {_field(cfg, key)!r}); only non-model fields may be overridden here"
+                f"({key} = {operator.attrgetter(key)(cfg)!r}); only non-model fields may be overridden here"
             )
-        cfg = override(cfg, item)
+        cfg = changed
     m = cfg.model
     args.views = m.num_views if args.views is None else args.views
     args.image_size = m.image_size if args.image_size is None else args.image_size
@@ -112,12 +114,6 @@ def _trained_policy(args):
         )
     params = load_policy_params(params_dir, cfg)
     return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
-
-
-def _field(cfg, dotted: str):
-    for name in dotted.split("."):
-        cfg = getattr(cfg, name, None)
-    return cfg
 
 
 def _mesh(args):

@@ -201,10 +201,10 @@ class Checkpointer:
     def _where(self, step: int) -> str:
         return f"{self._directory / str(step)}"
 
-    def _read_layout(self, step: int, raw: bool = False) -> Layout:
+    def _read_layout(self, step: int) -> tuple[dict, Layout]:
+        """(the stored layout JSON, its parsed `Layout`) of checkpoint ``step``."""
         stored = self._manager.restore(step, args=ocp.args.Composite(layout=ocp.args.JsonRestore()))["layout"]
-        layout = parse_layout(stored, self._where(step))
-        return stored if raw else layout
+        return stored, parse_layout(stored, self._where(step))
 
     def _is_complete(self, step: int) -> bool:
         """Whether the directory of a step orbax lists holds every item and a readable layout."""
@@ -310,13 +310,16 @@ class Checkpointer:
                     f"step: no complete checkpoint for step {step} in {self._directory} "
                     f"(complete steps: {steps or 'none'})"
                 )
-            return self._restore_step(step, target, fallback=False)
+            try:
+                return self._restore_step(step, target)
+            except _Unreadable as err:
+                raise err.__cause__ from None  # no older step to fall back to: the read error itself
         if not steps:
             raise FileNotFoundError(f"restore: no complete checkpoint in {self._directory}")
         first_error, broken = None, []
         for candidate in reversed(steps):
             try:
-                restored = self._restore_step(candidate, target, fallback=True)
+                restored = self._restore_step(candidate, target)
             except _Unreadable as err:
                 first_error, broken = first_error or err.__cause__, [*broken, candidate]
                 warnings.warn(f"{err}; trying the previous one", RuntimeWarning, stacklevel=2)
@@ -340,25 +343,21 @@ class Checkpointer:
         if steps:
             self._manager.reload()
 
-    def _restore_step(self, step: int, target, fallback: bool) -> tuple[Any, dict]:
-        """Checkpoint ``step``; with ``fallback`` a read failure (not a target mismatch) is `_Unreadable`."""
+    def _restore_step(self, step: int, target) -> tuple[Any, dict]:
+        """Checkpoint ``step``; a read failure raises `_Unreadable` from it, a target mismatch ValueError."""
         where = self._where(step)
         try:
-            stored = self._read_layout(step, raw=True)
+            stored, layout = self._read_layout(step)
         except Exception as err:
-            if not fallback:
-                raise
             raise _Unreadable(where, err) from err
-        state_args = restore_args("target", target, parse_layout(stored, where), where)  # a mismatch: raise
+        state_args = restore_args("target", target, layout, where)  # a mismatch is the caller's: raise it
         try:
             restored = self._manager.restore(
                 step, args=ocp.args.Composite(state=state_args, meta=ocp.args.JsonRestore())
             )
             check_digests(restored["state"], stored, where)
         except Exception as err:
-            if not fallback:
-                raise
-            raise _Unreadable(self._where(step), err) from err
+            raise _Unreadable(where, err) from err
         return restored["state"], dict(restored["meta"] or {})
 
     def wait(self) -> None:

@@ -303,7 +303,8 @@ def fit_online(
                 r + 1, d.rounds, "re-simulated" if replayed else "collected", d.worlds, d.beta(r),
                 t_collect, 100 * sr, 100 * tr,
             )  # fmt: skip
-            steps = range(r * per_round, min((r + 1) * per_round, t.steps))
+            # from the state's own step: a resumed run with a grown train.steps catches up in this round
+            steps = range(int(state.step), min((r + 1) * per_round, t.steps))
             t1 = time.perf_counter()
             state = _train_round(cfg, state, buffer, steps, (watch, ckpt, logger), progress, f"round {r + 1}")
             logger.scalars(

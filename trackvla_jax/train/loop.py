@@ -154,9 +154,10 @@ def fit(
             state, metrics = train_step(state, batch_for_step(cfg, dataset, step))
             metrics = watch.add(step + 1, metrics)
             done = step + 1
-            if done % t.log_every == 0 or done == end or ckpt.should_save(done):
+            log_now = done % t.log_every == 0 or done == end
+            if log_now or ckpt.should_save(done):
                 watch.check(ckpt)
-            if done % t.log_every == 0 or done == end:
+            if log_now:
                 values = {k: float(v) for k, v in metrics.items()}
                 values["perf/steps_per_s"] = (done - start) / (time.perf_counter() - t0)
                 logger.scalars(done, values)
