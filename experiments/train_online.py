@@ -149,12 +149,13 @@ def oracle(horizon: int):
 
 def evaluate_policy(
     cfg, workdir: Path | None, episodes: int, worlds: int, splits, out_dir: Path, horizons=(1,),
-    oracles=False, oracle_reasoning=False, tag=None,
+    oracles=False, oracle_reasoning=False, tag=None, reference=True,
 ) -> dict:  # fmt: skip
     """The trained policy of ``workdir`` (None: the reference rows only) beside the expert and the colour
     servo on each split's bank; with ``oracles`` also the expert's plan through the waypoint controller,
     with ``oracle_reasoning`` also the trained policy acting on the true Polar-CoT token (perception
-    vs action). ``tag`` names the output file (default: the config's name)."""
+    vs action). ``tag`` names the output file (default: the config's name); ``reference=False`` leaves out
+    the expert and colour-servo rows (a bank's are the same for every run)."""
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, metrics, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
@@ -188,7 +189,8 @@ def evaluate_policy(
                 agent.sim_policy(params, cfg.model, f"{cfg.name}_h{h}_true_token", h, oracle_reasoning=True)
                 for h in horizons
             ]
-        pols += [policies.expert(), policies.color_servo()]
+        if reference or params is None:
+            pols += [policies.expert(), policies.color_servo()]
         if oracles:
             pols += [oracle(h)(env) for h in horizons]
         for pol in pols:
@@ -241,6 +243,9 @@ def main(argv=None) -> int:
         help="steptime: overrides of one variant, comma-separated (repeat; the first is the baseline)",
     )
     p.add_argument("--reference-only", action="store_true", help="eval: no trained policy, reference rows")
+    p.add_argument(
+        "--no-reference", action="store_true", help="eval: leave out the expert and colour-servo rows"
+    )
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     for noisy in ("absl", "jax._src.xla_bridge"):
@@ -255,6 +260,7 @@ def main(argv=None) -> int:
             evaluate_policy(
                 cfg, None if args.reference_only else Path(args.workdir), args.episodes, args.worlds,
                 args.splits, out, args.horizons, args.oracles, args.oracle_reasoning, args.tag,
+                not args.no_reference,
             )  # fmt: skip
         elif mode == "steptime":
             steptime(cfg, [[x for x in v.split(",") if x] for v in (args.variant or [""])], out)
