@@ -6,6 +6,8 @@ run on concrete arrays; on tracers they are skipped and the caller documents wha
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Sequence
 
 import jax
@@ -56,3 +58,25 @@ def check_positive_int(name: str, value, *, minimum: int = 1) -> int:
     if value < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {value}")
     return int(value)
+
+
+_FIELD_TYPES = {"int": (int, np.integer), "float": (int, float, np.integer, np.floating), "bool": (bool,)}
+
+
+def check_field_types(cfg) -> None:
+    """Every ``int``/``float``/``bool``/``str`` field of the dataclass ``cfg`` holds that type (a
+    ``config.json`` value of the wrong type is named here, not met later as a formatting error); sizes
+    (int fields) are >= 1 except ``num_register_tokens`` (checked by its config)."""
+    for f in dataclasses.fields(cfg):
+        value, kind = getattr(cfg, f.name), str(f.type)
+        name = f"{type(cfg).__name__}.{f.name}"
+        if kind == "str" and not isinstance(value, str):
+            raise TypeError(f"{name}: expected a string, got {value!r}")
+        if kind in _FIELD_TYPES and (
+            not isinstance(value, _FIELD_TYPES[kind]) or (kind != "bool" and isinstance(value, bool))
+        ):
+            raise TypeError(f"{name}: expected {'an' if kind == 'int' else 'a'} {kind}, got {value!r}")
+        if kind == "int" and f.name != "num_register_tokens" and value < 1:
+            raise ValueError(f"{name}: expected an int >= 1, got {value}")
+        if kind == "float" and not math.isfinite(value):
+            raise ValueError(f"{name}: expected a finite number, got {value}")

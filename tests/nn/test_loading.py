@@ -185,3 +185,16 @@ def test_fused_rule_joins_its_parts_and_names_them_in_errors(tmp_path):
     with pytest.raises(KeyMismatchError) as err:
         load_into(nnx.eval_shape(Fused), SafetensorsFolder(tmp_path), FUSED)
     assert err.value.missing == ["l.0.k"] and err.value.unexpected == []
+
+
+def test_integer_tensor_for_a_float_weight_is_refused_not_cast(tmp_path):
+    t = tensors(np.random.default_rng(4))
+    t["proj.bias"] = np.arange(5, dtype=np.int32)
+    t["layers.1.w"] = np.ones((5, 3), np.bool_)
+    write_safetensors(tmp_path / "model.safetensors", t)
+    with pytest.raises(KeyMismatchError) as err:
+        load_into(Tiny(nnx.Rngs(0)), SafetensorsFolder(tmp_path), RULES)
+    bad = err.value.misshaped
+    assert len(bad) == 2, bad
+    assert any("proj.bias: dtype int32, expected a floating-point tensor" in m for m in bad)
+    assert any("layers.1.w: dtype bool" in m and "for stack" in m for m in bad)

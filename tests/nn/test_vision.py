@@ -490,3 +490,27 @@ def test_configs_from_hf_dict(siglip_saved):
         siglip.SiglipVisionConfig(hidden_act="nope")
     with pytest.raises(ValueError, match="attn_impl"):
         dinov2.Dinov2Config(attn_impl="flash")
+
+
+@pytest.mark.parametrize(
+    ("make", "key", "value", "error", "match"),
+    [
+        (siglip.SiglipVisionConfig.from_hf_dict, "hidden_size", "big", TypeError,
+         r"SiglipVisionConfig.hidden_size: expected an int, got 'big'"),
+        (siglip.SiglipVisionConfig.from_hf_dict, "layer_norm_eps", "tiny", TypeError,
+         r"SiglipVisionConfig.layer_norm_eps: expected a float"),
+        (siglip.SiglipVisionConfig.from_hf_dict, "hidden_act", 3, TypeError,
+         r"SiglipVisionConfig.hidden_act: expected a string"),
+        (siglip.SiglipVisionConfig.from_hf_dict, "patch_size", 0, ValueError,
+         r"SiglipVisionConfig.patch_size: expected an int >= 1, got 0"),
+        (dinov2.Dinov2Config.from_hf_dict, "num_hidden_layers", 2.5, TypeError,
+         r"Dinov2Config.num_hidden_layers: expected an int, got 2.5"),
+        (dinov2.Dinov2Config.from_hf_dict, "qkv_bias", "yes", TypeError,
+         r"Dinov2Config.qkv_bias: expected a bool"),
+        (dinov2.Dinov2Config.from_hf_dict, "mlp_ratio", float("nan"), ValueError,
+         r"Dinov2Config.mlp_ratio: expected a finite number"),
+    ],
+)  # fmt: skip
+def test_config_values_of_the_wrong_type_are_named(make, key, value, error, match):
+    with pytest.raises(error, match=match):
+        make({key: value})

@@ -160,3 +160,17 @@ def test_read_jsonl_tolerates_only_a_truncated_last_line(tmp_path):
         read_jsonl(path)
     with pytest.raises(FileNotFoundError, match="no metrics file"):
         read_jsonl(tmp_path / "absent.jsonl")
+
+
+def test_purge_step_drops_what_a_resumed_run_logs_again(tmp_path):
+    with MetricsLogger(tmp_path) as first:
+        for step in (1, 2, 3, 4):
+            first.scalars(step, {"a": float(step)})
+    with MetricsLogger(tmp_path, purge_step=3) as second:  # resumed from the checkpoint at step 2
+        second.scalars(3, {"a": 30.0})
+    assert [(r["step"], r["values"]["a"]) for r in read_jsonl(tmp_path)] == [(1, 1.0), (2, 2.0), (3, 30.0)]
+    events = read_events(second.event_path)
+    # TensorBoard hides the earlier file's events at step >= 3 on this session-start event
+    assert [(e.step, e.session_log.status) for e in events if e.HasField("session_log")] == [(3, 1)]
+    assert [e.step for e in events if e.HasField("summary")] == [3]
+    assert not list(tmp_path.glob(".metrics.jsonl.*"))  # the rewrite left no temporary file

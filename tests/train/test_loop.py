@@ -58,6 +58,10 @@ def test_killed_and_resumed_run_equals_uninterrupted(dataset, tmp_path):
         rows[0]["values"]
     )
     assert list((tmp_path / "straight" / "logs").glob("events.out.tfevents.*"))
+    # the resumed run forgot what it logged past its checkpoint (step 3) and logged it again, once
+    again_rows = read_jsonl(tmp_path / "resumed" / "logs")
+    assert [r["step"] for r in again_rows] == [1, 2, 3, 4]
+    assert [r["values"]["loss/total"] for r in again_rows] == [r["values"]["loss/total"] for r in rows]
 
     # the params-only export restores onto the model and drives the policy
     params = load_policy_params(tmp_path / "straight", CFG)

@@ -253,7 +253,8 @@ def load_into(
       ignore: regular expressions of checkpoint keys that are expected and skipped (buffers such as
         ``rotary_emb.inv_freq`` or ``position_ids``).
     Raises:
-      KeyMismatchError listing all missing, unexpected and mis-shaped keys (nothing is loaded then).
+      KeyMismatchError listing all missing, unexpected and mis-shaped keys, and integer or boolean tensors
+      where a floating-point parameter belongs (nothing is loaded then).
     """
     rules = list(rules)
     params = _flat_params(module)
@@ -280,6 +281,12 @@ def load_into(
                 consumed.update(k for k in keys if k in reader)  # expected, only their sibling is missing
                 continue
             specs = [jax.ShapeDtypeStruct(reader.shape(k), reader.dtype(k)) for k in keys]
+            if jnp.issubdtype(params[rule.target].get_value().dtype, jnp.inexact):
+                misshaped.extend(  # an integer or boolean tensor is not a weight: never cast it silently
+                    f"{k}: dtype {sp.dtype}, expected a floating-point tensor for {rule.target}"
+                    for k, sp in zip(keys, specs, strict=True)
+                    if not jnp.issubdtype(sp.dtype, jnp.inexact)
+                )
             try:
                 got = tuple(jax.eval_shape(lambda *xs, r=rule: r.join(xs), *specs).shape)
             except (TypeError, ValueError) as e:  # parts that cannot be joined

@@ -11,12 +11,8 @@ Conventions used throughout:
 Numerics: LayerNorm statistics and the attention softmax are computed in float32 whatever the parameter
 dtype; matmuls run in the parameter dtype.
 
-The bicubic resampling used to resize position-embedding grids reproduces
-``torch.nn.functional.interpolate(mode="bicubic", align_corners=False)``, both the plain kernel
-(``antialias=False``: cubic convolution with ``A = -0.75``, clamped border indices) and the antialiased
-kernel (``antialias=True``: ``A = -0.5``, support widened by the scale when shrinking, weights
-renormalised at the borders). It is written as two static ``[out, in]`` weight matrices built in numpy and
-applied with two einsums, so the resize is a pure function of the grid that traces into any jit.
+The bicubic resize of position-embedding grids reproduces torch's ``interpolate(mode="bicubic")`` with and
+without ``antialias`` as two static ``[out, in]`` weight matrices applied by einsum (pure, traceable).
 """
 
 from __future__ import annotations
@@ -28,6 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
+
+from trackvla_jax._checks import check_field_types
 
 __all__ = [
     "ACTIVATIONS",
@@ -430,6 +428,7 @@ class PatchGridConfig:
     """Checks and derived sizes shared by the ViT configs (mixed into their frozen dataclasses)."""
 
     def _check_vit(self) -> None:
+        check_field_types(self)
         if self.hidden_size % self.num_attention_heads:
             heads, dim = self.num_attention_heads, self.hidden_size
             raise ValueError(f"num_attention_heads: {heads} does not divide hidden_size {dim}")

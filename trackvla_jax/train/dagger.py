@@ -288,7 +288,8 @@ def fit_online(
         buffer = insert(cfg, buffer, rows, r)
     watch = FiniteWatch()
     round_s, done_round = [], start - 1
-    with MetricsLogger(workdir / "logs") as logger:
+    resumed = int(state.step) + 1 if start else None
+    with MetricsLogger(workdir / "logs", purge_step=resumed) as logger:
         for r in range(start, end):
             t0 = time.perf_counter()
             if time_budget_s is not None and t0 - t_call + min(round_s, default=0.0) > time_budget_s:

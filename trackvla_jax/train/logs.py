@@ -3,7 +3,9 @@
 `MetricsLogger` appends scalar summaries to ``<logdir>/events.out.tfevents.<unix time>.<host>.<suffix>``,
 which TensorBoard reads, and the same numbers to ``<logdir>/metrics.jsonl`` for plain scripts
 (`read_jsonl`). Each `MetricsLogger.scalars` call is one event: one ``Summary`` holding every tag at that
-step.
+step. A run resumed from a checkpoint opens its logger with ``purge_step`` (the checkpoint's step + 1): the
+records of steps it will log again are dropped from the jsonl and, by a TensorBoard session-start event,
+hidden from TensorBoard, so each step appears once.
 """
 
 from __future__ import annotations
@@ -20,8 +22,10 @@ from pathlib import Path
 
 import numpy as np
 from tensorboardX.event_file_writer import EventsWriter
-from tensorboardX.proto.event_pb2 import Event
+from tensorboardX.proto.event_pb2 import Event, SessionLog
 from tensorboardX.proto.summary_pb2 import Summary
+
+from trackvla_jax.train.atomic import atomic_write
 
 __all__ = ["MetricsLogger", "read_jsonl"]
 
@@ -49,13 +53,14 @@ class MetricsLogger:
     Each `scalars` call becomes one event record (all its tags at one step) and one JSON line
     ``{"step": int, "wall_time": float, "values": {tag: float}}``; both files are flushed after every call,
     so a crashed run keeps everything logged before the crash. A new event file is started per logger,
-    while ``metrics.jsonl`` is appended to, so a resumed run continues the same jsonl. NaN and infinities
+    while ``metrics.jsonl`` is appended to, so a resumed run continues the same jsonl (``purge_step``: the
+    module docstring). NaN and infinities
     are written as they are (TensorBoard shows them; the jsonl uses Python's ``NaN``/``Infinity`` tokens),
     counted in `nonfinite_count`, and warned about once per logger. TensorBoard stores values as float32;
     the jsonl keeps full float64 precision.
     """
 
-    def __init__(self, logdir):
+    def __init__(self, logdir, *, purge_step: int | None = None):
         if not isinstance(logdir, str | os.PathLike):
             raise TypeError(f"logdir: expected a str or os.PathLike path, got {type(logdir).__name__}")
         if not os.fspath(logdir):
@@ -70,9 +75,22 @@ class MetricsLogger:
         self._writer.flush()
         (self._event_path,) = self._logdir.glob(f"events.out.tfevents.*{suffix}")
         self._jsonl_path = self._logdir / JSONL_NAME
+        if purge_step is not None:
+            self._purge(operator.index(purge_step))
         self._jsonl = open(self._jsonl_path, "a", encoding="utf-8")
         self._nonfinite = 0
         self._closed = False
+
+    def _purge(self, step: int) -> None:
+        """Forget the records at ``step`` and later (they are about to be logged again)."""
+        start = SessionLog(status=SessionLog.START)
+        self._writer.write_event(Event(wall_time=time.time(), step=step, session_log=start))
+        self._writer.flush()
+        if not self._jsonl_path.is_file():
+            return
+        keep = [r for r in read_jsonl(self._jsonl_path) if r.get("step", -1) < step]
+        text = "".join(json.dumps(r) + "\n" for r in keep)
+        atomic_write(self._jsonl_path, lambda f: f.write(text.encode()))
 
     @property
     def logdir(self) -> Path:

@@ -149,7 +149,7 @@ def fit(
         bar = tqdm(total=end - start, desc=f"train {cfg.name}", unit="step")
     t0 = time.perf_counter()
     watch = step_lib.FiniteWatch()
-    with MetricsLogger(workdir / "logs") as logger:
+    with MetricsLogger(workdir / "logs", purge_step=start + 1 if start else None) as logger:
         for step in range(start, end):
             state, metrics = train_step(state, batch_for_step(cfg, dataset, step))
             metrics = watch.add(step + 1, metrics)
