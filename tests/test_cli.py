@@ -31,12 +31,25 @@ BAD = [
     (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--set", "model.hfov=1.0"], "model.hfov"),
     (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--config", "tiny"], "--config"),
     (["eval", "--policy", "trackvla", "--checkpoint", CHECKPOINT, "--views", "4"], "--views"),
+    (["train", "--workdir", "w", "--set", "train.b2=1.5"], "train.b2"),
+    (["train", "--workdir", "w", "--set", "train.b1=5"], "train.b1"),
+    (["train", "--workdir", "w", "--set", "train.clip_norm=-1"], "train.clip_norm"),
+    (["train", "--workdir", "w", "--set", "train.batch_size=0"], "train.batch_size"),
+    (["train", "--workdir", "w", "--set", "train.steps"], "train.steps"),
+    (["train", "--workdir", "a_file/w"], "--workdir"),
+    (["gen-data", "--out", "a_file"], "--out"),
+    (["eval", "--out", "a_file/summary.json"], "--out"),
+    (["demo", "--results", "a_file/r"], "--results"),
+    (["eval", "--split", "XX"], "--split"),
+    (["eval", "--seed", "abc"], "--seed"),
+    (["eval", "--image-size", "0"], "--image-size"),
 ]
 
 
 @pytest.mark.parametrize(("argv", "named"), BAD)
 def test_expected_errors_are_one_line(argv, named, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
+    (tmp_path / "a_file").write_text("not a folder")
     monkeypatch.delenv("TRACKVLA_DEBUG", raising=False)
     try:
         code = cli.main(argv)

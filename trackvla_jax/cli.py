@@ -50,6 +50,20 @@ def _out_file(text: str) -> str:
     return text
 
 
+def _out_dir(text: str) -> str:
+    """A folder the command writes into, created now (a path through a file is refused before any work)."""
+    from pathlib import Path
+
+    path = Path(text)
+    if path.exists() and not path.is_dir():
+        raise argparse.ArgumentTypeError(f"expected a folder, got the file {text!r}")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise argparse.ArgumentTypeError(f"cannot create the folder {text!r} ({e.strerror})") from None
+    return text
+
+
 def _example(args: argparse.Namespace) -> int:
     from trackvla_jax.examples import functional_pieces
 
@@ -308,8 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="the main job: generate data, train tiny, evaluate on STT, write results/demo.md"
     )
     _add_config_args(de)
-    de.add_argument("--workdir", default="runs/demo", help="data and checkpoints (resumable)")
-    de.add_argument("--results", default="results", help="where demo.md/json and the video go")
+    de.add_argument("--workdir", type=_out_dir, default="runs/demo", help="data and checkpoints (resumable)")
+    de.add_argument("--results", type=_out_dir, default="results", help="where demo.md/json and the video go")
     de.add_argument("--episodes", type=_positive_int, default=32, help="evaluation episodes per policy")
     de.add_argument("--seed", type=int, default=0, help="data, training and evaluation seed")
     de.add_argument("--no-video", action="store_true", help="skip the episode video")
@@ -317,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     gd = sub.add_parser("gen-data", help="write expert episodes (sharded, resumable) for training")
     _add_config_args(gd)
-    gd.add_argument("--out", required=True, help="the dataset folder (resumable)")
+    gd.add_argument("--out", type=_out_dir, required=True, help="the dataset folder (resumable)")
     gd.set_defaults(func=_gen_data)
 
     tr = sub.add_parser(
@@ -328,7 +342,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument(
         "--data", default=None, help="a gen-data folder (behaviour cloning); omit to train online"
     )
-    tr.add_argument("--workdir", required=True, help="checkpoints, logs and params (resumable)")
+    tr.add_argument(
+        "--workdir", type=_out_dir, required=True, help="checkpoints, logs and params (resumable)"
+    )
     tr.add_argument(
         "--time-budget",
         type=_positive_float,

@@ -429,7 +429,7 @@ def _parse(path: str, text: str, current: Any) -> Any:
 def override(cfg, item: str):
     """``cfg`` with one ``a.b.c=value`` applied (a new frozen dataclass; ``cfg`` is untouched)."""
     if "=" not in item:
-        raise ValueError(f"override: expected key=value, got {item!r}")
+        raise ValueError(f"override {item!r}: expected KEY=VALUE (as in --set train.steps=400)")
     path, text = item.split("=", 1)
     keys = path.strip().split(".")
 
