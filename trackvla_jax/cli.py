@@ -77,15 +77,30 @@ def _policy(name: str, args=None):
 
 def _trained_policy(args):
     """The trained policy of ``--checkpoint`` with the config it was trained with (``--set`` on top)."""
+    from trackvla_jax import agent
+
+    if not getattr(args, "checkpoint", None):
+        raise UsageError("--policy trackvla needs --checkpoint (a training workdir or its params folder)")
+    cfg, params = _checkpoint(args)
+    m = cfg.model
+    args.views = m.num_views if args.views is None else args.views
+    args.image_size = m.image_size if args.image_size is None else args.image_size
+    if (m.num_views, m.image_size) != (args.views, args.image_size):
+        raise UsageError(
+            f"--views/--image-size: the model expects {m.num_views} view(s) at {m.image_size} px"
+        )
+    return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
+
+
+def _checkpoint(args):
+    """(run config, parameters) of ``--checkpoint``: the config it was trained with, ``--set`` on top
+    (non-model fields only), checked against ``--config`` when given."""
     from pathlib import Path
 
-    from trackvla_jax import agent
     from trackvla_jax.configs import from_json, override
     from trackvla_jax.train.export import load_export_meta
     from trackvla_jax.train.loop import export_dir, load_policy_params
 
-    if not getattr(args, "checkpoint", None):
-        raise UsageError("--policy trackvla needs --checkpoint (a training workdir or its params folder)")
     path = Path(args.checkpoint)
     params_dir = export_dir(path)
     try:
@@ -105,15 +120,7 @@ def _trained_policy(args):
                 f"({key} = {operator.attrgetter(key)(cfg)!r}); only non-model fields may be overridden here"
             )
         cfg = changed
-    m = cfg.model
-    args.views = m.num_views if args.views is None else args.views
-    args.image_size = m.image_size if args.image_size is None else args.image_size
-    if (m.num_views, m.image_size) != (args.views, args.image_size):
-        raise UsageError(
-            f"--views/--image-size: the model expects {m.num_views} view(s) at {m.image_size} px"
-        )
-    params = load_policy_params(params_dir, cfg)
-    return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
+    return cfg, load_policy_params(params_dir, cfg)
 
 
 def _mesh(args):
@@ -258,6 +265,57 @@ def _video(args: argparse.Namespace) -> int:
     return 0
 
 
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port 0..65535, got {text!r}") from None
+    if not 0 <= value < 65536:
+        raise argparse.ArgumentTypeError(f"expected a port 0..65535, got {value}")
+    return value
+
+
+def _batch_sizes(text: str) -> tuple[int, ...]:
+    try:
+        sizes = tuple(sorted({int(x) for x in text.split(",")}))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints >= 1, got {text!r}") from None
+    if not sizes or sizes[0] < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints >= 1, got {text!r}")
+    return sizes
+
+
+def _serve(args: argparse.Namespace) -> int:
+    import logging
+
+    from trackvla_jax import model as model_lib
+    from trackvla_jax.configs import get_config
+    from trackvla_jax.serve.engine import Engine
+    from trackvla_jax.serve.server import PolicyServer, ServerConfig, run_forever
+
+    _setup_logging()
+    log = logging.getLogger("trackvla_jax.serve")
+    if args.api_key is not None and not args.api_key.strip():
+        raise UsageError("--api-key: expected a non-empty key")
+    server_cfg = ServerConfig(host=args.host, port=args.port, api_key=args.api_key)
+    if args.checkpoint:
+        cfg, params = _checkpoint(args)
+    elif args.config is None:
+        raise UsageError(
+            "--config: expected a named config (tiny, scratch64, small, paper-7b) or --checkpoint"
+        )
+    else:
+        cfg = get_config(args.config, args.set)
+        log.warning(
+            "no --checkpoint: serving %s with RANDOM weights (for testing the connection only)", cfg.name
+        )
+        params = model_lib.init_params(cfg.model, 0)
+    engine = Engine(params, cfg.model, slots=args.max_clients, buckets=args.batch_sizes)
+    log.info("compiled batch sizes %s in %.1f s", list(engine.buckets), sum(engine.compile_s.values()))
+    run_forever(PolicyServer(engine, server_cfg, cfg.name))
+    return 0
+
+
 def _add_env_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="STT", choices=["STT", "DT", "AT"], help="MJX-EVT split (default STT)")
     p.add_argument(
@@ -360,6 +418,23 @@ def build_parser() -> argparse.ArgumentParser:
     vi.add_argument("--every", type=_positive_int, default=1, help="draw every k-th step")
     vi.add_argument("--out", type=_out_file, default="episode.mp4", help="the video file (.mp4 or .gif)")
     vi.set_defaults(func=_video)
+
+    se = sub.add_parser("serve", help="serve the policy over a websocket (openpi-compatible msgpack frames)")
+    _add_config_args(se, default=None)
+    se.add_argument(
+        "--checkpoint", default=None, help="a training workdir or its params folder (default: random weights)"
+    )
+    se.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    se.add_argument("--port", type=_port, default=8000, help="port (default 8000; 0 picks a free one)")
+    se.add_argument("--api-key", default=None, help="require the header Authorization: Api-Key KEY")
+    se.add_argument(
+        "--batch-sizes", type=_batch_sizes, default=(1, 2, 4, 8, 16),
+        help="batch buckets compiled at start-up (default 1,2,4,8,16)",
+    )  # fmt: skip
+    se.add_argument(
+        "--max-clients", type=_positive_int, default=64, help="connections served at once (default 64)"
+    )
+    se.set_defaults(func=_serve)
     return parser
 
 
