@@ -38,7 +38,7 @@ def _encode(obj):
     if isinstance(obj, np.ndarray | np.generic) and not _DTYPE.fullmatch(obj.dtype.str):
         raise TypeError(f"value: dtype {obj.dtype} cannot be sent (expected bool, int or float)")
     if isinstance(obj, np.ndarray):
-        arr = np.ascontiguousarray(obj)
+        arr = obj if obj.flags.c_contiguous else obj.copy(order="C")  # (ascontiguousarray makes 0-d 1-d)
         return {ND: True, b"data": arr.tobytes(), b"dtype": arr.dtype.str, b"shape": list(arr.shape)}
     if isinstance(obj, np.generic):
         return {NPG: True, b"data": obj.item(), b"dtype": obj.dtype.str}
@@ -73,7 +73,7 @@ def decode_ndarray(where: str, m) -> np.ndarray:
     want = int(np.prod(shape, dtype=object)) * dtype.itemsize
     if len(data) != want:
         raise WireError(f"{where}.data: shape {tuple(shape)} of {dtype} needs {want} bytes, got {len(data)}")
-    return np.frombuffer(data, dtype).reshape(shape)
+    return np.frombuffer(data, dtype).reshape(tuple(shape))
 
 
 def decode_npgeneric(where: str, m) -> np.generic:
