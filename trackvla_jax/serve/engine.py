@@ -26,7 +26,7 @@ from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import ModelConfig
 from trackvla_jax.tokenizer import WordTokenizer
 
-__all__ = ["DEFAULT_BUCKETS", "Engine", "StepInput"]
+__all__ = ["DEFAULT_BUCKETS", "Engine", "StepInput", "pick_bucket"]
 
 DEFAULT_BUCKETS = (1, 2, 4, 8, 16)
 
@@ -39,6 +39,14 @@ class StepInput:
     images: np.ndarray
     ids: np.ndarray
     start: bool
+
+
+def pick_bucket(buckets: Sequence[int], n: int) -> int:
+    """The smallest of the sorted ``buckets`` holding ``n`` requests."""
+    for b in buckets:
+        if b >= n:
+            return b
+    raise ValueError(f"batch: {n} requests exceed the largest bucket {buckets[-1]}")
 
 
 def _batched_step(cfg: ModelConfig):
@@ -106,18 +114,11 @@ class Engine:
                 f"instruction: expected at most {self.cfg.instruction_len} words, got {n}"
             ) from None
 
-    def bucket(self, n: int) -> int:
-        """The smallest bucket holding ``n`` requests."""
-        for b in self.buckets:
-            if b >= n:
-                return b
-        raise ValueError(f"batch: {n} requests exceed the largest bucket {self.max_batch}")
-
     def step(self, items: Sequence[StepInput]) -> list[dict]:
         """One policy step for each item (distinct slots), as host values: waypoints float32 [M, 3],
         token int, angle / distance / confidence float, valid bool."""
         n = len(items)
-        b, m = self.bucket(n), self.cfg
+        b, m = pick_bucket(self.buckets, n), self.cfg
         slots = np.full((b,), self.slots, np.int32)  # padding lanes use the scratch row
         obs = np.zeros((b, m.num_views, m.image_size, m.image_size, 3), np.uint8)
         ids = np.zeros((b, m.instruction_len), np.int32)

@@ -16,6 +16,7 @@ answering pings, ``GET /healthz`` and other clients. ``api_key`` is checked at t
 from __future__ import annotations
 
 import asyncio
+import collections
 import concurrent.futures
 import dataclasses
 import hmac
@@ -78,6 +79,7 @@ class PolicyServer:
             "max_frame_bytes": config.max_frame_bytes, "batch_buckets": list(engine.buckets),
         }  # fmt: skip
         self.port: int | None = None
+        self.batch_sizes: collections.Counter[int] = collections.Counter()  # batches stepped, by size
         self._free = list(range(engine.slots))
         self._queue: asyncio.Queue[_Pending] | None = None
         self._worker = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="trackvla-infer")
@@ -134,6 +136,7 @@ class PolicyServer:
                         p.future.set_exception(RuntimeError(f"inference: failed ({type(e).__name__}: {e})"))
                 continue
             infer_ms = 1e3 * (time.perf_counter() - t0)
+            self.batch_sizes[len(batch)] += 1
             for p, out in zip(batch, outs):
                 if not p.future.done():
                     p.future.set_result((out, infer_ms, len(batch)))
