@@ -37,6 +37,7 @@ def test_interleaved_clients_match_policy_step_per_client(served):
     Clients 0-3 start a new episode at step 2 (`reset`): their memory restarts, nobody else's does.
     """
     cfg, params, server, port = served
+    assert server.config.api_key == KEY
     barrier, results, errors = threading.Barrier(CLIENTS), {}, []
     before = sum(n * c for n, c in server.batch_sizes.items())
 
