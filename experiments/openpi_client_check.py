@@ -15,13 +15,15 @@ import argparse
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import textwrap
-import time
-import urllib.request
 from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
 
 ROOT = Path(__file__).resolve().parents[1]
 VENV = Path(os.environ.get("TRACKVLA_OPENPI_VENV", ROOT / ".venv-openpi"))
@@ -89,35 +91,15 @@ def run_probe(python: Path, port: int, api_key: str = "", views: int = 1, size: 
     return json.loads(run.stdout.strip().splitlines()[-1])
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def _wait_healthy(port: int, server: subprocess.Popen, timeout: float = 300.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if server.poll() is not None:
-            raise RuntimeError(f"server exited with {server.returncode} before it served")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
-                if r.status == 200:
-                    return
-        except OSError:
-            time.sleep(0.5)
-    raise RuntimeError(f"server not healthy after {timeout:.0f} s")
-
-
 def check(python: Path, config: str = "tiny") -> dict:
     """Start ``trackvla-jax serve`` (random weights) with an API key, probe it, SIGTERM it; the summary."""
-    port, key = _free_port(), "openpi-check"
+    port, key = common.free_port(), "openpi-check"
     cmd = [sys.executable, "-m", "trackvla_jax.cli", "serve", "--config", config, "--port", str(port)]
     cmd += ["--api-key", key, "--batch-sizes", "1"]
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     server = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        _wait_healthy(port, server)
+        common.wait_healthy(port, server)
         summary = run_probe(python, port, key)
         m = summary["metadata"]
         if m["config"] != config:

@@ -34,6 +34,25 @@ BAD = [
 ]
 
 
+SERVE_BAD = [
+    (["serve"], "--config"),
+    (["serve", "--config", "huge"], "config"),
+    (["serve", "--port", "70000"], "--port"),
+    (["serve", "--batch-sizes", "0,4"], "--batch-sizes"),
+    (["serve", "--batch-sizes", "a"], "--batch-sizes"),
+    (["serve", "--max-clients", "0"], "--max-clients"),
+    (["serve", "--config", "tiny", "--api-key", " "], "--api-key"),
+    (["serve", "--checkpoint", "/nonexistent/run"], "--checkpoint"),
+    (["serve", "--checkpoint", CHECKPOINT, "--config", "tiny"], "--config"),
+    (["serve", "--checkpoint", CHECKPOINT, "--set", "model.history=2"], "model.history"),
+]
+
+
+@pytest.mark.parametrize(("argv", "named"), SERVE_BAD, ids=[" ".join(a[1:3]) for a, _ in SERVE_BAD])
+def test_serve_expected_errors_are_one_line(argv, named, capsys, tmp_path, monkeypatch):
+    test_expected_errors_are_one_line(argv, named, capsys, tmp_path, monkeypatch)
+
+
 @pytest.mark.parametrize(("argv", "named"), BAD)
 def test_expected_errors_are_one_line(argv, named, capsys, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
