@@ -157,3 +157,29 @@ def test_a_client_leaving_mid_request_frees_its_slot(served):
     assert len(server._free) == free
     with _client(port) as c:
         assert c.infer(good)["step"] == 1
+
+
+def test_the_loop_answers_while_a_step_runs(served, monkeypatch):
+    """A slow batch (1 s) holds only its own clients: healthz, pings and new connections answer at once."""
+    cfg, _, server, port = served
+    step, started = server.engine.step, threading.Event()
+
+    def slow_step(items):
+        started.set()
+        time.sleep(1.0)
+        return step(items)
+
+    monkeypatch.setattr(server.engine, "step", slow_step)
+    good = {"images": _frames(cfg, 2)[0], "instruction": "follow the man"}
+    with _client(port) as busy, _client(port) as idle:
+        worker = threading.Thread(target=busy.infer, args=(good,))
+        worker.start()
+        assert started.wait(10)
+        t0 = time.perf_counter()
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=10) as r:
+            assert r.status == 200
+        assert idle._ws.ping().wait(5)
+        with _client(port) as fresh:
+            assert fresh.metadata["config"] == "tiny"
+        assert time.perf_counter() - t0 < 0.5
+        worker.join(10)
