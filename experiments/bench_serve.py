@@ -6,9 +6,10 @@ answers come) times every request from send to answer. Beside it, in this proces
 `policy.policy_step` alone at the batch the server pads those clients to; the difference of the medians is
 what the websocket, msgpack, queueing and the carry table cost.
 
-    python experiments/bench_serve.py --out results [--config tiny] [--checkpoint DIR] [--requests 40]
+    python experiments/bench_serve.py --out results [--config tiny] [--checkpoint DIR] [--requests 100]
 
-Writes ``serve_<device>.json`` into ``--out`` and rebuilds ``serve.md`` there from every ``serve_*.json``.
+Writes ``serve_<device>.json`` into ``--out`` and rebuilds ``serve.md`` there from every ``serve_*.json``
+(``--summary-only``: that alone).
 """
 
 from __future__ import annotations
@@ -45,14 +46,15 @@ ROOT = Path(__file__).resolve().parents[1]
 INSTRUCTION = "follow the man in the red shirt"
 
 
-def bare_step_ms(cfg, params, batch: int, iters: int = 20) -> float:
-    """Median ms of the jitted vmapped `policy_step` on ``batch`` robots (outputs left on the device)."""
+def bare_step(cfg, params, batch: int):
+    """A timer of the jitted vmapped `policy_step` on ``batch`` robots (compiled now): median ms when
+    called, outputs left on the device."""
     step = jax.jit(jax.vmap(policy_lib.policy_step, in_axes=(None, 0, 0, 0)))
     carry = jax.vmap(lambda _: policy_lib.init_carry(cfg))(jnp.arange(batch))
     obs = jnp.zeros((batch, cfg.num_views, cfg.image_size, cfg.image_size, 3), jnp.uint8)
     ids = jnp.ones((batch, cfg.instruction_len), jnp.int32)
-    carry, _ = step(params, carry, obs, ids)  # a carry one step in, as a served robot's
-    return 1e3 * common.median_time(step, params, carry, obs, ids, iters=iters)
+    carry, _ = jax.block_until_ready(step(params, carry, obs, ids))  # a carry one step in, as a served one
+    return lambda iters=50: 1e3 * common.median_time(step, params, carry, obs, ids, iters=iters)
 
 
 def drive(port: int, clients: int, requests: int, cfg, warmup: int = 3) -> dict:
@@ -115,9 +117,13 @@ def main(argv=None) -> int:
     ap.add_argument("--config", default="tiny", help="named config served with random weights (default tiny)")
     ap.add_argument("--checkpoint", default=None, help="serve this checkpoint instead (its own config)")
     ap.add_argument("--clients", default="1,4,16", help="concurrent clients per row (default 1,4,16)")
-    ap.add_argument("--requests", type=int, default=40, help="timed requests per client (default 40)")
+    ap.add_argument("--requests", type=int, default=100, help="timed requests per client (default 100)")
     ap.add_argument("--out", type=Path, default=Path("results"), help="where serve_<device>.json goes")
+    ap.add_argument("--summary-only", action="store_true", help="only rebuild serve.md from serve_*.json")
     args = ap.parse_args(argv)
+    if args.summary_only:
+        print(write_summary(args.out).read_text())
+        return 0
     clients = [int(c) for c in args.clients.split(",")]
     args.batch_sizes = DEFAULT_BUCKETS
     if args.checkpoint:  # the config the checkpoint was trained with, as `serve --checkpoint` reads it
@@ -128,8 +134,7 @@ def main(argv=None) -> int:
     kind, tag = common.device_kind()
     print(f"bare policy_step on {kind} ...", flush=True)
     bare = {
-        b: bare_step_ms(cfg.model, params, b)
-        for b in sorted({pick_bucket(DEFAULT_BUCKETS, c) for c in clients})
+        b: bare_step(cfg.model, params, b) for b in sorted({pick_bucket(DEFAULT_BUCKETS, c) for c in clients})
     }
     port, log_path = common.free_port(), Path(f"/tmp/bench_serve_{os.getpid()}.log")
     t0 = time.perf_counter()
@@ -139,10 +144,11 @@ def main(argv=None) -> int:
         startup_s = time.perf_counter() - t0
         rows = []
         for c in clients:
-            row = drive(port, c, args.requests, cfg.model)
-            row["bare_step_ms"] = bare[pick_bucket(DEFAULT_BUCKETS, c)]
-            row["bucket"] = pick_bucket(DEFAULT_BUCKETS, c)
-            row["overhead_p50_ms"] = row["p50_ms"] - row["bare_step_ms"]
+            b = pick_bucket(DEFAULT_BUCKETS, c)
+            bare_ms = bare[b]()  # timed just before the row, the server idle, to share the row's load
+            row = drive(port, c, args.requests, cfg.model) | {"bucket": b, "bare_step_ms": bare_ms}
+            row["overhead_p50_ms"] = row["p50_ms"] - bare_ms
+            row["over_server_infer_p50_ms"] = row["p50_ms"] - row["server_infer_p50_ms"]
             rows.append(row)
             print(json.dumps(row), flush=True)
     finally:
@@ -169,13 +175,16 @@ def write_summary(out: Path) -> Path:
         "",
         "Each row: N concurrent clients (threads, one websocket each, sending the next request as soon as "
         "the answer comes) against `trackvla-jax serve` in another process on the same machine. Latency is "
-        "send to answer at the client; `bare step` is the jitted, vmapped `policy_step` alone in-process at "
-        "the batch bucket the server pads N requests to; `overhead` = p50 - bare step (websocket, msgpack, "
-        "queueing behind the batch in flight, the carry table's gather and scatter, copying out). "
-        "`server infer` is the batch's step as the server times it (the response's `server_timing`).",
+        "send to answer at the client. `bare step` is the jitted, vmapped `policy_step` alone in-process at "
+        "the batch bucket the server pads N requests to, timed just before the row; `p50 - bare` is what "
+        "serving adds (websocket, msgpack, queueing behind the batch in flight, the carry table's gather "
+        "and scatter, copying out). `server infer` is the batch's step as the server times it (the "
+        "response's `server_timing`, measured in the same run as the latency), so `p50 - server infer` is "
+        "the same cost less sensitive to the load of other jobs. With N > 1 a request may wait for the "
+        "batch in flight and run in a smaller one, so the bucket is the largest, not the only, batch.",
     ]
     for r in runs:
-        head = "| clients | bucket | p50 ms | p99 ms | throughput req/s | bare step ms | overhead p50 ms "
+        head = "| clients | bucket | p50 ms | p99 ms | throughput req/s | bare step ms | p50 - bare ms "
         weights = f"checkpoint {r['checkpoint']}" if r["checkpoint"] else "random weights"
         lines += [
             "",
@@ -190,14 +199,14 @@ def write_summary(out: Path) -> Path:
             r["command"],
             "```",
             "",
-            head + "| server infer p50 ms |",
-            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+            head + "| server infer p50 ms | p50 - server infer ms |",
+            "| ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
         ]
         for row in r["rows"]:
             lines.append(
                 f"| {row['clients']} | {row['bucket']} | {row['p50_ms']:.1f} | {row['p99_ms']:.1f} | "
                 f"{row['throughput_rps']:.1f} | {row['bare_step_ms']:.1f} | {row['overhead_p50_ms']:.1f} | "
-                f"{row['server_infer_p50_ms']:.1f} |"
+                f"{row['server_infer_p50_ms']:.1f} | {row['over_server_infer_p50_ms']:.1f} |"
             )
     path = out / "serve.md"
     path.write_text("\n".join(lines) + "\n")

@@ -18,6 +18,7 @@ RESULTS = ROOT / "results"
     [
         ("bench_backbones.py", "backbones.md", ("backbones_*.json", "qwen2_profile_*.json")),
         ("bench_sim.py", "sim.md", ("sim_*.json",)),
+        ("bench_serve.py", "serve.md", ("serve_*.json",)),
     ],
 )
 def test_summary_tables_rebuild_from_their_json(tmp_path, script, table, patterns):
