@@ -11,57 +11,11 @@ import operator
 import os
 import sys
 
+from trackvla_jax import cli_types as ty
+
 
 class UsageError(Exception):
     """A command-line input that cannot work; its message names the flag and what is allowed."""
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {value}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not 0 < value < float("inf"):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
-
-
-def _out_file(text: str) -> str:
-    """An output file path whose folder is created now, before any work (so no result is lost at the end)."""
-    from pathlib import Path
-
-    path = Path(text)
-    if path.is_dir():
-        raise argparse.ArgumentTypeError(f"expected a file path, got the folder {text!r}")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise argparse.ArgumentTypeError(f"cannot create the folder of {text!r} ({e.strerror})") from None
-    return text
-
-
-def _out_dir(text: str) -> str:
-    """A folder the command writes into, created now (a path through a file is refused before any work)."""
-    from pathlib import Path
-
-    path = Path(text)
-    if path.exists() and not path.is_dir():
-        raise argparse.ArgumentTypeError(f"expected a folder, got the file {text!r}")
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise argparse.ArgumentTypeError(f"cannot create the folder {text!r} ({e.strerror})") from None
-    return text
 
 
 def _example(args: argparse.Namespace) -> int:
@@ -279,26 +233,6 @@ def _video(args: argparse.Namespace) -> int:
     return 0
 
 
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port 0..65535, got {text!r}") from None
-    if not 0 <= value < 65536:
-        raise argparse.ArgumentTypeError(f"expected a port 0..65535, got {value}")
-    return value
-
-
-def _batch_sizes(text: str) -> tuple[int, ...]:
-    try:
-        sizes = tuple(sorted({int(x) for x in text.split(",")}))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected comma-separated ints >= 1, got {text!r}") from None
-    if not sizes or sizes[0] < 1:
-        raise argparse.ArgumentTypeError(f"expected comma-separated ints >= 1, got {text!r}")
-    return sizes
-
-
 def _serve(args: argparse.Namespace) -> int:
     import logging
 
@@ -340,7 +274,7 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
         help="cameras: 1 or 4 (default: the model's, else 1)",
     )
     p.add_argument(
-        "--image-size", type=_positive_int, default=None, help="pixels (default: the model's, else 64)"
+        "--image-size", type=ty.positive_int, default=None, help="pixels (default: the model's, else 64)"
     )
     p.add_argument(
         "--protocol",
@@ -380,16 +314,20 @@ def build_parser() -> argparse.ArgumentParser:
         "demo", help="the main job: generate data, train tiny, evaluate on STT, write results/demo.md"
     )
     _add_config_args(de)
-    de.add_argument("--workdir", type=_out_dir, default="runs/demo", help="data and checkpoints (resumable)")
-    de.add_argument("--results", type=_out_dir, default="results", help="where demo.md/json and the video go")
-    de.add_argument("--episodes", type=_positive_int, default=32, help="evaluation episodes per policy")
+    de.add_argument(
+        "--workdir", type=ty.out_dir, default="runs/demo", help="data and checkpoints (resumable)"
+    )
+    de.add_argument(
+        "--results", type=ty.out_dir, default="results", help="where demo.md/json and the video go"
+    )
+    de.add_argument("--episodes", type=ty.positive_int, default=32, help="evaluation episodes per policy")
     de.add_argument("--seed", type=int, default=0, help="data, training and evaluation seed")
     de.add_argument("--no-video", action="store_true", help="skip the episode video")
     de.set_defaults(func=_demo)
 
     gd = sub.add_parser("gen-data", help="write expert episodes (sharded, resumable) for training")
     _add_config_args(gd)
-    gd.add_argument("--out", type=_out_dir, required=True, help="the dataset folder (resumable)")
+    gd.add_argument("--out", type=ty.out_dir, required=True, help="the dataset folder (resumable)")
     gd.set_defaults(func=_gen_data)
 
     tr = sub.add_parser(
@@ -401,11 +339,11 @@ def build_parser() -> argparse.ArgumentParser:
         "--data", default=None, help="a gen-data folder (behaviour cloning); omit to train online"
     )
     tr.add_argument(
-        "--workdir", type=_out_dir, required=True, help="checkpoints, logs and params (resumable)"
+        "--workdir", type=ty.out_dir, required=True, help="checkpoints, logs and params (resumable)"
     )
     tr.add_argument(
         "--time-budget",
-        type=_positive_float,
+        type=ty.positive_float,
         default=None,
         help="online: end on a round checkpoint within SECONDS",
     )
@@ -413,26 +351,29 @@ def build_parser() -> argparse.ArgumentParser:
     tr.set_defaults(func=_train)
 
     ex = sub.add_parser("example", help="run Polar-CoT + TIM + grid pooling on a toy batch of episodes")
-    ex.add_argument("--steps", type=_positive_int, default=200, help="steps per episode (default 200)")
+    ex.add_argument("--steps", type=ty.positive_int, default=200, help="steps per episode (default 200)")
     ex.add_argument(
-        "--robots", type=_positive_int, default=16, help="episodes run in parallel with vmap (default 16)"
+        "--robots",
+        type=ty.positive_int,
+        default=16,
+        help="episodes run in parallel with vmap (default 16)",
     )
     ex.add_argument("--seed", type=int, default=0, help="toy batch seed")
     ex.set_defaults(func=_example)
 
     ev = sub.add_parser("eval", help="evaluate a policy on an MJX-EVT split and print the metrics table")
     _add_env_args(ev)
-    ev.add_argument("--episodes", type=_positive_int, default=64, help="episodes (default 64)")
-    ev.add_argument("--worlds", type=_positive_int, default=32, help="parallel worlds (vmap)")
-    ev.add_argument("--out", type=_out_file, default=None, help="write the summary as JSON here")
+    ev.add_argument("--episodes", type=ty.positive_int, default=64, help="episodes (default 64)")
+    ev.add_argument("--worlds", type=ty.positive_int, default=32, help="parallel worlds (vmap)")
+    ev.add_argument("--out", type=ty.out_file, default=None, help="write the summary as JSON here")
     _add_mesh_args(ev)
     ev.set_defaults(func=_eval)
 
     vi = sub.add_parser("video", help="record one episode: camera views, top-down map and Polar-CoT sector")
     _add_env_args(vi)
-    vi.add_argument("--steps", type=_positive_int, default=300, help="steps to record (default 300)")
-    vi.add_argument("--every", type=_positive_int, default=1, help="draw every k-th step")
-    vi.add_argument("--out", type=_out_file, default="episode.mp4", help="the video file (.mp4 or .gif)")
+    vi.add_argument("--steps", type=ty.positive_int, default=300, help="steps to record (default 300)")
+    vi.add_argument("--every", type=ty.positive_int, default=1, help="draw every k-th step")
+    vi.add_argument("--out", type=ty.out_file, default="episode.mp4", help="the video file (.mp4 or .gif)")
     vi.set_defaults(func=_video)
 
     se = sub.add_parser("serve", help="serve the policy over a websocket (openpi-compatible msgpack frames)")
@@ -441,14 +382,14 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint", default=None, help="a training workdir or its params folder (default: random weights)"
     )
     se.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    se.add_argument("--port", type=_port, default=8000, help="port (default 8000; 0 picks a free one)")
+    se.add_argument("--port", type=ty.port, default=8000, help="port (default 8000; 0 picks a free one)")
     se.add_argument("--api-key", default=None, help="require the header Authorization: Api-Key KEY")
     se.add_argument(
-        "--batch-sizes", type=_batch_sizes, default=(1, 2, 4, 8, 16),
+        "--batch-sizes", type=ty.batch_sizes, default=(1, 2, 4, 8, 16),
         help="batch buckets compiled at start-up (default 1,2,4,8,16)",
     )  # fmt: skip
     se.add_argument(
-        "--max-clients", type=_positive_int, default=64, help="connections served at once (default 64)"
+        "--max-clients", type=ty.positive_int, default=64, help="connections served at once (default 64)"
     )
     se.set_defaults(func=_serve)
     return parser

@@ -145,7 +145,7 @@ def test_bad_frames_get_a_text_error_and_leave_the_connection_and_others_working
 def test_a_client_leaving_mid_request_frees_its_slot(served):
     cfg, _, server, port = served
     good = {"images": _frames(cfg, 1)[0], "instruction": "follow the man", "episode_start": True}
-    free = len(server._free)
+    free = server.engine.slots  # every slot, once the earlier tests' connections have been let go
     for _ in range(3):
         ws = connect(f"ws://127.0.0.1:{port}", additional_headers={"Authorization": f"Api-Key {KEY}"})
         ws.recv(10)
