@@ -41,6 +41,37 @@ def _row(name: str, summary: dict) -> str:
     return f"| {name} | {pct('success')} | {pct('tracking_rate')} | {pct('collision')} | {length:.0f} |"
 
 
+def _video(env, policy, cfg, seed: int, results: Path) -> Path:
+    """One fresh episode of ``policy`` with its Polar-CoT sector drawn, as ``results/demo_episode.mp4``."""
+    from trackvla_jax.sim import video as video_lib
+
+    log.info("4/4 recording an episode video")
+    traj = video_lib.record_episode(
+        env, policy, jax.random.PRNGKey(20_000 + seed), steps=min(cfg.data.steps, 200),
+        token_fn=lambda carry: carry.prev_token,
+    )  # fmt: skip
+    return video_lib.write_video(env, traj, results / "demo_episode.mp4", every=3)
+
+
+def _evaluate(env, pols, n: int, seed: int) -> dict:
+    """{policy name: summary, per-episode tracking rates, wall time} on one bank of ``n`` fresh episodes."""
+    from trackvla_jax.sim import evaluate, metrics
+
+    bank = evaluate.episode_bank(env, jax.random.PRNGKey(10_000 + seed), n, 1)
+    rows = {}
+    for pol in pols:
+        recs, timing = evaluate.run_episodes(env, pol, jax.random.PRNGKey(seed), n, num_worlds=n, bank=bank)
+        summary = metrics.summarize(recs)
+        rows[pol.name] = {
+            "summary": summary,
+            "tracking_rate": [float(x) for x in recs["tracking_rate"]],
+            "wall_s": timing["wall_s"],
+        }
+        tr, sr = summary["tracking_rate"]["mean"], summary["success"]["mean"]
+        log.info("   %-16s TR %.1f%%  SR %.1f%%", pol.name, 100 * tr, 100 * sr)
+    return rows
+
+
 def run_demo(
     config: str = "tiny",
     overrides: tuple[str, ...] = (),
@@ -52,7 +83,7 @@ def run_demo(
 ) -> dict:
     """Run the whole demo; returns the report dict (also written to ``results/demo.json``)."""
     from trackvla_jax import agent
-    from trackvla_jax.sim import evaluate, metrics, policies
+    from trackvla_jax.sim import policies
     from trackvla_jax.sim.env import make_env
     from trackvla_jax.train.data import Dataset
     from trackvla_jax.train.loop import fit
@@ -69,16 +100,10 @@ def run_demo(
     log.info(
         "1/4 generating %d expert episodes of %s (%s)", cfg.data.episodes, cfg.data.split, workdir / "data"
     )
-    env_train = agent.env_config(cfg)
     manifest = generate(
-        env_train,
-        workdir / "data",
-        cfg.data.episodes,
-        jax.random.PRNGKey(cfg.data.seed),
-        num_worlds=cfg.data.worlds,
-        shard_episodes=cfg.data.shard_episodes,
-        steps=cfg.data.steps,
-    )
+        agent.env_config(cfg), workdir / "data", cfg.data.episodes, jax.random.PRNGKey(cfg.data.seed),
+        num_worlds=cfg.data.worlds, shard_episodes=cfg.data.shard_episodes, steps=cfg.data.steps,
+    )  # fmt: skip
     dataset = Dataset(workdir / "data")
     timings["data_s"] = time.perf_counter() - t0
 
@@ -96,33 +121,13 @@ def run_demo(
     env = make_env(agent.env_config(cfg, camera_jitter=False))
     n = eval_episodes
     log.info("3/4 evaluating on %d fresh %s episodes", n, cfg.data.split)
-    bank = evaluate.episode_bank(env, jax.random.PRNGKey(10_000 + seed), n, 1)
-    rows = {}
     model_policy = agent.sim_policy(state.params, cfg.model, name="trackvla (tiny)")
-    for pol in (model_policy, *(policies.POLICIES[b]() for b in _BASELINES)):
-        recs, timing = evaluate.run_episodes(env, pol, jax.random.PRNGKey(seed), n, num_worlds=n, bank=bank)
-        summary = metrics.summarize(recs)
-        rows[pol.name] = {
-            "summary": summary,
-            "tracking_rate": [float(x) for x in recs["tracking_rate"]],
-            "wall_s": timing["wall_s"],
-        }
-        tr, sr = summary["tracking_rate"]["mean"], summary["success"]["mean"]
-        log.info("   %-16s TR %.1f%%  SR %.1f%%", pol.name, 100 * tr, 100 * sr)
+    rows = _evaluate(env, (model_policy, *(policies.POLICIES[b]() for b in _BASELINES)), n, seed)
     timings["eval_s"] = time.perf_counter() - t0
 
     # 4. video + report
     t0 = time.perf_counter()
-    video_path = None
-    if video:
-        from trackvla_jax.sim import video as video_lib
-
-        log.info("4/4 recording an episode video")
-        traj = video_lib.record_episode(
-            env, model_policy, jax.random.PRNGKey(20_000 + seed), steps=min(cfg.data.steps, 200),
-            token_fn=lambda carry: carry.prev_token,
-        )  # fmt: skip
-        video_path = video_lib.write_video(env, traj, results / "demo_episode.mp4", every=3)
+    video_path = _video(env, model_policy, cfg, seed, results) if video else None
     timings["video_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
 

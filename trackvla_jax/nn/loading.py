@@ -235,29 +235,9 @@ def _flat_params(module: nnx.Module) -> dict[str, nnx.Variable]:
     return {_path_str(path): var for path, var in nnx.to_flat_state(nnx.state(module, nnx.Param))}
 
 
-def load_into(
-    module: nnx.Module,
-    reader: SafetensorsFolder,
-    rules: Iterable[Rule],
-    dtype=jnp.float32,
-    ignore: Sequence[str] = (),
-) -> nnx.Module:
-    """Fill ``module``'s parameters from ``reader`` following ``rules``; returns the module.
-
-    Args:
-      module: the NNX module (concrete, or abstract from ``nnx.eval_shape``: then every parameter must be
-        covered by a non-optional rule or already concrete).
-      reader: the opened checkpoint.
-      rules: the key map.
-      dtype: parameter dtype after loading.
-      ignore: regular expressions of checkpoint keys that are expected and skipped (buffers such as
-        ``rotary_emb.inv_freq`` or ``position_ids``).
-    Raises:
-      KeyMismatchError listing all missing, unexpected and mis-shaped keys, and integer or boolean tensors
-      where a floating-point parameter belongs (nothing is loaded then).
-    """
-    rules = list(rules)
-    params = _flat_params(module)
+def _check_rules(module, params: dict, reader: SafetensorsFolder, rules: list[Rule]):
+    """The dry check of `load_into` (headers only): (missing keys and uncovered parameters, mis-shaped or
+    mistyped entries, the plan [(rule, per-layer keys)], the checkpoint keys the rules consume)."""
     missing, misshaped, plan = [], [], []
     consumed: set[str] = set()
     covered: set[str] = set()
@@ -296,15 +276,41 @@ def load_into(
                 misshaped.append(f"{shapes} -> {got}, expected {per_layer} for {rule.target}")
             consumed.update(keys)
         plan.append((rule, layers))
-    patterns = [re.compile(p) for p in ignore]
-    unexpected = sorted(k for k in reader.keys() - consumed if not any(p.search(k) for p in patterns))
     uncovered = [
         f"(module parameter {t} has no rule)"
         for t, v in params.items()
         if t not in covered and isinstance(v.get_value(), jax.ShapeDtypeStruct)
     ]
-    if missing or unexpected or misshaped or uncovered:
-        raise KeyMismatchError(sorted(missing) + uncovered, unexpected, misshaped)
+    return sorted(missing) + uncovered, misshaped, plan, consumed
+
+
+def load_into(
+    module: nnx.Module,
+    reader: SafetensorsFolder,
+    rules: Iterable[Rule],
+    dtype=jnp.float32,
+    ignore: Sequence[str] = (),
+) -> nnx.Module:
+    """Fill ``module``'s parameters from ``reader`` following ``rules``; returns the module.
+
+    Args:
+      module: the NNX module (concrete, or abstract from ``nnx.eval_shape``: then every parameter must be
+        covered by a non-optional rule or already concrete).
+      reader: the opened checkpoint.
+      rules: the key map.
+      dtype: parameter dtype after loading.
+      ignore: regular expressions of checkpoint keys that are expected and skipped (buffers such as
+        ``rotary_emb.inv_freq`` or ``position_ids``).
+    Raises:
+      KeyMismatchError listing all missing, unexpected and mis-shaped keys, and integer or boolean tensors
+      where a floating-point parameter belongs (nothing is loaded then).
+    """
+    params = _flat_params(module)
+    missing, misshaped, plan, consumed = _check_rules(module, params, reader, list(rules))
+    patterns = [re.compile(p) for p in ignore]
+    unexpected = sorted(k for k in reader.keys() - consumed if not any(p.search(k) for p in patterns))
+    if missing or unexpected or misshaped:
+        raise KeyMismatchError(missing, unexpected, misshaped)
 
     np_dtype = np.dtype(jnp.dtype(dtype))
     for rule, layers in plan:
