@@ -7,14 +7,22 @@ import argparse
 from pathlib import Path
 
 
-def positive_int(text: str) -> int:
+def _int_in(text: str, lo: int, hi: int | None, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an int >= 1, got {value}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from None
+    if value < lo or (hi is not None and value > hi):
+        raise argparse.ArgumentTypeError(f"expected {what}, got {value}")
     return value
+
+
+def positive_int(text: str) -> int:
+    return _int_in(text, 1, None, "an int >= 1")
+
+
+def port(text: str) -> int:
+    return _int_in(text, 0, 65535, "a port 0..65535")
 
 
 def positive_float(text: str) -> float:
@@ -49,16 +57,6 @@ def out_dir(text: str) -> str:
     except OSError as e:
         raise argparse.ArgumentTypeError(f"cannot create the folder {text!r} ({e.strerror})") from None
     return text
-
-
-def port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a port 0..65535, got {text!r}") from None
-    if not 0 <= value < 65536:
-        raise argparse.ArgumentTypeError(f"expected a port 0..65535, got {value}")
-    return value
 
 
 def batch_sizes(text: str) -> tuple[int, ...]:
