@@ -27,15 +27,31 @@ def reference_tim(candidates, confidences):
     return out
 
 
-def run_scan(candidates, confidences):
+@jax.jit
+def _scan(candidates, confidences):
     state = tim.init(candidates.shape[1], candidates.shape[2])
 
     def step(s, xs):
         s = tim.update(s, *xs)
         return s, (s.memory, s.initialized)
 
-    final, (mems, inits) = jax.lax.scan(step, state, (jnp.asarray(candidates), jnp.asarray(confidences)))
-    return final, np.asarray(mems), np.asarray(inits)
+    return jax.lax.scan(step, state, (candidates, confidences))
+
+
+SCAN_LEN = 60  # sequences are zero-padded to this length: one compiled scan per token count
+
+
+def run_scan(candidates, confidences):
+    """The TIM scanned over ``candidates`` [T, N, C] (T <= SCAN_LEN): (final state, memories, initialised).
+
+    The scan runs over the sequence padded to SCAN_LEN steps; a scan is causal, so the outputs of the first
+    T steps are those of the unpadded sequence (the final state is that of the padded one)."""
+    n = len(confidences)
+    pad = SCAN_LEN - n
+    c = np.pad(np.asarray(candidates, np.float32), ((0, pad), (0, 0), (0, 0)))
+    f = np.pad(np.asarray(confidences, np.float32), (0, pad))
+    final, (mems, inits) = _scan(jnp.asarray(c), jnp.asarray(f))
+    return final, np.asarray(mems)[:n], np.asarray(inits)[:n]
 
 
 def confidence_sequence(rng, length, leading_invalid=0, invalid_runs=()):
@@ -49,7 +65,7 @@ def confidence_sequence(rng, length, leading_invalid=0, invalid_runs=()):
 
 @given(
     st.integers(0, 2**31 - 1),
-    st.integers(1, 60),
+    st.integers(1, SCAN_LEN),
     st.integers(0, 20),
     st.sampled_from([4, 16]),
 )
