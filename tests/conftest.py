@@ -1,15 +1,20 @@
-"""Test-session settings: CPU only, a session-wide XLA compilation cache, cheaper LLVM passes.
+"""Test-session settings: CPU only, a session-wide XLA compilation cache, cheaper compiles.
 
 The suite compiles the same environments and models from several files (subprocesses inherit the cache):
 a persistent compilation cache in a per-session temporary folder lets every later compile of an
 identical computation load the executable instead (set ``JAX_COMPILATION_CACHE_DIR`` to keep one
-across sessions). The LLVM flag skips expensive optimisation passes: the tests are compile-bound.
+across sessions). The XLA flags cut compile time, which dominates the suite: the LLVM flag skips
+expensive optimisation passes, and CPU fusions go through XLA's classic elemental emitters rather than
+the MLIR fusion emitters (a 30-step MJX rollout: 75 s to compile instead of 135-170 s on a loaded 2-core
+machine, and it runs no slower). Subprocesses and notebook kernels inherit both.
 """
 
 import atexit
 import os
 import shutil
 import tempfile
+
+from hypothesis import HealthCheck, settings
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
@@ -18,12 +23,10 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-if "xla_llvm_disable_expensive_passes" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (
-        os.environ.get("XLA_FLAGS", "") + " --xla_llvm_disable_expensive_passes=true"
-    ).strip()
-
-from hypothesis import HealthCheck, settings
+_XLA_FLAGS = {"xla_llvm_disable_expensive_passes": "true", "xla_cpu_use_fusion_emitters": "false"}
+for _flag, _value in _XLA_FLAGS.items():
+    if _flag not in os.environ.get("XLA_FLAGS", ""):  # a value set by the caller wins
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --{_flag}={_value}").strip()
 
 settings.register_profile(
     "ci", max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True
