@@ -25,11 +25,12 @@ def test_relabel_equals_a_separate_expert_rollout():
     expert = policies.expert(env.cfg.robot)
     key = jax.random.PRNGKey(5)
     s0 = jax.jit(env.reset)(key)
-    pose = lambda tr: tr.next_state.info["robot_pose"]
-    run = jax.jit(lambda s, n: rollout(env, expert, s, expert.init(s), key, n, pose), static_argnums=1)
-    _, _, poses = run(s0, 14)  # poses after commands 1..14 of one expert rollout
+    # one expert rollout: the poses after commands 1..14, and the state and carry each command was chosen in
+    keep = lambda tr: (tr.next_state.info["robot_pose"], tr.state, tr.carry)
+    run = jax.jit(lambda s: rollout(env, expert, s, expert.init(s), key, 14, keep))
+    _, _, (poses, states, carries) = run(s0)
     t = 5
-    s_t, c_t, _ = run(s0, t)  # a second rollout, stopped at step t: the state and carry there
+    s_t, c_t = jax.tree.map(lambda x: x[t], (states, carries))  # the state and carry after t commands
     plan = jax.jit(lambda s, c: plan_waypoints(env, expert, s, c, 8))(s_t, c_t)
     want = poses_to_waypoints(poses[t - 1], poses[t : t + 8])
     np.testing.assert_allclose(np.asarray(plan), np.asarray(want), atol=1e-5)
@@ -38,7 +39,8 @@ def test_relabel_equals_a_separate_expert_rollout():
 
 @pytest.fixture(scope="module")
 def collected():
-    params = model_lib.init_params(CFG.model, 0)
+    # committed to the device as fit_online's parameters are: the collection program compiled here is theirs
+    params = jax.device_put(model_lib.init_params(CFG.model, 0), jax.local_devices()[0])
     return params, dagger.collect(CFG, params, 1)  # round 1: beta 0.5, learner and noisy expert mixed
 
 

@@ -86,15 +86,18 @@ def test_sample_batch_draws_alive_frames_with_their_history():
         np.testing.assert_array_equal(b["camera"][i], np.asarray(buf.camera)[ep[i], t[i]])
 
 
+@pytest.mark.slow
 def test_fit_online_resume_and_cli_in_a_fresh_process():
     """`online_check.py` in a subprocess: the relabel, re-simulation, resume and CLI checks compile large
     collection programs; in the suite's own process, writing later executables to the persistent
-    compilation cache then aborted (twice, in different tests), so they run apart, uncached."""
+    compilation cache then aborted (twice, in different tests), so they run apart and write nothing to
+    the cache (a minimum compile time no compile reaches); they still read the session's cache, e.g. the
+    reset of this module's environment compiled by the tests above."""
     script = Path(__file__).parent / "online_check.py"
     r = subprocess.run(
         [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(script)],
         capture_output=True, text=True, timeout=2400, cwd=Path(__file__).parents[2],
-        env=dict(os.environ, JAX_ENABLE_COMPILATION_CACHE="false"),
+        env=dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1e9"),
     )  # fmt: skip
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-3000:]
     assert "5 passed" in r.stdout

@@ -150,6 +150,7 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None):
         if tuple(np.shape(actions)) != want:
             raise ValueError(f"actions: expected {want} (worlds, steps, 3), got {np.shape(actions)}")
         actions = jnp.asarray(actions, jnp.float32)
+        params = None  # not used by the replay: one compiled re-simulation whatever the caller passes
     return _collector(cfg)(params, reset_keys, act_keys, beta, noise, actions)
 
 
@@ -329,7 +330,10 @@ def _resume(cfg: RunConfig, workdir: Path, ckpt, meta: dict):
     from trackvla_jax.train.loop import check_resume_config
     from trackvla_jax.train.step import init_train_state
 
-    state = init_train_state(cfg)
+    # committed to the device a restore puts its arrays on: a fresh run and a resumed one in the same
+    # process then share each compiled program (collection, training step; an uncommitted argument
+    # compiles apart)
+    state = jax.device_put(init_train_state(cfg), jax.local_devices()[0])
     if ckpt.latest_step() is None:
         return state, 0
     state, saved = ckpt.restore(target=state)  # the newest readable one

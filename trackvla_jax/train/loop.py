@@ -18,6 +18,7 @@ import logging
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from trackvla_jax import model as model_lib
@@ -126,7 +127,9 @@ def fit(
     t = cfg.train
     meta = {"config": config_json(cfg)}
     if mesh is None:
-        state = init_train_state(cfg)
+        # committed to the device a restore puts its arrays on: a fresh run and a resumed one in the same
+        # process then share each compiled program (an uncommitted argument compiles apart)
+        state = jax.device_put(init_train_state(cfg), jax.local_devices()[0])
     else:
         state = step_lib.init_sharded_train_state(cfg, mesh)
     ckpt = Checkpointer(workdir / "checkpoints", save_every=t.save_every, max_to_keep=t.keep_checkpoints)
