@@ -12,6 +12,7 @@ import pytest
 from trackvla_jax import sharding
 
 
+@pytest.mark.slow
 def test_sharded_step_and_cross_mesh_checkpoint():
     flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=8"
     env = dict(os.environ, XLA_FLAGS=flags.strip(), JAX_PLATFORMS="cpu")
