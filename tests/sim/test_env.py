@@ -187,7 +187,9 @@ def test_robot_does_not_pass_through_a_wall(scripted):
 
 
 def test_random_actions_many_worlds_stay_finite_and_inside():
-    worlds, steps = 64, 1000
+    # 1000 steps: drift through a wall shows over long horizons; 16 worlds (16 apartments, 16,000 random
+    # commands) rather than 64 keep the run a quarter as long
+    worlds, steps = 16, 1000
     env, states = resets("DT", 1, 16, worlds, 9)
     lim = jnp.asarray(env.cfg.robot.limits)
     # the episode never ends: only the dynamics are under test here, so `done` is cleared every step
@@ -214,7 +216,7 @@ def test_random_actions_many_worlds_stay_finite_and_inside():
     assert np.all(pose[..., 1] >= bounds[None, :, 1] + r - 0.05)
     assert np.all(pose[..., 0] <= bounds[None, :, 2] - r + 0.05)
     assert np.all(pose[..., 1] <= bounds[None, :, 3] - r + 0.05)
-    for w in range(0, worlds, 8):
+    for w in range(0, worlds, 2):
         grid = hu.plan_grid(jax.tree.map(lambda x, w=w: x[w], final.sim.scene))
         active = np.asarray(final.sim.humans.active[w])
         rc = np.asarray(grid.to_cell(jnp.asarray(hxy[::10, w][:, active])))

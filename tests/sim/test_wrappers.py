@@ -1,5 +1,7 @@
 """Auto-reset from a bank (`sim.wrappers`) and the evaluation built on it, against episodes played alone."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -13,6 +15,12 @@ ENV = make_env(EnvConfig(split="STT", num_views=1, image_size=32))
 STEPS = ENV.cfg.eval_protocol.max_steps
 
 
+@functools.cache
+def _bank():
+    """The module's one bank, 2 worlds x 2 episodes (one compiled reset); world 0's row serves one world."""
+    return evaluate.episode_bank(ENV, jax.random.PRNGKey(5), 2, 2)
+
+
 def _alone(policy, states):
     """Episodes [B], each played alone to its end: obs [B, T, ...], done [B, T], final metrics records."""
     keep = lambda tr: (tr.next_state.obs, tr.next_state.done)
@@ -23,7 +31,7 @@ def _alone(policy, states):
 
 
 def test_auto_reset_keeps_the_terminal_observation_and_metrics():
-    bank = jax.tree.map(lambda x: x[0], evaluate.episode_bank(ENV, jax.random.PRNGKey(3), 1, 2))
+    bank = jax.tree.map(lambda x: x[0], _bank())
     pol = policies.stationary()
     second = jax.tree.map(lambda x: x[1], bank)
     obs, done, rec = _alone(pol, bank)
@@ -65,7 +73,7 @@ def test_auto_reset_keeps_the_terminal_observation_and_metrics():
 
 def test_evaluation_equals_every_banked_episode_played_alone():
     """`run_episodes` (chunks of the banked rollout, carries restarted per episode) == each episode alone."""
-    bank = evaluate.episode_bank(ENV, jax.random.PRNGKey(5), 2, 2)
+    bank = _bank()
     pol = policies.color_servo()  # carries state from step to step: a leaked carry would show
     recs, timing = evaluate.run_episodes(ENV, pol, None, 4, 2, chunk=40, progress=False, bank=bank)
     assert timing["worlds"] == 2
@@ -80,7 +88,7 @@ def test_evaluation_equals_every_banked_episode_played_alone():
 def test_bank_arguments_are_checked():
     with pytest.raises(ValueError, match=r"env: expected a sim\.env\.Env"):
         EpisodeBank("STT")
-    bank = jax.tree.map(lambda x: x[0], evaluate.episode_bank(ENV, jax.random.PRNGKey(3), 1, 2))
+    bank = jax.tree.map(lambda x: x[0], _bank())
     with pytest.raises(ValueError, match="bank: expected"):
         EpisodeBank(ENV).reset(bank.obs)
     banked = jax.eval_shape(EpisodeBank(ENV).reset, bank)
