@@ -220,7 +220,11 @@ def test_traced_params_fast_path_matches_reference(worlds, num_views):
 
 def test_default_params_reproduce_the_static_rig(worlds):
     """params = the rig of cfg gives the params=None images (up to float32 rounding of the per-pixel
-    tables: same prisms, depth to 1e-4 m, colours within one level), in both renderers."""
+    tables: same prisms, depth to 2e-4 m, colours within one level), in both renderers.
+
+    The depth bound is float32 rounding, not the rig: the column renderer differs by up to 3.8e-5 m with
+    XLA's MLIR CPU fusion emitters and 1.65e-4 m (at 3.5 m, 4.7e-5 relative) with the classic ones that
+    tests/conftest.py selects; a wrong rig moves prisms (seg, index) and depth by centimetres."""
     sc, hum, pose = worlds[0]
     cfg = C.CameraConfig(num_views=4, image_size=SIZE)
     params = C.CameraParams.from_config(cfg)
@@ -236,7 +240,7 @@ def test_default_params_reproduce_the_static_rig(worlds):
         for key in ("seg", "index"):
             np.testing.assert_array_equal(np.asarray(traced[key]), np.asarray(static[key]))
         np.testing.assert_allclose(
-            np.asarray(traced["depth"]), np.asarray(static["depth"]), atol=1e-4, rtol=1e-5
+            np.asarray(traced["depth"]), np.asarray(static["depth"]), atol=2e-4, rtol=1e-5
         )
         assert np.abs(np.asarray(traced["rgb"], int) - np.asarray(static["rgb"], int)).max() <= 1
 
