@@ -301,6 +301,25 @@ def _add_config_args(p: argparse.ArgumentParser, default: str | None = "tiny") -
                    help="overrides, e.g. train.steps=400 model.use_tim=false")  # fmt: skip
 
 
+def _add_serve_parser(sub) -> None:
+    se = sub.add_parser("serve", help="serve the policy over a websocket (openpi-compatible msgpack frames)")
+    _add_config_args(se, default=None)
+    se.add_argument(
+        "--checkpoint", default=None, help="a training workdir or its params folder (default: random weights)"
+    )
+    se.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    se.add_argument("--port", type=ty.port, default=8000, help="port (default 8000; 0 picks a free one)")
+    se.add_argument("--api-key", default=None, help="require the header Authorization: Api-Key KEY")
+    se.add_argument(
+        "--batch-sizes", type=ty.batch_sizes, default=(1, 2, 4, 8, 16),
+        help="batch buckets compiled at start-up (default 1,2,4,8,16)",
+    )  # fmt: skip
+    se.add_argument(
+        "--max-clients", type=ty.positive_int, default=64, help="connections served at once (default 64)"
+    )
+    se.set_defaults(func=_serve)
+
+
 def build_parser() -> argparse.ArgumentParser:
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--debug", action="store_true", help="show the traceback of an error")
@@ -376,22 +395,7 @@ def build_parser() -> argparse.ArgumentParser:
     vi.add_argument("--out", type=ty.out_file, default="episode.mp4", help="the video file (.mp4 or .gif)")
     vi.set_defaults(func=_video)
 
-    se = sub.add_parser("serve", help="serve the policy over a websocket (openpi-compatible msgpack frames)")
-    _add_config_args(se, default=None)
-    se.add_argument(
-        "--checkpoint", default=None, help="a training workdir or its params folder (default: random weights)"
-    )
-    se.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    se.add_argument("--port", type=ty.port, default=8000, help="port (default 8000; 0 picks a free one)")
-    se.add_argument("--api-key", default=None, help="require the header Authorization: Api-Key KEY")
-    se.add_argument(
-        "--batch-sizes", type=ty.batch_sizes, default=(1, 2, 4, 8, 16),
-        help="batch buckets compiled at start-up (default 1,2,4,8,16)",
-    )  # fmt: skip
-    se.add_argument(
-        "--max-clients", type=ty.positive_int, default=64, help="connections served at once (default 64)"
-    )
-    se.set_defaults(func=_serve)
+    _add_serve_parser(sub)
     return parser
 
 
