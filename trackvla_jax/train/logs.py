@@ -53,11 +53,10 @@ class MetricsLogger:
     Each `scalars` call becomes one event record (all its tags at one step) and one JSON line
     ``{"step": int, "wall_time": float, "values": {tag: float}}``; both files are flushed after every call,
     so a crashed run keeps everything logged before the crash. A new event file is started per logger,
-    while ``metrics.jsonl`` is appended to, so a resumed run continues the same jsonl (``purge_step``: the
-    module docstring). NaN and infinities
-    are written as they are (TensorBoard shows them; the jsonl uses Python's ``NaN``/``Infinity`` tokens),
-    counted in `nonfinite_count`, and warned about once per logger. TensorBoard stores values as float32;
-    the jsonl keeps full float64 precision.
+    while ``metrics.jsonl`` is appended to, so a resumed run continues the same jsonl (``purge_step``: see
+    the module docstring). NaN and infinities are written as they are (TensorBoard shows them; the jsonl
+    uses Python's ``NaN``/``Infinity`` tokens), counted in `nonfinite_count`, and warned about once per
+    logger. TensorBoard stores values as float32; the jsonl keeps full float64 precision.
     """
 
     def __init__(self, logdir, *, purge_step: int | None = None):
