@@ -329,12 +329,9 @@ def fit_online(
 def _resume(cfg: RunConfig, workdir: Path, ckpt, meta: dict):
     """(train state, first round to run): fresh, or the newest readable round checkpoint of ``workdir``."""
     from trackvla_jax.train.loop import check_resume_config
-    from trackvla_jax.train.step import init_train_state
+    from trackvla_jax.train.step import init_local_train_state
 
-    # committed to the device a restore puts its arrays on: a fresh run and a resumed one in the same
-    # process then share each compiled program (collection, training step; an uncommitted argument
-    # compiles apart)
-    state = jax.device_put(init_train_state(cfg), jax.local_devices()[0])
+    state = init_local_train_state(cfg)  # collection and training step compile once for fresh and resumed
     if ckpt.latest_step() is None:
         return state, 0
     state, saved = ckpt.restore(target=state)  # the newest readable one

@@ -18,7 +18,6 @@ import logging
 import time
 from pathlib import Path
 
-import jax
 import numpy as np
 
 from trackvla_jax import model as model_lib
@@ -27,7 +26,7 @@ from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.checkpoint import Checkpointer
 from trackvla_jax.train.export import export_params, load_params
 from trackvla_jax.train.logs import MetricsLogger
-from trackvla_jax.train.step import TrainState, init_train_state, make_train_step
+from trackvla_jax.train.step import TrainState, make_train_step
 
 __all__ = ["batch_for_step", "config_json", "export_dir", "fit", "load_policy_params"]
 
@@ -127,9 +126,7 @@ def fit(
     t = cfg.train
     meta = {"config": config_json(cfg)}
     if mesh is None:
-        # committed to the device a restore puts its arrays on: a fresh run and a resumed one in the same
-        # process then share each compiled program (an uncommitted argument compiles apart)
-        state = jax.device_put(init_train_state(cfg), jax.local_devices()[0])
+        state = step_lib.init_local_train_state(cfg)
     else:
         state = step_lib.init_sharded_train_state(cfg, mesh)
     ckpt = Checkpointer(workdir / "checkpoints", save_every=t.save_every, max_to_keep=t.keep_checkpoints)

@@ -78,6 +78,13 @@ def init_train_state(cfg: RunConfig, key=None) -> TrainState:
     return TrainState(params=params, opt_state=opt_state, step=jnp.zeros((), jnp.int32))
 
 
+def init_local_train_state(cfg: RunConfig) -> TrainState:
+    """`init_train_state` committed to the device a checkpoint restore puts its arrays on, so a fresh run
+    and a resumed one in the same process share each compiled program (an uncommitted argument compiles
+    apart)."""
+    return jax.device_put(init_train_state(cfg), jax.local_devices()[0])
+
+
 def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, dict]:
     """Total loss and its terms on ``batch`` = {"track": tracking batch, "qa": QA batch (optional)}.
 
