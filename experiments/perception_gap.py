@@ -4,7 +4,7 @@
 
 Rows on one bank of episodes drawn from ``DEV_KEY`` (not `train_online.EVAL_KEY`, so what this says may
 steer the recipe without touching the evaluation episodes): the policy on its own Polar-CoT token; the
-policy acting on the true token (`agent.sim_policy(oracle_reasoning=True)`); and the policy acting on the
+policy acting on the true token (`agent.sim_policy(reasoning=agent.true_token)`); and the policy acting on the
 true token with Gaussian errors of known size added to its angle and distance (drawn afresh each step and
 re-encoded), which maps the size of a token error to the success rate it costs.
 
@@ -29,12 +29,9 @@ if __package__ in (None, ""):
 import common
 
 from trackvla_jax import agent, polar_cot
-from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import get_config
 from trackvla_jax.sim import evaluate, metrics
 from trackvla_jax.sim.env import EnvConfig, make_env
-from trackvla_jax.sim.policies import Policy
-from trackvla_jax.sim.robot import RobotConfig, waypoints_to_command
 from trackvla_jax.train.loop import load_policy_params
 
 log = logging.getLogger("perception_gap")
@@ -42,23 +39,18 @@ DEV_KEY = 515_151
 NOISE = ((6.0, 0.3), (12.0, 0.6), (24.0, 1.2))  # (angle sd in degrees, distance sd in m)
 
 
-def noisy_token_policy(params, cfg, angle_sd_deg: float, dist_sd_m: float) -> Policy:
-    """The policy acting on the true token with N(0, sd) errors on its angle and distance (privileged)."""
-    robot = RobotConfig()
+def noisy_true_token(cfg, angle_sd_deg: float, dist_sd_m: float):
+    """`agent.sim_policy`'s ``reasoning``: the true token with N(0, sd) errors on its angle and distance,
+    drawn from the step's key and re-encoded into a sector (privileged)."""
 
-    def act(carry, state, key):
+    def reasoning(state, key):
         angle, dist, valid = polar_cot.decode(cfg.polar, state.info["label"])
         ka, kd = jax.random.split(key)
         angle = angle + jnp.deg2rad(angle_sd_deg) * jax.random.normal(ka)
         dist = dist + dist_sd_m * jax.random.normal(kd)
-        token = polar_cot.encode(cfg.polar, angle, dist, valid)
-        carry, out = policy_lib.policy_step(
-            params, carry, state.obs, state.instruction, *agent.episode_rig(state), reasoning_token=token
-        )
-        return carry, waypoints_to_command(robot, out.waypoints, 1)
+        return polar_cot.encode(cfg.polar, angle, dist, valid)
 
-    name = f"true token + N(0, {angle_sd_deg:g} deg, {dist_sd_m:g} m)"
-    return Policy(name, lambda state: policy_lib.init_carry(cfg), act, privileged=True)
+    return reasoning
 
 
 def main(argv=None) -> int:
@@ -81,8 +73,16 @@ def main(argv=None) -> int:
     bank = evaluate.episode_bank(env, jax.random.PRNGKey(DEV_KEY), n, 1)
     pols = [
         agent.sim_policy(params, cfg.model, "policy"),
-        agent.sim_policy(params, cfg.model, "true token", oracle_reasoning=True),
-        *(noisy_token_policy(params, cfg.model, a, d) for a, d in NOISE),
+        agent.sim_policy(params, cfg.model, "true token", reasoning=agent.true_token),
+        *(
+            agent.sim_policy(
+                params,
+                cfg.model,
+                f"true token + N(0, {a:g} deg, {d:g} m)",
+                reasoning=noisy_true_token(cfg.model, a, d),
+            )
+            for a, d in NOISE
+        ),
     ]
     rows = {}
     for pol in pols:

@@ -186,7 +186,7 @@ def evaluate_policy(
         ]
         if params is not None and oracle_reasoning:
             pols += [
-                agent.sim_policy(params, cfg.model, f"{cfg.name}_h{h}_true_token", h, oracle_reasoning=True)
+                agent.sim_policy(params, cfg.model, f"{cfg.name}_h{h}_true_token", h, agent.true_token)
                 for h in horizons
             ]
         if reference or params is None:

@@ -21,7 +21,7 @@ from trackvla_jax.sim.env import EnvConfig
 from trackvla_jax.sim.policies import Policy
 from trackvla_jax.sim.robot import RobotConfig, waypoints_to_command
 
-__all__ = ["env_config", "episode_rig", "sim_policy"]
+__all__ = ["env_config", "episode_rig", "sim_policy", "true_token"]
 
 
 def env_config(cfg: RunConfig, camera_jitter: bool | None = None) -> EnvConfig:
@@ -44,19 +44,26 @@ def episode_rig(state) -> tuple[jax.Array, jax.Array]:
     return rig.hfov, rig.offset
 
 
+def true_token(state, key) -> jax.Array:
+    """The true Polar-CoT token of ``state`` (``info["label"]``, int32 []), for `sim_policy`'s ``reasoning``
+    (privileged)."""
+    del key
+    return state.info["label"]
+
+
 def sim_policy(
     params: nnx.State,
     cfg: ModelConfig,
     name: str = "trackvla",
     command_horizon: int = 1,
-    oracle_reasoning: bool = False,
+    reasoning=None,
 ):
     """The model as an MJX-EVT `Policy` (for `sim.evaluate.run_episodes`, `sim.video.record_episode`).
 
     It reads only ``state.obs``, ``state.instruction`` and the camera calibration (`episode_rig`), and
     drives towards its waypoint number ``command_horizon`` (`sim.robot.waypoints_to_command`). With
-    ``oracle_reasoning`` it acts on the true Polar-CoT token (``info["label"]``) instead of its own (a
-    privileged diagnostic: what the action head and the TIM do with perfect reasoning).
+    ``reasoning``, ``(state, key) -> int32 []`` (e.g. `true_token`), it acts on that Polar-CoT token
+    instead of its own: a privileged diagnostic of what the action head and the TIM do with given reasoning.
     """
     robot = RobotConfig()
 
@@ -64,11 +71,10 @@ def sim_policy(
         return policy_lib.init_carry(cfg)
 
     def act(carry, state, key):
-        del key
-        token = state.info["label"] if oracle_reasoning else None
+        token = None if reasoning is None else reasoning(state, key)
         carry, out = policy_lib.policy_step(
             params, carry, state.obs, state.instruction, *episode_rig(state), reasoning_token=token
         )
         return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
 
-    return Policy(name=name, init=init, act=act, privileged=oracle_reasoning)
+    return Policy(name=name, init=init, act=act, privileged=reasoning is not None)
