@@ -39,7 +39,7 @@ from trackvla_jax import cli
 from trackvla_jax import model as model_lib
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import get_config
-from trackvla_jax.serve.client import PolicyClient
+from trackvla_jax.serve.client import PolicyClient, wait_healthy
 from trackvla_jax.serve.engine import DEFAULT_BUCKETS, pick_bucket
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +140,7 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     server = start_server(args, port, log_path)
     try:
-        common.wait_healthy(port, server, timeout=600)
+        wait_healthy("127.0.0.1", port, timeout=600, process=server)
         startup_s = time.perf_counter() - t0
         rows = []
         for c in clients:

@@ -110,21 +110,3 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def wait_healthy(port: int, process, timeout: float = 300.0) -> None:
-    """Wait until ``GET /healthz`` on 127.0.0.1:``port`` answers 200; RuntimeError if ``process``
-    (a `subprocess.Popen`) exits first or ``timeout`` seconds pass."""
-    import urllib.request
-
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError(f"server exited with {process.returncode} before it served")
-        try:
-            with urllib.request.urlopen(f"http://127.0.0.1:{port}/healthz", timeout=2) as r:
-                if r.status == 200:
-                    return
-        except OSError:
-            time.sleep(0.5)
-    raise RuntimeError(f"server not healthy after {timeout:.0f} s")

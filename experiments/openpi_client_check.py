@@ -25,6 +25,8 @@ if __package__ in (None, ""):
 
 import common
 
+from trackvla_jax.serve.client import wait_healthy
+
 ROOT = Path(__file__).resolve().parents[1]
 VENV = Path(os.environ.get("TRACKVLA_OPENPI_VENV", ROOT / ".venv-openpi"))
 # 0.1.2 imports typing_extensions without declaring it
@@ -99,7 +101,7 @@ def check(python: Path, config: str = "tiny") -> dict:
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
     server = subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
-        common.wait_healthy(port, server)
+        wait_healthy("127.0.0.1", port, process=server)
         summary = run_probe(python, port, key)
         m = summary["metadata"]
         if m["config"] != config:

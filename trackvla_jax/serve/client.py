@@ -8,11 +8,14 @@ client.reset()    # the next request starts a new episode (fresh memory on the s
 
 from __future__ import annotations
 
+import time
+import urllib.request
+
 from websockets.sync.client import connect
 
 from trackvla_jax.serve import wire
 
-__all__ = ["PolicyClient", "ServerError"]
+__all__ = ["PolicyClient", "ServerError", "wait_healthy"]
 
 
 class ServerError(RuntimeError):
@@ -62,3 +65,20 @@ class PolicyClient:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def wait_healthy(host: str, port: int, timeout: float = 300.0, process=None) -> None:
+    """Wait until ``GET /healthz`` on ``host:port`` answers 200 (a server still compiling does not yet);
+    RuntimeError when ``timeout`` seconds pass or ``process`` (the server's `subprocess.Popen`) exits
+    first."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise RuntimeError(f"server exited with {process.returncode} before it served")
+        try:
+            with urllib.request.urlopen(f"http://{host}:{port}/healthz", timeout=2) as r:
+                if r.status == 200:
+                    return
+        except OSError:
+            time.sleep(0.3)
+    raise RuntimeError(f"server on {host}:{port} not healthy after {timeout:.0f} s")
