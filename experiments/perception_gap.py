@@ -6,9 +6,11 @@ Rows on one bank of episodes drawn from ``DEV_KEY`` (not `train_online.EVAL_KEY`
 steer the recipe without touching the evaluation episodes): the policy on its own Polar-CoT token; the
 policy acting on the true token (`agent.sim_policy(reasoning=agent.true_token)`); and the policy acting on the
 true token with Gaussian errors of known size added to its angle and distance (drawn afresh each step and
-re-encoded), which maps the size of a token error to the success rate it costs.
+re-encoded), which maps the size of a token error to the success rate it costs. ``--token-errors`` also
+measures the policy's own tokens against the labels along its own trajectories: how often it says
+``<invalid>`` wrongly or misses it, and the angle / distance error quantiles when both are valid.
 
-Writes ``perception_gap_<card>.json`` and logs each row as it ends.
+Writes ``perception_gap_[<tag>_]<card>.json`` and logs each row as it ends.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from trackvla_jax import agent, polar_cot
 from trackvla_jax.configs import get_config
 from trackvla_jax.sim import evaluate, metrics
 from trackvla_jax.sim.env import EnvConfig, make_env
+from trackvla_jax.sim.rollout import rollout
 from trackvla_jax.train.loop import load_policy_params
 
 log = logging.getLogger("perception_gap")
@@ -53,6 +56,59 @@ def noisy_true_token(cfg, angle_sd_deg: float, dist_sd_m: float):
     return reasoning
 
 
+def token_errors(env, policy, bank, polar) -> dict:
+    """The policy's own Polar-CoT tokens against the labels of the states they were predicted in, over the
+    first episode of every world of ``bank`` (steps before the episode ends). Angle errors are wrapped to
+    (-180, 180] degrees."""
+    import numpy as np
+
+    first = jax.tree.map(lambda b: b[:, 0], bank)
+
+    def record(tr):  # next_carry.prev_token: the token predicted from tr.state's views
+        return {
+            "token": tr.next_carry.prev_token,
+            "label": tr.state.info["label"],
+            "live": ~tr.state.done,
+            "dist": tr.state.info["target_rel"][1],
+        }
+
+    def one(state, key):
+        return rollout(env, policy, state, policy.init(state), key, env.cfg.eval_protocol.max_steps, record)[
+            2
+        ]
+
+    keys = jax.random.split(jax.random.PRNGKey(0), first.done.shape[0])
+    recs = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(first, keys))
+    live = recs["live"]
+    pa, pd, pv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["token"])))
+    la, ld, lv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["label"])))
+    both = live & pv & lv
+    ang = np.rad2deg(np.angle(np.exp(1j * (pa - la))))[both]
+    dist = (pd - ld)[both]
+    q = lambda x: {f"p{k}": float(np.percentile(np.abs(x), k)) for k in (50, 75, 90, 99)} if x.size else {}
+    n_valid, n_invalid = int((live & lv).sum()), int((live & ~lv).sum())
+    far = live & ~lv & (recs["dist"] > polar.max_dist)  # invalid because too far, not unseen
+    near = live & ~lv & ~far
+    return {
+        "steps": int(live.sum()),
+        "label_valid_steps": n_valid,
+        "label_invalid_steps": n_invalid,
+        "said_invalid_when_valid": float((live & lv & ~pv).sum() / max(n_valid, 1)),
+        "said_valid_when_invalid": float((live & ~lv & pv).sum() / max(n_invalid, 1)),
+        "label_invalid_beyond_max_dist": int(far.sum()),
+        "said_valid_when_invalid_beyond_max_dist": float((far & pv).sum() / max(far.sum(), 1)),
+        "said_valid_when_unseen_within_max_dist": float((near & pv).sum() / max(near.sum(), 1)),
+        "exact_sector": float((recs["token"] == recs["label"])[live & lv].mean()) if n_valid else None,
+        "abs_angle_error_deg": q(ang),
+        "abs_distance_error_m": q(dist),
+        "signed_distance_error_m_mean": float(dist.mean()) if dist.size else None,
+        "angle_over_12deg": float((np.abs(ang) > 12).mean()) if ang.size else None,
+        "angle_over_24deg": float((np.abs(ang) > 24).mean()) if ang.size else None,
+        "distance_over_0.6m": float((np.abs(dist) > 0.6).mean()) if dist.size else None,
+        "distance_over_1.2m": float((np.abs(dist) > 1.2).mean()) if dist.size else None,
+    }
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="scratch64")
@@ -60,6 +116,9 @@ def main(argv=None) -> int:
     p.add_argument("--split", default="STT", choices=["STT", "DT", "AT"])
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--out", default="results")
+    p.add_argument("--token-errors", action="store_true", help="also the own token's errors (docstring)")
+    p.add_argument("--tag", default=None, help="the output file's name part (default: none)")
+    p.add_argument("--no-rows", action="store_true", help="leave out the success-rate rows")
     args = p.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True
@@ -84,8 +143,12 @@ def main(argv=None) -> int:
             for a, d in NOISE
         ),
     ]
-    rows = {}
-    for pol in pols:
+    rows, errors = {}, None
+    if args.token_errors:
+        t0 = time.perf_counter()
+        errors = token_errors(env, pols[0], bank, cfg.model.polar)
+        log.info("own-token errors (%.0f s): %s", time.perf_counter() - t0, errors)
+    for pol in [] if args.no_rows else pols:
         t0 = time.perf_counter()
         recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), n, n, bank=bank, progress=False)
         s = metrics.summarize(recs)
@@ -98,8 +161,13 @@ def main(argv=None) -> int:
     res = {
         "config": cfg.name, "card": common.card(), "split": args.split, "episodes": n, "dev_key": DEV_KEY,
         "params": str(args.workdir), "noise": NOISE, "rows": rows,
+        "token_errors": errors,
     }  # fmt: skip
-    common.write_json(Path(args.out) / f"perception_gap_{common.slug(common.card())}.json", res)
+    common.write_json(
+        Path(args.out)
+        / f"perception_gap_{args.tag + '_' if args.tag else ''}{common.slug(common.card())}.json",
+        res,
+    )
     return 0
 
 

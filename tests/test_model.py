@@ -66,6 +66,15 @@ def test_teacher_forced_equals_prefill_and_decode(name):
     if cfg.use_cot:
         np.testing.assert_allclose(logits[0], out.reasoning_logits, atol=1e-5, rtol=0)
         assert bool(new_carry.tim.initialized)
+        # own_token: the action follows the model's argmax (= the policy's token) instead of the label fed
+        other = jnp.asarray([(int(out.token) + 7) % cfg.polar.invalid_id], jnp.int32)
+        _, wp_label = model.forward(embeds, mask, other)
+        _, wp_kept = model.forward(embeds, mask, other, jnp.zeros((1,), bool))
+        logits_own, wp_own = model.forward(embeds, mask, other, jnp.ones((1,), bool))
+        np.testing.assert_allclose(wp_kept, wp_label, atol=1e-5, rtol=0)
+        np.testing.assert_allclose(wp_own[0], out.waypoints, atol=1e-5, rtol=0)
+        np.testing.assert_allclose(logits_own[0], out.reasoning_logits, atol=1e-5, rtol=0)
+        assert float(jnp.max(jnp.abs(wp_own - wp_label))) > 1e-4
     assert float(jnp.max(jnp.abs(out.waypoints))) > 0
 
 
@@ -146,6 +155,20 @@ def test_every_parameter_receives_gradient(name):
     dead = [jax.tree_util.keystr(p) for p, g in flat if not float(jnp.max(jnp.abs(g))) > 0]
     assert not dead, f"no gradient reaches {dead}"
     assert all(bool(jnp.all(jnp.isfinite(g))) for _, g in flat)
+
+
+def test_own_token_and_soft_targets_reach_every_parameter():
+    cfg = small_run("train.reason_sigma_angle=1.0", "train.reason_sigma_dist=2.0")
+    params = model_lib.init_params(cfg.model, 2)
+    batch = random_batch(cfg, np.random.default_rng(1), qa=4)
+    batch["track"]["own_token"] = jnp.arange(cfg.train.batch_size) % 2 == 0
+    (loss, metrics), grads = jax.jit(
+        jax.value_and_grad(lambda p: step_lib.loss_fn(p, cfg, batch), has_aux=True)
+    )(params)
+    assert {"loss/reason", "loss/reason_soft"} <= set(metrics) and bool(jnp.isfinite(loss))
+    flat = jax.tree_util.tree_leaves_with_path(grads)
+    dead = [jax.tree_util.keystr(p) for p, g in flat if not float(jnp.max(jnp.abs(g))) > 0]
+    assert not dead, f"no gradient reaches {dead}"
 
 
 def test_tiny_model_overfits_eight_samples():

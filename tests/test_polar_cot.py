@@ -217,3 +217,40 @@ def test_other_grids():
 def test_sector_bounds_contain_the_label():
     lo, hi, dlo, dhi, valid = polar_cot.sector_bounds(CFG, polar_cot.encode(CFG, 1.0, 2.0))
     assert float(lo) <= 1.0 < float(hi) and float(dlo) <= 2.0 < float(dhi) and bool(valid)
+
+
+@given(
+    st.integers(0, PolarCoTConfig().vocab_size - 1),
+    st.floats(0.0, 4.0, width=32),
+    st.floats(0.0, 4.0, width=32),
+)
+def test_soft_label_is_a_distribution_peaked_at_the_label(token, sa, sd):
+    cfg = PolarCoTConfig()
+    q = np.asarray(polar_cot.soft_label(cfg, jnp.asarray(token), sa, sd))
+    assert q.shape == (cfg.vocab_size,) and (q >= 0).all()
+    np.testing.assert_allclose(q.sum(), 1.0, rtol=1e-5)
+    assert q.argmax() == token and q[token] == q.max()
+    if token == cfg.invalid_id:
+        np.testing.assert_array_equal(q, np.eye(cfg.vocab_size)[token])
+    else:
+        assert q[cfg.invalid_id] == 0.0
+
+
+def test_soft_label_shape_wrap_and_one_hot_limit():
+    cfg = PolarCoTConfig(num_angle_bins=12, num_dist_bins=5)
+    ids = jnp.asarray([polar_cot.encode(cfg, 0.0, 2.0), cfg.invalid_id, 11 * 5 + 4])  # last: top corner
+    np.testing.assert_array_equal(polar_cot.soft_label(cfg, ids, 0, 0), jax.nn.one_hot(ids, cfg.vocab_size))
+    q = np.asarray(polar_cot.soft_label(cfg, ids, 1.0, 1.0))
+    grid = q[2, :-1].reshape(12, 5)
+    # the angle axis wraps: bin 0 is the neighbour of bin 11 and weighs what bin 10 does
+    np.testing.assert_allclose(grid[0, 4], grid[10, 4], rtol=1e-6)
+    # the distance axis does not: the far end's neighbour is only the bin below it
+    np.testing.assert_allclose(grid[11, 3] / grid[11, 4], math.exp(-0.5), rtol=1e-5)
+    assert grid[11, 0] < grid[11, 3]
+    only_angle = np.asarray(polar_cot.soft_label(cfg, ids[:1], 1.0, 0.0))[0, :-1].reshape(12, 5)
+    d = int(ids[0]) % 5
+    assert (only_angle[:, [i for i in range(5) if i != d]] == 0).all() and only_angle[:, d].sum() > 0.99
+    with pytest.raises(ValueError, match="sigma_angle"):
+        polar_cot.soft_label(cfg, ids, -1.0, 0.0)
+    with pytest.raises(ValueError, match="sigma_dist"):
+        polar_cot.soft_label(cfg, ids, 0.0, float("nan"))

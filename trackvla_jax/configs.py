@@ -180,6 +180,9 @@ class TrainConfig:
     b2: float = 0.98
     clip_norm: float = 1.0
     alpha_reason: float = 0.2
+    reason_sigma_angle: float = 0.0  # soft Polar-CoT target widths, bins (0: the paper's one-hot CE)
+    reason_sigma_dist: float = 0.0
+    own_token_prob: float = 0.0  # online: share of samples acting on their own token (model.forward)
     beta_text: float = 0.5
     view_dropout: float = 0.5
     seed: int = 0
@@ -204,8 +207,11 @@ class TrainConfig:
             "b2": (0.0, 1.0, True, False),
             "clip_norm": (0.0, math.inf, False, False),
             "alpha_reason": (0.0, math.inf, True, False),
+            "reason_sigma_angle": (0.0, math.inf, True, False),
+            "reason_sigma_dist": (0.0, math.inf, True, False),
             "beta_text": (0.0, math.inf, True, False),
             "view_dropout": (0.0, 1.0, True, True),
+            "own_token_prob": (0.0, 1.0, True, True),
         }
         for name, (lo, hi, lo_in, hi_in) in ranges.items():
             v = getattr(self, name)

@@ -195,12 +195,15 @@ class TrackVLA(nnx.Module):
     # ---- training: one teacher-forced pass
 
     def forward(
-        self, embeds: jax.Array, mask: jax.Array, token: jax.Array | None
+        self, embeds: jax.Array, mask: jax.Array, token: jax.Array | None, own_token: jax.Array | None = None
     ) -> tuple[jax.Array, jax.Array]:
         """Teacher-forced step: (reasoning logits [B, K] or None without CoT, waypoints [B, M, 3]).
 
         ``embeds``/``mask`` are `prefix` outputs; ``token`` int [B] is the reasoning token fed back as
-        ``emb(r_T)`` (the label in training). Without CoT ``token`` is ignored.
+        ``emb(r_T)`` (the label in training). Without CoT ``token`` is ignored. ``own_token`` bool [B]: where
+        True the action is conditioned on the model's own argmax token instead (no gradient through the
+        choice; the prefill and 2-token decode of inference), so the action head learns to act on the
+        tokens it will see (docs/design.md, "Acting on its own tokens").
         """
         if not self.cfg.use_cot:
             h, _ = self.llm.forward_embeds(embeds, mask)
@@ -208,6 +211,11 @@ class TrackVLA(nnx.Module):
         b, s = mask.shape
         token = jnp.asarray(token, jnp.int32)
         _expect("token", token, (b,), "int [B] reasoning token ids")
+        if own_token is not None:
+            _expect("own_token", own_token, (b,), "bool [B]")
+            logits, cache = self.prefill(embeds, mask, self.llm.init_cache(b, s + 2))
+            own = jax.lax.stop_gradient(jnp.argmax(logits, axis=-1)).astype(jnp.int32)
+            return logits, self.act(cache, jnp.where(own_token, own, token))
         x = jnp.concatenate([embeds, self._tail(token).astype(embeds.dtype)], axis=1)
         m = jnp.concatenate([mask, jnp.ones((b, 2), bool)], axis=1)
         h, _ = self.llm.forward_embeds(x, m)
@@ -291,6 +299,7 @@ class TrackVLA(nnx.Module):
         instruction: jax.Array,
         hfov: jax.Array | None = None,
         offset: jax.Array | None = None,
+        own_token: jax.Array | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """A tracking sample end to end (training). Returns (reasoning logits [B, K] or None, waypoints).
 
@@ -299,7 +308,8 @@ class TrackVLA(nnx.Module):
           frame_mask: bool [B, k + 1]; view_mask: bool [B, N]; labels: int [B, k + 1] Polar-CoT labels of the
             same frames (history labels drive the TIM, the last one is teacher-forced);
           instruction: int [B, L]; hfov: float [B] and offset: float [B, 2], each sample's camera rig for
-            placing the TIM candidates (see `window_tim`); None = ``cfg.hfov`` and no offset.
+            placing the TIM candidates (see `window_tim`); None = ``cfg.hfov`` and no offset;
+          own_token: bool [B] or None, see `forward`.
         """
         cfg = self.cfg
         k = cfg.history
@@ -323,7 +333,7 @@ class TrackVLA(nnx.Module):
         embeds, mask = self.prefix(
             memory, valid, coarse[:, :k], frame_mask[:, :k], fine[:, k], view_mask, instruction
         )
-        return self.forward(embeds, mask, labels[:, k] if cfg.use_cot else None)
+        return self.forward(embeds, mask, labels[:, k] if cfg.use_cot else None, own_token)
 
     # ---- question answering (L_text)
 

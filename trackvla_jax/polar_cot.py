@@ -25,7 +25,9 @@ import numpy as np
 
 from trackvla_jax._checks import check_finite, check_positive_int, is_concrete
 
-__all__ = ["PolarCoTConfig", "confidence", "decode", "encode", "sector_bounds", "wrap_angle"]
+__all__ = [
+    "PolarCoTConfig", "confidence", "decode", "encode", "sector_bounds", "soft_label", "wrap_angle"
+]  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,6 +153,39 @@ def sector_bounds(cfg: PolarCoTConfig, ids) -> tuple[jax.Array, jax.Array, jax.A
     angle, dist, valid = decode(cfg, ids)
     ha, hd = 0.5 * cfg.angle_bin_width, 0.5 * cfg.dist_bin_width
     return angle - ha, angle + ha, dist - hd, dist + hd, valid
+
+
+def soft_label(cfg: PolarCoTConfig, ids, sigma_angle: float, sigma_dist: float) -> jax.Array:
+    """Token ids [...] -> a distribution [..., K] over the reasoning vocabulary centred on each label.
+
+    A valid label spreads over the valid sectors as a Gaussian in bin units, ``sigma_angle`` angle bins
+    (the distance between angle bins is taken around the circle) by ``sigma_dist`` distance bins; the
+    ``<invalid>`` label is one-hot. A sigma of 0 keeps that axis one-hot, so both 0 give the one-hot label.
+    Used as a training target: the cross-entropy then charges a prediction one sector off less than one
+    across the field of view (docs/design.md, "Polar-CoT targets").
+    """
+    for name, v in (("sigma_angle", sigma_angle), ("sigma_dist", sigma_dist)):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (math.isfinite(v) and v >= 0):
+            raise ValueError(f"{name}: expected a finite number of bins >= 0, got {v!r}")
+    ids = _check_ids(cfg, ids)
+    valid = ids < cfg.num_sectors
+    safe = jnp.where(valid, ids, 0)
+    a, d = safe // cfg.num_dist_bins, safe % cfg.num_dist_bins
+
+    def kernel(centre, n, sigma, circular):  # [...] -> [..., n] unnormalised weights
+        delta = jnp.arange(n) - centre[..., None]
+        if circular:
+            delta = jnp.mod(delta + n // 2, n) - n // 2
+        if sigma == 0:
+            return (delta == 0).astype(jnp.float32)
+        return jnp.exp(-0.5 * jnp.square(delta.astype(jnp.float32) / sigma))
+
+    wa = kernel(a, cfg.num_angle_bins, sigma_angle, True)
+    wd = kernel(d, cfg.num_dist_bins, sigma_dist, False)
+    grid = (wa[..., :, None] * wd[..., None, :]).reshape(*ids.shape, cfg.num_sectors)
+    grid = grid / jnp.sum(grid, axis=-1, keepdims=True)
+    soft = jnp.concatenate([grid, jnp.zeros((*ids.shape, 1), jnp.float32)], axis=-1)
+    return jnp.where(valid[..., None], soft, jax.nn.one_hot(ids, cfg.vocab_size, dtype=jnp.float32))
 
 
 def confidence(cfg: PolarCoTConfig, logits) -> jax.Array:

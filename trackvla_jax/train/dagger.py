@@ -202,7 +202,7 @@ def sample_batch(buffer: Buffer, key, batch: int, history: int, view_dropout: fl
 @functools.lru_cache(maxsize=8)
 def online_step(cfg: RunConfig):
     """jit((TrainState, Buffer, key) -> (TrainState, metrics)): `sample_batch` then `train.step.step_fn`;
-    the state is donated."""
+    the state is donated. A share ``train.own_token_prob`` of the samples acts on its own token."""
     from trackvla_jax.train.step import step_fn
 
     step = step_fn(cfg)
@@ -210,6 +210,9 @@ def online_step(cfg: RunConfig):
 
     def run(state, buffer, key):
         track = sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id)
+        if t.own_token_prob > 0:
+            k_own = jax.random.fold_in(key, 1)
+            track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))
         return step(state, {"track": track})
 
     return jax.jit(run, donate_argnums=0)

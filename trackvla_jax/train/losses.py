@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import optax
 
 __all__ = ["reasoning_accuracy", "reasoning_loss", "text_loss", "trajectory_loss"]
 
@@ -22,10 +23,15 @@ def trajectory_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
     return jnp.mean(jnp.sum(jnp.mean(se, axis=-1), axis=-1))
 
 
-def reasoning_loss(logits: jax.Array, label: jax.Array) -> jax.Array:
-    """logits [B, K], label int [B] -> [] mean negative log-likelihood of the label (Eq. 9)."""
-    logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
-    return -jnp.mean(jnp.take_along_axis(logp, label[:, None].astype(jnp.int32), axis=-1))
+def reasoning_loss(logits: jax.Array, label: jax.Array, target: jax.Array | None = None) -> jax.Array:
+    """logits [B, K], label int [B] -> [] mean negative log-likelihood of the label (Eq. 9); with
+    ``target`` [B, K] (a distribution per sample, `polar_cot.soft_label`) the cross-entropy against it."""
+    logits = logits.astype(jnp.float32)
+    if target is None:
+        return jnp.mean(optax.softmax_cross_entropy_with_integer_labels(logits, label.astype(jnp.int32)))
+    if target.shape != logits.shape:
+        raise ValueError(f"target: expected the shape of logits {logits.shape} ([B, K]), got {target.shape}")
+    return jnp.mean(optax.softmax_cross_entropy(logits, target))
 
 
 def reasoning_accuracy(logits: jax.Array, label: jax.Array) -> jax.Array:

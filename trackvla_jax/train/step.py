@@ -22,7 +22,7 @@ from flax import nnx, struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from trackvla_jax import model as model_lib
-from trackvla_jax import sharding
+from trackvla_jax import polar_cot, sharding
 from trackvla_jax.configs import RunConfig
 from trackvla_jax.train import losses
 
@@ -101,16 +101,20 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     # recorded datasets carry each sample's camera rig (jittered or nominal): it places the TIM strips
     hfov, offset = (None, None) if "camera" not in tr else (tr["camera"][:, 1], tr["camera"][:, 2:4])
     logits, waypoints = model.forward_tracking(
-        tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov, offset
-    )
+        tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov, offset,
+        tr.get("own_token"),
+    )  # fmt: skip
     l_traj = losses.trajectory_loss(waypoints, tr["waypoints"])
     total = l_traj
     metrics = {"loss/traj": l_traj}
     if mcfg.use_cot:
         label = tr["label"][:, -1]
-        l_reason = losses.reasoning_loss(logits, label)
-        total = total + tcfg.alpha_reason * l_reason
+        l_reason = losses.reasoning_loss(logits, label)  # the one-hot CE is logged whatever is trained
         metrics |= {"loss/reason": l_reason, "acc/reason": losses.reasoning_accuracy(logits, label)}
+        if tcfg.reason_sigma_angle or tcfg.reason_sigma_dist:
+            soft = polar_cot.soft_label(mcfg.polar, label, tcfg.reason_sigma_angle, tcfg.reason_sigma_dist)
+            l_reason = metrics["loss/reason_soft"] = losses.reasoning_loss(logits, label, soft)
+        total = total + tcfg.alpha_reason * l_reason
     if "qa" in batch:
         qa = batch["qa"]
         text = model.text_logits(qa["frames"], qa["view_mask"], qa["tokens"])
