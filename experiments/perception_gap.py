@@ -6,7 +6,9 @@ Rows on one bank of episodes drawn from ``DEV_KEY`` (not `train_online.EVAL_KEY`
 steer the recipe without touching the evaluation episodes): the policy on its own Polar-CoT token; the
 policy acting on the true token (`agent.sim_policy(reasoning=agent.true_token)`); and the policy acting on the
 true token with Gaussian errors of known size added to its angle and distance (drawn afresh each step and
-re-encoded), which maps the size of a token error to the success rate it costs. ``--token-errors`` also
+re-encoded), which maps the size of a token error to the success rate it costs; and the policy's own token
+only where the target is in view (true elsewhere), then only where it is unseen, which splits the gap
+between the two kinds of step. ``--token-errors`` also
 measures the policy's own tokens against the labels along its own trajectories: how often it says
 ``<invalid>`` wrongly or misses it, and the angle / distance error quantiles when both are valid.
 
@@ -52,6 +54,19 @@ def noisy_true_token(cfg, angle_sd_deg: float, dist_sd_m: float):
         angle = angle + jnp.deg2rad(angle_sd_deg) * jax.random.normal(ka)
         dist = dist + dist_sd_m * jax.random.normal(kd)
         return polar_cot.encode(cfg.polar, angle, dist, valid)
+
+    return reasoning
+
+
+def own_token_where(cfg, label_valid: bool):
+    """`agent.sim_policy`'s ``reasoning``: the model's own token at the steps whose label is a sector
+    (``label_valid``) or ``<invalid>`` (not ``label_valid``), the true token at the others (privileged)."""
+
+    def reasoning(state, key):
+        del key
+        label = state.info["label"]
+        own_here = (label != cfg.polar.invalid_id) == label_valid
+        return lambda own: jnp.where(own_here, own, label)
 
     return reasoning
 
@@ -118,6 +133,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results")
     p.add_argument("--token-errors", action="store_true", help="also the own token's errors (docstring)")
     p.add_argument("--tag", default=None, help="the output file's name part (default: none)")
+    p.add_argument("--only", default="", help="play only the rows whose name contains this")
     p.add_argument("--no-rows", action="store_true", help="leave out the success-rate rows")
     args = p.parse_args(argv)
     logging.basicConfig(
@@ -142,13 +158,17 @@ def main(argv=None) -> int:
             )
             for a, d in NOISE
         ),
-    ]
+        agent.sim_policy(params, cfg.model, "own token where the target is in view, else true",
+                         reasoning=own_token_where(cfg.model, True)),
+        agent.sim_policy(params, cfg.model, "own token where the target is unseen, else true",
+                         reasoning=own_token_where(cfg.model, False)),
+    ]  # fmt: skip
     rows, errors = {}, None
     if args.token_errors:
         t0 = time.perf_counter()
         errors = token_errors(env, pols[0], bank, cfg.model.polar)
         log.info("own-token errors (%.0f s): %s", time.perf_counter() - t0, errors)
-    for pol in [] if args.no_rows else pols:
+    for pol in [] if args.no_rows else [q for q in pols if args.only in q.name]:
         t0 = time.perf_counter()
         recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), n, n, bank=bank, progress=False)
         s = metrics.summarize(recs)

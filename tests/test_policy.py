@@ -256,3 +256,11 @@ def test_a_given_reasoning_token_is_acted_on_and_remembered(tiny):
     assert not np.allclose(np.asarray(forced.waypoints), np.asarray(out.waypoints))
     _, invalid = step(params, carry, obs[0], instr, reasoning_token=jnp.int32(cfg.polar.invalid_id))
     assert float(invalid.confidence) == 0.0 and not bool(invalid.valid)
+    # a function of the model's own token: the identity is the policy, a shift is that shifted token
+    step_fn = lambda fn: jax.jit(lambda c, o: policy_lib.policy_step(params, c, o, instr, reasoning_token=fn))
+    _, ident = step_fn(lambda own: own)(carry, obs[0])
+    assert int(ident.token) == int(out.token)
+    np.testing.assert_allclose(np.asarray(ident.waypoints), np.asarray(out.waypoints), atol=1e-6)
+    _, shifted = step_fn(lambda own: (own + 37) % (cfg.polar.vocab_size - 1))(carry, obs[0])
+    assert int(shifted.token) == other
+    np.testing.assert_allclose(np.asarray(shifted.waypoints), np.asarray(forced.waypoints), atol=1e-6)

@@ -63,7 +63,8 @@ def sim_policy(
     It reads only ``state.obs``, ``state.instruction`` and the camera calibration (`episode_rig`), and
     drives towards its waypoint number ``command_horizon`` (`sim.robot.waypoints_to_command`). With
     ``reasoning``, ``(state, key) -> int32 []`` (e.g. `true_token`), it acts on that Polar-CoT token
-    instead of its own: a privileged diagnostic of what the action head and the TIM do with given reasoning.
+    instead of its own: a privileged diagnostic of what the action head and the TIM do with given reasoning
+    (``reasoning`` may also return a function of the model's own token, see `policy.policy_step`).
     """
     robot = RobotConfig()
 

@@ -159,7 +159,8 @@ def policy_step(
         (None = ``cfg.hfov``); offset float [2] their centre in the robot frame, (forward, left) metres
         (None = at the robot centre).
       reasoning_token: None (the policy: r_T = argmax), or int [] a Polar-CoT token the step acts on and
-        remembers instead (teacher forcing, to tell perception from action in an evaluation); the
+        remembers instead (teacher forcing, to tell perception from action in an evaluation), or a function
+        of the argmax token returning that token (to replace only some of the model's tokens); the
         confidence stays the model's (0 for ``<invalid>``).
     Returns:
       (the next carry, `PolicyOutput`). Pure and jit/vmap-able.
@@ -189,7 +190,8 @@ def policy_step(
         token = jnp.argmax(logits).astype(jnp.int32)
         conf = polar_cot.confidence(cfg.polar, logits)
         if reasoning_token is not None:
-            token = jnp.asarray(reasoning_token, jnp.int32)
+            forced = reasoning_token(token) if callable(reasoning_token) else reasoning_token
+            token = jnp.asarray(forced, jnp.int32)
             conf = jnp.where(token == cfg.polar.invalid_id, 0.0, conf)
         waypoints = model.act(cache, token[None])[0]
     else:
