@@ -249,7 +249,9 @@ class DaggerConfig:
     the expert's command (plus Gaussian noise of std ``noise`` x the robot's limits) with probability
     beta_r = max(``beta_decay`` ** r, ``beta_min``), else the learner's; every visited state is labelled with
     the expert's waypoints from it. The newest ``buffer_rounds`` rounds stay on the device; the
-    ``train.steps`` updates are spread evenly over the ``rounds``.
+    ``train.steps`` updates are spread evenly over the ``rounds``. ``teacher_gap`` (lo, hi): the expert
+    that drives keeps a route gap drawn per episode from U(lo, hi) metres, so the data sees the target near
+    and far; the relabel is always the nominal expert's (gap 2 m).
     """
 
     rounds: int = 4
@@ -258,8 +260,13 @@ class DaggerConfig:
     beta_decay: float = 0.5
     beta_min: float = 0.0
     noise: float = 0.1
+    teacher_gap: tuple[float, float] = (2.0, 2.0)
 
     def __post_init__(self):
+        g = self.teacher_gap
+        ok = isinstance(g, tuple) and len(g) == 2 and all(isinstance(x, int | float) for x in g)
+        if not (ok and all(math.isfinite(x) for x in g) and 0.5 <= g[0] <= g[1]):
+            raise ValueError(f"dagger.teacher_gap: expected (lo, hi) metres with 0.5 <= lo <= hi, got {g!r}")
         for name in ("rounds", "worlds", "buffer_rounds"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:

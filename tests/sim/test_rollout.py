@@ -48,3 +48,19 @@ def test_video_records_the_carry_after_each_step():
     traj = video.record_episode(ENV, rep, jax.random.PRNGKey(1), steps=6, token_fn=lambda carry: carry)
     np.testing.assert_array_equal(traj["token"], np.arange(1, 7))  # the replay's step count after acting
     assert traj["obs"].shape == (6, 1, 32, 32, 3) and traj["robot"].shape == (6, 3)
+
+
+def test_expert_keeps_the_route_gap_it_is_given_traced_or_not():
+    """`policies.expert(gap=...)` (the online teacher draws it per episode, traced): a larger gap follows
+    farther behind on the same episode."""
+    state = jax.jit(ENV.reset)(jax.random.PRNGKey(3))
+
+    def mean_dist(gap):
+        pol = policies.expert(gap=gap)
+        keep = lambda tr: tr.next_state.info["target_rel"][1]
+        d = rollout(ENV, pol, state, pol.init(state), jax.random.PRNGKey(0), 120, keep)[2]
+        return jnp.mean(d[60:])
+
+    near, far = jax.jit(jax.vmap(mean_dist))(jnp.asarray([1.2, 3.2]))
+    assert float(far) > float(near) + 0.5, (float(near), float(far))
+    np.testing.assert_allclose(jax.jit(mean_dist)(1.2), near, rtol=1e-5)

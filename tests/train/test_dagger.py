@@ -26,7 +26,11 @@ CFG = get_config("tiny", OVERRIDES)
 def test_dagger_config_checks_and_schedule():
     d = DaggerConfig(beta_decay=0.5, beta_min=0.1)
     assert [d.beta(r) for r in range(5)] == [1.0, 0.5, 0.25, 0.125, 0.1]
-    for bad in ({"worlds": 0}, {"beta_decay": 1.5}, {"noise": -0.1}, {"rounds": True}):
+    bad_cases = (
+        {"worlds": 0}, {"beta_decay": 1.5}, {"noise": -0.1}, {"rounds": True}, {"teacher_gap": (3.0, 1.0)},
+        {"teacher_gap": (0.2, 1.0)}, {"teacher_gap": (1.0, float("inf"))}, {"teacher_gap": 2.0},
+    )  # fmt: skip
+    for bad in bad_cases:
         with pytest.raises(ValueError, match="dagger\\."):
             DaggerConfig(**bad)
 

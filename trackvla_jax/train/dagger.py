@@ -51,6 +51,7 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 ROUND_FILE = "round-{:05d}.npz"
+_GAP_SALT = 1 << 30  # fold_in(act key, this) draws an episode's teacher gap; rollout steps use 0 .. T - 1
 
 
 @struct.dataclass
@@ -115,9 +116,14 @@ def _collector(cfg: RunConfig):
             "action": jnp.asarray(tr.action, jnp.float32),
         }
 
+    lo, hi = cfg.dagger.teacher_gap
+
     def one(params, state, key, beta, noise, actions):
         learner = agent.sim_policy(params, cfg.model) if actions is None else policies.replay(actions)
-        pol = policies.mixture(learner, expert, beta, noise, env_cfg.robot)
+        k_gap = jax.random.fold_in(key, _GAP_SALT)
+        gap = lo if lo == hi else jax.random.uniform(k_gap, (), minval=lo, maxval=hi)
+        teacher = policies.expert(env_cfg.robot, gap=gap)  # drives; ``expert`` (nominal) relabels
+        pol = policies.mixture(learner, teacher, beta, noise, env_cfg.robot)
         final, _, recs = rollout(env, pol, state, pol.init(state), key, steps, record)
         return recs, metrics.record(protocol, final.metrics)
 
