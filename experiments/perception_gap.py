@@ -18,6 +18,7 @@ Writes ``perception_gap_[<tag>_]<card>.json`` and logs each row as it ends.
 from __future__ import annotations
 
 import argparse
+import itertools
 import logging
 import sys
 import time
@@ -121,7 +122,23 @@ def token_errors(env, policy, bank, polar) -> dict:
         "angle_over_24deg": float((np.abs(ang) > 24).mean()) if ang.size else None,
         "distance_over_0.6m": float((np.abs(dist) > 0.6).mean()) if dist.size else None,
         "distance_over_1.2m": float((np.abs(dist) > 1.2).mean()) if dist.size else None,
+        "by_true_distance": _by_distance(recs["dist"], live & lv, pv, pd - ld),
     }
+
+
+def _by_distance(true_dist, labelled, said_valid, dist_err, edges=(0.6, 1.2, 2.0, 3.0, 5.0)) -> dict:
+    """Per band of true distance (m) over the steps labelled in view: how many, how often the model says
+    ``<invalid>``, and its mean signed distance error where it names a sector (+ = says farther)."""
+    out = {}
+    for lo, hi in itertools.pairwise(edges):
+        band = labelled & (true_dist >= lo) & (true_dist < hi)
+        named = band & said_valid
+        out[f"{lo:g}-{hi:g} m"] = {
+            "steps": int(band.sum()),
+            "said_invalid": float((band & ~said_valid).sum() / max(band.sum(), 1)),
+            "signed_distance_error_m": float(dist_err[named].mean()) if named.any() else None,
+        }
+    return out
 
 
 def main(argv=None) -> int:
