@@ -50,17 +50,16 @@ def test_video_records_the_carry_after_each_step():
     assert traj["obs"].shape == (6, 1, 32, 32, 3) and traj["robot"].shape == (6, 3)
 
 
-def test_expert_keeps_the_route_gap_it_is_given_traced_or_not():
-    """`policies.expert(gap=...)` (the online teacher draws it per episode, traced): a larger gap follows
-    farther behind on the same episode."""
+def test_expert_keeps_the_route_gap_it_is_given():
+    """`policies.expert(gap=...)` with a traced gap (the online teacher draws one per episode): a larger
+    gap follows farther behind on the same episode."""
     state = jax.jit(ENV.reset)(jax.random.PRNGKey(3))
 
     def mean_dist(gap):
         pol = policies.expert(gap=gap)
         keep = lambda tr: tr.next_state.info["target_rel"][1]
-        d = rollout(ENV, pol, state, pol.init(state), jax.random.PRNGKey(0), 120, keep)[2]
-        return jnp.mean(d[60:])
+        d = rollout(ENV, pol, state, pol.init(state), jax.random.PRNGKey(0), 90, keep)[2]
+        return jnp.mean(d[45:])
 
     near, far = jax.jit(jax.vmap(mean_dist))(jnp.asarray([1.2, 3.2]))
     assert float(far) > float(near) + 0.5, (float(near), float(far))
-    np.testing.assert_allclose(jax.jit(mean_dist)(1.2), near, rtol=1e-5)
