@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import numpy as np
 import pytest
@@ -102,6 +104,9 @@ def test_dataset_shape_mismatch_is_refused(tmp_path):
     small = write_synthetic(tmp_path / "d", episodes=1, frames=4, views=1, size=16)
     with pytest.raises(ValueError, match="dataset: frames are"):
         fit(CFG, small, tmp_path / "run", progress=False)
+    online_only = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, own_token_prob=0.5))
+    with pytest.raises(ValueError, match=r"train\.own_token_prob: only online"):
+        fit(online_only, small, tmp_path / "run2", progress=False)
 
 
 class _PoisonedAfter:

@@ -120,6 +120,11 @@ def fit(
     ``mesh`` (`trackvla_jax.sharding.make_mesh`) the state is created and restored sharded (data + FSDP) and
     each batch is split over the devices. Returns the final `TrainState`.
     """
+    if cfg.train.own_token_prob:
+        raise ValueError(
+            "train.own_token_prob: only online training (train.dagger.fit_online) draws the samples that act "
+            f"on their own token; got {cfg.train.own_token_prob} for a recorded dataset"
+        )
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     _check_dataset(cfg, dataset)
