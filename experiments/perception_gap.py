@@ -26,6 +26,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -76,8 +77,6 @@ def token_errors(env, policy, bank, polar) -> dict:
     """The policy's own Polar-CoT tokens against the labels of the states they were predicted in, over the
     first episode of every world of ``bank`` (steps before the episode ends). Angle errors are wrapped to
     (-180, 180] degrees."""
-    import numpy as np
-
     first = jax.tree.map(lambda b: b[:, 0], bank)
 
     def record(tr):  # next_carry.prev_token: the token predicted from tr.state's views
@@ -89,9 +88,8 @@ def token_errors(env, policy, bank, polar) -> dict:
         }
 
     def one(state, key):
-        return rollout(env, policy, state, policy.init(state), key, env.cfg.eval_protocol.max_steps, record)[
-            2
-        ]
+        steps = env.cfg.eval_protocol.max_steps
+        return rollout(env, policy, state, policy.init(state), key, steps, record)[2]
 
     keys = jax.random.split(jax.random.PRNGKey(0), first.done.shape[0])
     recs = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(first, keys))
