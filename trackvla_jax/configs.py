@@ -250,8 +250,8 @@ class DaggerConfig:
     beta_r = max(``beta_decay`` ** r, ``beta_min``), else the learner's; every visited state is labelled with
     the expert's waypoints from it. The newest ``buffer_rounds`` rounds stay on the device; the
     ``train.steps`` updates are spread evenly over the ``rounds``. ``teacher_gap`` (lo, hi): the expert
-    that drives keeps a route gap drawn per episode from U(lo, hi) metres, so the data sees the target near
-    and far; the relabel is always the nominal expert's (gap 2 m).
+    that drives keeps a route gap drawn per episode from U(lo, hi) metres, so the data sees the target at
+    other distances than the nominal one; the relabel is always the nominal expert's (gap 2 m).
     """
 
     rounds: int = 4
