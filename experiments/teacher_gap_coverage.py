@@ -28,6 +28,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common
+from perception_gap import DIST_BANDS
 
 from trackvla_jax import polar_cot
 from trackvla_jax.configs import get_config
@@ -35,7 +36,6 @@ from trackvla_jax.train import dagger
 from trackvla_jax.train.loop import load_policy_params
 
 log = logging.getLogger("teacher_gap_coverage")
-BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)  # metres, as perception_gap's token errors
 
 
 def coverage(cfg, params) -> dict:
@@ -46,7 +46,7 @@ def coverage(cfg, params) -> dict:
     seen = alive & valid
     bands = {
         f"{lo:g}-{hi:g} m": float(((dist >= lo) & (dist < hi) & seen).sum() / max(seen.sum(), 1))
-        for lo, hi in itertools.pairwise(BANDS)
+        for lo, hi in itertools.pairwise(DIST_BANDS)
     }
     return {
         "frames": int(alive.sum()),
