@@ -264,7 +264,8 @@ class DaggerConfig:
 
     def __post_init__(self):
         g = self.teacher_gap
-        ok = isinstance(g, tuple) and len(g) == 2 and all(isinstance(x, int | float) for x in g)
+        number = lambda x: isinstance(x, int | float) and not isinstance(x, bool)
+        ok = isinstance(g, tuple) and len(g) == 2 and all(number(x) for x in g)
         if not (ok and all(math.isfinite(x) for x in g) and 0.5 <= g[0] <= g[1]):
             raise ValueError(f"dagger.teacher_gap: expected (lo, hi) metres with 0.5 <= lo <= hi, got {g!r}")
         for name in ("rounds", "worlds", "buffer_rounds"):

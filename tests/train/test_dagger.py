@@ -29,6 +29,7 @@ def test_dagger_config_checks_and_schedule():
     bad_cases = (
         {"worlds": 0}, {"beta_decay": 1.5}, {"noise": -0.1}, {"rounds": True}, {"teacher_gap": (3.0, 1.0)},
         {"teacher_gap": (0.2, 1.0)}, {"teacher_gap": (1.0, float("inf"))}, {"teacher_gap": 2.0},
+        {"teacher_gap": (True, 2.0)},
     )  # fmt: skip
     for bad in bad_cases:
         with pytest.raises(ValueError, match="dagger\\."):
