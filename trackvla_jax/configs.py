@@ -6,16 +6,13 @@ the command line as a dotted override::
 
     trackvla-jax train --config tiny --set train.steps=400 model.use_tim=false data.episodes=32
 
-`override` parses the values (ints, floats, bools, None, tuples, strings) against the field's current type,
-and names the field when a path or value is wrong.
+(`trackvla_jax.overrides.override` parses the values against the field's current type).
 """
 
 from __future__ import annotations
 
-import ast
 import dataclasses
 import math
-from typing import Any
 
 import jax.numpy as jnp
 
@@ -24,6 +21,7 @@ from trackvla_jax.nn.dinov2 import Dinov2Config
 from trackvla_jax.nn.qwen2_config import QWEN2_0_5B, QWEN2_7B, Qwen2Config
 from trackvla_jax.nn.siglip import CONFIGS as SIGLIP_CONFIGS
 from trackvla_jax.nn.siglip import SiglipVisionConfig
+from trackvla_jax.overrides import override
 from trackvla_jax.polar_cot import PolarCoTConfig
 from trackvla_jax.tokenizer import VOCAB
 
@@ -412,52 +410,3 @@ def from_json(saved: dict) -> RunConfig:
         return dataclasses.replace(obj, **changes)
 
     return merge(CONFIGS[saved["name"]], saved, "")
-
-
-def _parse(path: str, text: str, current: Any) -> Any:
-    if text.lower() in ("true", "false"):
-        value: Any = text.lower() == "true"
-    elif text.lower() == "none":
-        value = None
-    else:
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text
-    if isinstance(current, bool) and not isinstance(value, bool):
-        raise ValueError(f"{path}: expected true or false, got {text!r}")
-    if isinstance(current, float) and isinstance(value, int) and not isinstance(value, bool):
-        value = float(value)
-    if isinstance(current, int) and not isinstance(current, bool) and isinstance(value, float):
-        raise ValueError(f"{path}: expected an int, got {text!r}")
-    if (
-        current is not None
-        and not isinstance(value, type(current))
-        and not (isinstance(current, jnp.dtype) and isinstance(value, str))
-    ):
-        kind = type(current).__name__
-        raise ValueError(f"{path}: expected {'an' if kind[0] in 'aeiou' else 'a'} {kind}, got {text!r}")
-    return value
-
-
-def override(cfg, item: str):
-    """``cfg`` with one ``a.b.c=value`` applied (a new frozen dataclass; ``cfg`` is untouched)."""
-    if "=" not in item:
-        raise ValueError(f"override {item!r}: expected KEY=VALUE (as in --set train.steps=400)")
-    path, text = item.split("=", 1)
-    keys = path.strip().split(".")
-
-    def apply(obj, i):
-        key = keys[i]
-        names = {f.name for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else set()
-        if key not in names:
-            where = ".".join(keys[:i]) or "the config"
-            raise ValueError(f"override {path!r}: {where} has no field {key!r} (fields: {sorted(names)})")
-        current = getattr(obj, key)
-        if i == len(keys) - 1:
-            if dataclasses.is_dataclass(current):
-                raise ValueError(f"override {path!r}: is a group of settings; set one of its fields")
-            return dataclasses.replace(obj, **{key: _parse(path, text.strip(), current)})
-        return dataclasses.replace(obj, **{key: apply(current, i + 1)})
-
-    return apply(cfg, 0)
