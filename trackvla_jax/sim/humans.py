@@ -39,6 +39,7 @@ __all__ = [
     "Humans",
     "PlanGrid",
     "distance_field",
+    "free_cell",
     "human_prisms",
     "plan_grid",
     "plan_route",
@@ -283,8 +284,11 @@ def segment_clear(grid: PlanGrid, a, b, samples: int = 24, skip: float = 0.0):
 def sample_free_cell(key, mask, weights=None):
     """Uniformly random cell centre index (row, col) int32 [2] among True cells of ``mask`` [h, w]."""
     u = jax.random.uniform(key, mask.shape)
-    if weights is not None:
-        u = u * weights
+    return free_cell(u if weights is None else u * weights, mask)
+
+
+def free_cell(u, mask):
+    """The cell index (row, col) int32 [2] where ``u`` [h, w] is largest among True cells of ``mask``."""
     flat = jnp.argmax(jnp.where(mask, u + 1e-6, -1.0))
     return jnp.stack([flat // mask.shape[1], flat % mask.shape[1]]).astype(jnp.int32)
 

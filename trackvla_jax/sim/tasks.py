@@ -123,13 +123,33 @@ def instruction_text(ids) -> str:
 # Appearance
 
 
+def _randints(keys, low, high, shape=()):
+    """``jax.random.randint(k, shape, lo, hi)`` for every key [K] and bounds (ints or [K]), drawn at once:
+    int32 [K, *shape].
+
+    The values of K separate calls (each key's bits are computed elementwise), but one random-bits
+    computation to compile instead of K: XLA:CPU takes ~0.4 s for each vmapped draw, and a reset has dozens.
+    """
+    lo, hi = (jnp.broadcast_to(jnp.asarray(b, jnp.int32), keys.shape[:1]) for b in (low, high))
+    return jax.vmap(lambda k, a, b: jax.random.randint(k, shape, a, b))(keys, lo, hi)
+
+
+def _uniforms(keys, shape=()):
+    """``jax.random.uniform(k, shape)`` for every key [K] at once: float32 [K, *shape] (see `_randints`)."""
+    return jax.vmap(lambda k: jax.random.uniform(k, shape))(keys)
+
+
+_PALETTES = (hu.SHIRT_COLORS, hu.PANTS_COLORS, hu.HAT_COLORS)
+
+
 def _random_appearance(key, n: int) -> hu.Appearance:
     ks = jax.random.split(key, 6)
-    shirt = jax.random.choice(ks[0], jnp.asarray(hu.SHIRT_COLORS), (n,))
-    pants = jax.random.choice(ks[1], jnp.asarray(hu.PANTS_COLORS), (n,))
-    hat_color = jax.random.choice(ks[2], jnp.asarray(hu.HAT_COLORS), (n,))
-    hat = jnp.where(jax.random.uniform(ks[3], (n,)) < 0.35, hat_color, -1)
-    tall = jax.random.uniform(ks[4], (n,)) < 0.5
+    # what jax.random.choice(ks[i], palette, (n,)) draws: palette[randint(ks[i], (n,), 0, len(palette))]
+    idx = _randints(ks[:3], 0, [len(p) for p in _PALETTES], (n,))
+    shirt, pants, hat_color = (jnp.asarray(p)[i] for p, i in zip(_PALETTES, idx))
+    hat_u, tall_u = _uniforms(ks[3:5], (n,))
+    hat = jnp.where(hat_u < 0.35, hat_color, -1)
+    tall = tall_u < 0.5
     u = jax.random.uniform(ks[5], (n, 2))
     height = jnp.where(
         tall,
@@ -141,10 +161,9 @@ def _random_appearance(key, n: int) -> hu.Appearance:
     return hu.Appearance(shirt=shirt, pants=pants, hat=hat, tall=tall, height=height, skin=skin)
 
 
-def _resample_until(key, value, bad, choices):
-    """Replace entries of ``value`` where ``bad(value)`` by draws from ``choices`` (8 vectorised tries)."""
-    for k in jax.random.split(key, 8):
-        draw = jax.random.choice(k, jnp.asarray(choices), value.shape)
+def _resample(value, bad, draws):
+    """Replace entries of ``value`` where ``bad(value)`` by the next of ``draws`` [tries, *value.shape]."""
+    for draw in draws:
         value = jnp.where(bad(value), draw, value)
     return value
 
@@ -158,12 +177,18 @@ def _split_appearance(key, cfg: TaskConfig, lookalike: jax.Array) -> hu.Appearan
     others = jnp.arange(n) > 0
     # everybody who is not a look-alike differs clearly: both shirt and pants differ from the target's
     clear = others & ~lookalike
-    shirt = _resample_until(k_fix, app.shirt, lambda s: clear & (s == t_shirt), hu.SHIRT_COLORS)
-    pants = _resample_until(k_fix2, app.pants, lambda p: clear & (p == t_pants), hu.PANTS_COLORS)
+    # drawn at once: which attribute a look-alike changes (0..3), then 8 tries each (8 keys split from
+    # each key) for the others' shirts and pants and for a look-alike's other shirt and pants
+    shirts, pants_ = jnp.asarray(hu.SHIRT_COLORS), jnp.asarray(hu.PANTS_COLORS)
+    keys = jnp.concatenate([k_attr[None]] + [jax.random.split(k, 8) for k in (k_fix, k_fix2, k_one, k_one)])
+    sizes = [4] + [len(shirts)] * 8 + [len(pants_)] * 8 + [len(shirts)] * 8 + [len(pants_)] * 8
+    idx = _randints(keys, 0, sizes, (n,))
+    which, fix_s, fix_p, alt_s, alt_p = idx[0], idx[1:9], idx[9:17], idx[17:25], idx[25:]
+    shirt = _resample(app.shirt, lambda s: clear & (s == t_shirt), shirts[fix_s])
+    pants = _resample(app.pants, lambda p: clear & (p == t_pants), pants_[fix_p])
     # look-alikes copy the target and change one attribute
-    which = jax.random.randint(k_attr, (n,), 0, 4)
-    alt_shirt = _resample_until(k_one, jnp.full((n,), t_shirt), lambda s: s == t_shirt, hu.SHIRT_COLORS)
-    alt_pants = _resample_until(k_one, jnp.full((n,), t_pants), lambda p: p == t_pants, hu.PANTS_COLORS)
+    alt_shirt = _resample(jnp.full((n,), t_shirt), lambda s: s == t_shirt, shirts[alt_s])
+    alt_pants = _resample(jnp.full((n,), t_pants), lambda p: p == t_pants, pants_[alt_p])
     alt_hat = jnp.where(t_hat >= 0, -1, jnp.asarray(hu.HAT_COLORS)[jnp.arange(n) % len(hu.HAT_COLORS)])
     la = lookalike & others
     shirt = jnp.where(la, jnp.where(which == 0, alt_shirt, t_shirt), shirt)
@@ -227,14 +252,16 @@ def _target_route(keys, grid: hu.PlanGrid, cfg: TaskConfig):
     """(start [2], route [P, 2], cum [P]) of the target: a spawn cell, then 1..max_goals goals, each at
     least 3 m from the previous point where possible. Draws 2 + max_goals keys from ``keys``."""
     g = cfg.max_goals
-    start = grid.to_world(hu.sample_free_cell(next(keys), grid.spawn))
-    n_goals = jax.random.randint(next(keys), (), 1, g + 1)
+    k_start, k_n = next(keys), next(keys)
+    u = _uniforms(jnp.stack([k_start] + [next(keys) for _ in range(g)]), grid.spawn.shape)
+    start = grid.to_world(hu.free_cell(u[0], grid.spawn))
+    n_goals = jax.random.randint(k_n, (), 1, g + 1)
     centres = grid.centres()
     goal_list, prev = [], start
-    for _ in range(g):
+    for i in range(g):
         far = jnp.linalg.norm(centres - prev, axis=-1) > 3.0
         mask = jnp.where(jnp.any(grid.spawn & far), grid.spawn & far, grid.spawn)
-        prev = grid.to_world(hu.sample_free_cell(next(keys), mask))
+        prev = grid.to_world(hu.free_cell(u[1 + i], mask))
         goal_list.append(prev)
     route0, cum0 = hu.plan_route(grid, start, jnp.stack(goal_list), n_goals, cfg.points_per_leg)
     return start, route0, cum0
@@ -245,9 +272,9 @@ def _cast(keys, cfg: TaskConfig):
     look-alikes, bool [] whether slot 2 tailgates. Draws 3 keys from ``keys``."""
     n = cfg.max_humans
     distracted = cfg.split in ("DT", "AT")
-    n_others = jax.random.randint(next(keys), (), cfg.min_others, n)
+    n_others, n_look = _randints(jnp.stack([next(keys), next(keys)]), [cfg.min_others, 1], [n, 3])
     active = jnp.arange(n) <= n_others
-    n_look = jnp.where(distracted, jax.random.randint(next(keys), (), 1, 3), 0)
+    n_look = jnp.where(distracted, n_look, 0)
     lookalike = (jnp.arange(n) >= 1) & (jnp.arange(n) <= n_look) & active
     tailgater = distracted & (n_others >= 2) & (jax.random.uniform(next(keys)) < cfg.tailgate_prob)
     # slot 1 crosses the target's path, slot 2 (when tailgating) walks right behind it
@@ -273,8 +300,9 @@ def _other_plan(k, slot, grid: hu.PlanGrid, spawn, avoid, route0, cum0, tailgate
     """(start [2], goals [g, 2], num_goals, trigger) of the human in ``slot`` (vmapped over slots)."""
     g = cfg.max_goals
     k1, k2, k3, k4 = jax.random.split(k, 4)
-    o_start = grid.to_world(hu.sample_free_cell(k1, spawn))
-    o_goals = jax.vmap(lambda kk: grid.to_world(hu.sample_free_cell(kk, grid.spawn)))(jax.random.split(k2, g))
+    u = _uniforms(jnp.concatenate([k1[None], jax.random.split(k2, g)]), grid.spawn.shape)
+    o_start = grid.to_world(hu.free_cell(u[0], spawn))
+    o_goals = jax.vmap(lambda uu: grid.to_world(hu.free_cell(uu, grid.spawn)))(u[1:])
     o_n = jax.random.randint(k3, (), 1, g + 1)
     trigger = jnp.float32(0.0)
     if cfg.split not in ("DT", "AT"):
