@@ -94,3 +94,13 @@ def test_bank_arguments_are_checked():
     banked = jax.eval_shape(EpisodeBank(ENV).reset, bank)
     with pytest.raises(ValueError, match="not EpisodeBank states"):
         EpisodeBank(ENV).reset(jax.tree.map(lambda x: jax.numpy.zeros((1, *x.shape), x.dtype), banked))
+
+
+def test_equal_environments_are_interchangeable():
+    # an Env (and its EpisodeBank) is a pure function of its config: equal configs compare and hash equal,
+    # so evaluation's compiled reset is shared; a different config is a different environment
+    a, b = make_env(EnvConfig(image_size=16)), make_env(EnvConfig(image_size=16))
+    c = make_env(EnvConfig(image_size=16, split="DT"))
+    assert a == b and hash(a) == hash(b) and a.reset == b.reset and a != c
+    assert EpisodeBank(a) == EpisodeBank(b) and EpisodeBank(a) != EpisodeBank(c)
+    assert evaluate._batched(a.reset) is evaluate._batched(b.reset)

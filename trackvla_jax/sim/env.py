@@ -147,6 +147,14 @@ class Env:
         self._task = cfg.task
         self._protocol = cfg.eval_protocol
 
+    # an environment is a pure function of its config: equal configs, interchangeable environments (so a
+    # compiled program cached for one serves the other)
+    def __eq__(self, other) -> bool:
+        return isinstance(other, Env) and other.cfg == self.cfg
+
+    def __hash__(self) -> int:
+        return hash(self.cfg)
+
     # -- observation --------------------------------------------------------------------------------
     def observe(self, sim: SimState):
         """(rgb [N, H, W, 3], info) of a simulator state: render the cameras and compute the labels."""

@@ -42,6 +42,12 @@ class EpisodeBank:
         self.cfg = env.cfg
         self._protocol = env.cfg.eval_protocol
 
+    def __eq__(self, other) -> bool:  # as `Env`: equal environments, interchangeable wrappers
+        return isinstance(other, EpisodeBank) and other.env == self.env
+
+    def __hash__(self) -> int:
+        return hash(self.env)
+
     @staticmethod
     def inner(state: State) -> State:
         """The wrapped environment's own state (``state`` without the bookkeeping keys)."""
