@@ -101,6 +101,6 @@ def test_equal_environments_are_interchangeable():
     # so evaluation's compiled reset is shared; a different config is a different environment
     a, b = make_env(EnvConfig(image_size=16)), make_env(EnvConfig(image_size=16))
     c = make_env(EnvConfig(image_size=16, split="DT"))
-    assert a == b and hash(a) == hash(b) and a.reset == b.reset and a != c
+    assert a == b and hash(a) == hash(b) and a != c
     assert EpisodeBank(a) == EpisodeBank(b) and EpisodeBank(a) != EpisodeBank(c)
-    assert evaluate._batched(a.reset) is evaluate._batched(b.reset)
+    assert evaluate._reset_many(a) is evaluate._reset_many(b)

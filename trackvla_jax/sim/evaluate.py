@@ -37,15 +37,15 @@ _RECORD_DTYPES = {
 def episode_bank(env: Env, key, num_worlds: int, episodes_per_world: int) -> State:
     """States [num_worlds, episodes_per_world] of freshly reset episodes (deterministic per key)."""
     keys = jax.random.split(key, num_worlds * episodes_per_world)
-    states = _batched(env.reset)(keys)
+    states = _reset_many(env)(keys)
     return jax.tree.map(lambda x: x.reshape(num_worlds, episodes_per_world, *x.shape[1:]), states)
 
 
 @functools.lru_cache(maxsize=32)
-def _batched(fn):
-    """``jax.jit(jax.vmap(fn))``, compiled once per function: ``env.reset`` of equal environments is one
-    function (bound methods of equal objects compare equal), so evaluating again compiles no new reset."""
-    return jax.jit(jax.vmap(fn))
+def _reset_many(env: Env | EpisodeBank):
+    """``jax.jit(jax.vmap(env.reset))``, one per environment: equal environments compare equal, so a second
+    evaluation in the same config compiles no new reset."""
+    return jax.jit(jax.vmap(env.reset))
 
 
 def _make_chunk(env: Env, policy: Policy, chunk: int):
@@ -100,7 +100,7 @@ def run_episodes(
         bank = episode_bank(env, k_bank, num_worlds, per_world)
     if place is not None:
         bank = place(bank)
-    state = _batched(EpisodeBank(env).reset)(bank)  # fresh buffers: ``bank`` is not donated
+    state = _reset_many(EpisodeBank(env))(bank)  # fresh buffers: ``bank`` is not donated
     carry = jax.vmap(policy.init)(state)
     keys = jax.random.split(k_run, num_worlds)
     out = {k: np.zeros((num_worlds, per_world), dt) for k, dt in _RECORD_DTYPES.items()}
