@@ -172,7 +172,8 @@ def test_own_token_and_soft_targets_reach_every_parameter():
 
 
 def test_tiny_model_overfits_eight_samples():
-    cfg = small_run("train.lr=0.003", "train.warmup_steps=5", "train.steps=120", "train.weight_decay=0.0")
+    # 40 steps: the loss is down ~100x by step 30 (4.5 -> 0.02), so a tenth is a wide margin
+    cfg = small_run("train.lr=0.003", "train.warmup_steps=5", "train.steps=40", "train.weight_decay=0.0")
     batch = random_batch(cfg, np.random.default_rng(5), batch=8, qa=8)
     train_step = step_lib.make_train_step(cfg)
     state = step_lib.init_train_state(cfg)
