@@ -9,7 +9,7 @@ ablation switch differs (``ROWS``); ``train`` resumes the first unfinished row a
 all are done. ``eval`` plays every row, the expert and the colour servo on one bank of DT episodes (and the
 full model on STT and AT), so the rows are paired episode by episode; ``report`` writes ``ablation.md``
 (from ``ablation_<card>.json``) with SR / TR / CR, 95% intervals and the paired differences full minus each
-ablation. The banks come from `train_online.EVAL_KEY`, which no training round draws from.
+ablation. The banks come from `common.EVAL_KEY`, which no training round draws from.
 """
 
 from __future__ import annotations
@@ -29,7 +29,6 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common
-from train_online import EVAL_KEY
 
 from trackvla_jax.configs import get_config
 from trackvla_jax.demo import paired_difference
@@ -79,7 +78,8 @@ def evaluate_rows(args) -> dict:
         env = make_env(EnvConfig(split=split, num_views=base.num_views, image_size=base.image_size))
         worlds = min(args.worlds, args.episodes)
         per = -(-args.episodes // worlds)
-        bank = evaluate.episode_bank(env, jax.random.PRNGKey(EVAL_KEY + SPLITS.index(split)), worlds, per)
+        key = jax.random.PRNGKey(common.EVAL_KEY + SPLITS.index(split))
+        bank = evaluate.episode_bank(env, key, worlds, per)
         pols = []
         for name in names:
             cfg = row_config(name, args.config, args.set)

@@ -16,6 +16,11 @@ import jax.numpy as jnp
 
 SIM_STEPS = 20  # control steps per timed `random_rollout`
 
+# Episode banks. Evaluation rows: jax.random.PRNGKey(EVAL_KEY + split index); development work (tuning a
+# baseline, diagnostics): banks drawn from DEV_KEY. No training round draws from either.
+EVAL_KEY = 424_242
+DEV_KEY = 515_151
+
 
 def median_time(fn, *args, iters: int = 10) -> float:
     """Median seconds of ``fn(*args)`` over ``iters`` calls, after one untimed call (compile, warm-up)."""

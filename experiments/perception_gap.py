@@ -2,7 +2,7 @@
 
     python experiments/perception_gap.py --workdir checkpoints/scratch64 --episodes 32 --out results
 
-Rows on one bank of episodes drawn from ``DEV_KEY`` (not `train_online.EVAL_KEY`, so what this says may
+Rows on one bank of episodes drawn from ``common.DEV_KEY`` (not ``common.EVAL_KEY``, so what this says may
 steer the recipe without touching the evaluation episodes): the policy on its own Polar-CoT token; the
 policy acting on the true token (`agent.sim_policy(reasoning=agent.true_token)`); and the policy acting on the
 true token with Gaussian errors of known size added to its angle and distance (drawn afresh each step and
@@ -42,7 +42,6 @@ from trackvla_jax.sim.rollout import rollout
 from trackvla_jax.train.loop import load_policy_params
 
 log = logging.getLogger("perception_gap")
-DEV_KEY = 515_151
 NOISE = ((6.0, 0.3), (12.0, 0.6), (24.0, 1.2))  # (angle sd in degrees, distance sd in m)
 DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)  # band edges (m) of the token errors by true distance
 
@@ -161,7 +160,7 @@ def main(argv=None) -> int:
         EnvConfig(split=args.split, num_views=cfg.model.num_views, image_size=cfg.model.image_size)
     )
     n = args.episodes
-    bank = evaluate.episode_bank(env, jax.random.PRNGKey(DEV_KEY), n, 1)
+    bank = evaluate.episode_bank(env, jax.random.PRNGKey(common.DEV_KEY), n, 1)
     pols = [
         agent.sim_policy(params, cfg.model, "policy"),
         agent.sim_policy(params, cfg.model, "true token", reasoning=agent.true_token),
@@ -195,8 +194,8 @@ def main(argv=None) -> int:
             100 * s["tracking_rate"]["mean"], 100 * s["collision"]["mean"], time.perf_counter() - t0,
         )  # fmt: skip
     res = {
-        "config": cfg.name, "card": common.card(), "split": args.split, "episodes": n, "dev_key": DEV_KEY,
-        "params": str(args.workdir), "noise": NOISE, "rows": rows,
+        "config": cfg.name, "card": common.card(), "split": args.split, "episodes": n,
+        "dev_key": common.DEV_KEY, "params": str(args.workdir), "noise": NOISE, "rows": rows,
         "token_errors": errors,
     }  # fmt: skip
     common.write_json(

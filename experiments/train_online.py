@@ -32,7 +32,6 @@ from trackvla_jax.configs import get_config
 from trackvla_jax.train import dagger
 
 log = logging.getLogger("train_online")
-EVAL_KEY = 424_242  # evaluation banks: jax.random.PRNGKey(EVAL_KEY + split index), never a training key
 
 
 def _time_steps(fn, state, repeats: int = 3, steps: int = 20):
@@ -179,7 +178,7 @@ def evaluate_policy(
         env = make_env(EnvConfig(split=split, num_views=cfg.model.num_views, image_size=cfg.model.image_size))
         w = min(worlds, episodes)
         per = -(-episodes // w)
-        bank = evaluate.episode_bank(env, jax.random.PRNGKey(EVAL_KEY + i), w, per)
+        bank = evaluate.episode_bank(env, jax.random.PRNGKey(common.EVAL_KEY + i), w, per)
         pols = [
             agent.sim_policy(params, cfg.model, name=f"{cfg.name}_h{h}", command_horizon=h)
             for h in (horizons if params is not None else ())

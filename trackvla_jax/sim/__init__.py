@@ -14,7 +14,7 @@ Modules, bottom up:
   `robot`     command limits and waypoint conversion;
   `metrics`   EVT-Bench and Gym-UnrealCV episode metrics;
   `env`       `make_env(EnvConfig)` with pure `reset` / `step`;
-  `policies`  the privileged expert, an image-only colour servo, random and stationary references;
+  `policies`  the privileged expert, the image servos (colour mask; ground-truth mask), random, stationary;
   `rollout`   the one loop of a policy and the environment; `wrappers` banked episodes (auto-reset);
   `evaluate`  batched evaluation; `video` episode videos.
 """

@@ -1,11 +1,12 @@
-"""Reference policies of MJX-EVT: the privileged expert, an image-only baseline, random and stationary.
+"""Reference policies of MJX-EVT: the privileged expert, two image servos, random and stationary.
 
 A policy is a pair of pure functions over one world (vmap them for batches):
 
     carry = policy.init(state)                      # at the start of every episode
     carry, action = policy.act(carry, state, key)   # action: body-frame (vx, vy, wz)
 
-Only `expert` reads privileged data (`state.sim`, `state.info`); `color_servo` sees what a learned policy
+Only `expert` reads privileged data (`state.sim`, `state.info`) and `box_servo` the target's mask;
+`color_servo` sees what a learned policy
 sees: `state.obs` and `state.instruction`.
 
 * `expert`: follows the target's own (collision-free) route and keeps `gap` metres of it behind the target,
@@ -14,6 +15,8 @@ sees: `state.obs` and `state.instruction`.
   the instruction's shirt colour (pants colour when the shirt is white, black or gray), servos the mask
   centroid's bearing to 0 and its apparent height to the height of a person at 2 m, and turns towards the
   side it last saw the target when the mask is empty.
+* `box_servo`: the paper's IBVS row proper, whose detector is ground truth: the same servo law on the
+  target's own pixels (its rendered mask, any view), so it reads that one privileged field.
 * `random`: uniform commands within the limits. `stationary`: zeros.
 * `mixture`: the DAgger / DART data policy: per step the expert's command (with noise) with probability
   beta, else the learner's; both carries advance every step, so the expert can relabel any visited state.
@@ -36,7 +39,8 @@ from trackvla_jax.sim.robot import RobotConfig
 from trackvla_jax.tokenizer import COLOR_NAMES, WordTokenizer
 
 __all__ = [
-    "POLICIES", "Policy", "color_servo", "expert", "mixture", "random_policy", "replay", "stationary",
+    "POLICIES", "Policy", "box_servo", "color_servo", "expert", "mixture", "random_policy", "replay",
+    "stationary",
 ]  # fmt: skip
 
 
@@ -161,7 +165,6 @@ def color_servo(
 
     def act(carry, state, key):
         del key
-        last_bearing, unseen = carry
         ins = state.instruction
         # colour words in order of appearance: shirt first, then pants
         is_color = jnp.any(ins[:, None] == jnp.asarray(_COLOR_WORD_IDS)[None], -1)
@@ -182,26 +185,76 @@ def color_servo(
         greyish = jnp.linalg.norm(c - 1.0 / 3.0, axis=-1) < 0.03
         match_a = greyish & (jnp.abs(bright[..., 0] - lum) < 0.25)
         mask = jnp.where(achrom, match_a, match_c) & has_colors
-        n = jnp.sum(mask)
-        hgt, wid = mask.shape
-        cols = jnp.arange(wid, dtype=jnp.float32)
-        cx = jnp.sum(mask * cols[None]) / jnp.maximum(n, 1)
-        u = 1.0 - (cx + 0.5) * 2.0 / wid
-        bearing = jnp.arctan(u * math.tan(hfov / 2))
-        row_any = jnp.any(mask, axis=1)
-        top = jnp.argmax(row_any)
-        bottom = hgt - 1 - jnp.argmax(row_any[::-1])
-        span = (bottom - top + 1).astype(jnp.float32) / hgt
+        n, bearing, span = _measure(mask[None], hfov)
         # the mask covers the shirt (~35% of a person) or the pants (~47%): scale to the person's height
         person = span / jnp.where(pick == pants, 0.47, 0.35) * 0.9
-        seen = n >= 4
-        dist_err = jnp.clip(height_2m_frac / jnp.maximum(person, 1e-3) - 1.0, -1.0, 1.0)
-        vx = jnp.where(seen, k_dist * dist_err * 2.0, 0.0)
-        wz = jnp.where(seen, k_yaw * bearing, jnp.where(last_bearing >= 0, 1.0, -1.0) * 0.9)
-        new_carry = (jnp.where(seen, bearing, last_bearing), jnp.where(seen, 0, unseen + 1))
-        return new_carry, jnp.stack([vx, jnp.zeros(()), wz])
+        return _servo(carry, n >= 4, bearing, person, height_2m_frac, k_yaw, k_dist)
 
     return Policy("color_servo", init, act)
+
+
+def box_servo(
+    hfov: float = math.pi / 2,
+    height_2m_frac: float = 0.425,
+    k_yaw: float = 2.0,
+    k_dist: float = 1.2,
+    min_pixels: int = 4,
+) -> Policy:
+    """IBVS on a ground-truth detector: the target's own pixels (`state.info["seg"] == 1`, every view).
+
+    The paper's IBVS row has a ground-truth-box detector; this is its MJX-EVT analogue, so it reads one
+    privileged field, the target's mask, and nothing else: it turns to the bearing of the view that shows
+    most of the target and drives so that the mask's height is that of a person at 2 m (``height_2m_frac``
+    of the image, 0.425 for a 1.7 m person in a 90 deg camera at 0.7 m); target unseen: as `color_servo`.
+    """
+
+    def init(state):
+        return (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
+
+    def act(carry, state, key):
+        del key
+        n, bearing, span = _measure(state.info["seg"] == 1, hfov)
+        return _servo(carry, n >= min_pixels, bearing, span, height_2m_frac, k_yaw, k_dist)
+
+    return Policy("box_servo", init, act, privileged=True)
+
+
+def _measure(mask, hfov: float):
+    """(pixels, bearing, height) of the target in the view of ``mask`` bool [N, H, W] with most pixels.
+
+    View v looks v * 2 pi / N to the left of the robot's heading (the camera rig); bearing (rad) of the
+    mask's mean column, height = rows from its top to its bottom pixel / H.
+    """
+    views, hgt, wid = mask.shape
+    counts = jnp.sum(mask, axis=(1, 2))
+    v = jnp.argmax(counts)
+    m = mask[v]
+    n = counts[v]
+    cols = jnp.arange(wid, dtype=jnp.float32)
+    cx = jnp.sum(m * cols[None]) / jnp.maximum(n, 1)
+    u = 1.0 - (cx + 0.5) * 2.0 / wid
+    bearing = jnp.arctan(u * math.tan(hfov / 2))
+    if views > 1:
+        bearing = wrap_angle(bearing + v * (2 * math.pi / views))
+    row_any = jnp.any(m, axis=1)
+    top = jnp.argmax(row_any)
+    bottom = hgt - 1 - jnp.argmax(row_any[::-1])
+    return n, bearing, (bottom - top + 1).astype(jnp.float32) / hgt
+
+
+def _servo(carry, seen, bearing, person, height_2m_frac: float, k_yaw: float, k_dist: float):
+    """The servo law of both image baselines: (new carry, command [3]) from what was measured.
+
+    Seen: turn the bearing to 0 (``k_yaw``) and drive the apparent person height ``person`` (image
+    fraction) to ``height_2m_frac``; unseen: stand and turn towards the side the target was last seen.
+    carry: (last seen bearing, steps since seen).
+    """
+    last_bearing, unseen = carry
+    dist_err = jnp.clip(height_2m_frac / jnp.maximum(person, 1e-3) - 1.0, -1.0, 1.0)
+    vx = jnp.where(seen, k_dist * dist_err * 2.0, 0.0)
+    wz = jnp.where(seen, k_yaw * bearing, jnp.where(last_bearing >= 0, 1.0, -1.0) * 0.9)
+    new_carry = (jnp.where(seen, bearing, last_bearing), jnp.where(seen, 0, unseen + 1))
+    return new_carry, jnp.stack([vx, jnp.zeros(()), wz])
 
 
 def random_policy(robot: RobotConfig | None = None) -> Policy:
@@ -273,4 +326,7 @@ def replay(actions) -> Policy:
     return Policy("replay", init, act)
 
 
-POLICIES = {"expert": expert, "color_servo": color_servo, "random": random_policy, "stationary": stationary}
+POLICIES = {
+    "expert": expert, "box_servo": box_servo, "color_servo": color_servo, "random": random_policy,
+    "stationary": stationary,
+}  # fmt: skip
