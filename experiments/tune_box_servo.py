@@ -1,9 +1,10 @@
 """Tune `sim.policies.box_servo` (IBVS on the ground-truth target mask) on development banks.
 
-The paper's IBVS row is a classical baseline with a ground-truth-box detector; to make ours a fair one, its
-three gains are chosen by a grid search on STT and DT episodes drawn from ``common.DEV_KEY`` (never the
-evaluation banks of ``common.EVAL_KEY``). Every configuration plays the same episodes (one compiled
-program: the gains are traced arguments). The best mean SR over the two splits (then TR) wins.
+The paper's IBVS row is a classical servo on a detector's boxes; ours is given the true target mask (a
+perfect detector). To make it a fair baseline, its three gains are chosen by a grid search on STT and DT
+episodes drawn from ``common.DEV_KEY`` (never the evaluation banks of ``common.EVAL_KEY``). Every
+configuration plays the same episodes (one compiled program: the gains are traced arguments). The best
+mean SR over the two splits (then TR) wins.
 
     python experiments/tune_box_servo.py --episodes 128 --out results
 """
@@ -33,10 +34,12 @@ from trackvla_jax.sim.rollout import rollout
 
 log = logging.getLogger("tune_box_servo")
 SPLITS = ("STT", "DT")
+# a first grid, k_yaw (1.5, 2.5, 4.0) x k_dist (0.8, 1.5, 2.5) x hold_height (0.425, 0.5), put its best at
+# the largest k_dist and height (results/box_servo_tuning_grid1_cpu.json): this one extends both
 GRID = {
-    "k_yaw": (1.5, 2.5, 4.0),
-    "k_dist": (0.8, 1.5, 2.5),
-    "height_2m_frac": (0.425, 0.5),  # the apparent height of a 1.7 m person at 2.0 m / 1.7 m
+    "k_yaw": (1.0, 1.5, 2.5),
+    "k_dist": (1.5, 2.5, 4.0),
+    "hold_height": (0.5, 0.6),  # the apparent height of a 1.7 m person at 1.7 m / 1.4 m
 }
 
 
@@ -45,7 +48,7 @@ def scorer(env, hfov: float):
     protocol, steps = env.cfg.eval_protocol, env.cfg.eval_protocol.max_steps
 
     def run(gains, states, keys):
-        pol = policies.box_servo(hfov, k_yaw=gains[0], k_dist=gains[1], height_2m_frac=gains[2])
+        pol = policies.box_servo(hfov, k_yaw=gains[0], k_dist=gains[1], hold_height=gains[2])
 
         def one(s, k):
             final, _, _ = rollout(env, pol, s, pol.init(s), k, steps)

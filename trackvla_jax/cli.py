@@ -282,7 +282,9 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
         choices=["evt-bench", "unrealcv"],
         help="success rule (default EVT-Bench)",
     )
-    p.add_argument("--policy", default="expert", help="expert, color_servo, random, stationary or trackvla")
+    p.add_argument(
+        "--policy", default="expert", help="expert, box_servo, color_servo, random, stationary or trackvla"
+    )
     p.add_argument("--seed", type=int, default=0, help="episode keys (default 0)")
     p.add_argument(
         "--checkpoint",

@@ -37,7 +37,7 @@ def _act(seg, carry=None, **gains):
 
 def test_a_centred_target_at_two_metres_needs_no_command():
     h = round(0.425 * SIZE)  # the apparent height of a person at 2 m
-    (bearing, unseen), cmd = _act(_seg(1, 0, (17, 23), (10, 10 + h)))
+    (bearing, unseen), cmd = _act(_seg(1, 0, (17, 23), (10, 10 + h)), hold_height=0.425)
     np.testing.assert_allclose(np.asarray(cmd), 0.0, atol=0.03)
     assert int(unseen) == 0 and abs(float(bearing)) < 1e-6
 

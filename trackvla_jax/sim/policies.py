@@ -15,8 +15,8 @@ sees: `state.obs` and `state.instruction`.
   the instruction's shirt colour (pants colour when the shirt is white, black or gray), servos the mask
   centroid's bearing to 0 and its apparent height to the height of a person at 2 m, and turns towards the
   side it last saw the target when the mask is empty.
-* `box_servo`: the paper's IBVS row proper, whose detector is ground truth: the same servo law on the
-  target's own pixels (its rendered mask, any view), so it reads that one privileged field.
+* `box_servo`: the paper's IBVS row with a perfect detector: the same servo law on the target's own
+  pixels (its rendered mask, any view), so it reads that one privileged field.
 * `random`: uniform commands within the limits. `stationary`: zeros.
 * `mixture`: the DAgger / DART data policy: per step the expert's command (with noise) with probability
   beta, else the learner's; both carries advance every step, so the expert can relabel any visited state.
@@ -195,17 +195,20 @@ def color_servo(
 
 def box_servo(
     hfov: float = math.pi / 2,
-    height_2m_frac: float = 0.425,
-    k_yaw: float = 2.0,
-    k_dist: float = 1.2,
+    hold_height: float = 0.6,
+    k_yaw: float = 1.5,
+    k_dist: float = 4.0,
     min_pixels: int = 4,
 ) -> Policy:
     """IBVS on a ground-truth detector: the target's own pixels (`state.info["seg"] == 1`, every view).
 
-    The paper's IBVS row has a ground-truth-box detector; this is its MJX-EVT analogue, so it reads one
+    The paper's IBVS row servos on the box of a detector (GroundingDINO); this one is given the truth, so it
+    is that row with a perfect detector (no miss, no look-alike taken for the target). It reads one
     privileged field, the target's mask, and nothing else: it turns to the bearing of the view that shows
-    most of the target and drives so that the mask's height is that of a person at 2 m (``height_2m_frac``
-    of the image, 0.425 for a 1.7 m person in a 90 deg camera at 0.7 m); target unseen: as `color_servo`.
+    most of the target and drives so that the mask is ``hold_height`` of the image high (a 1.7 m person in
+    the 90 deg camera: 0.425 at 2 m, 0.6 at 1.4 m); target unseen: as `color_servo`. The defaults are the
+    best of a grid search on development banks (`experiments/tune_box_servo.py`,
+    ``results/box_servo_tuning_cpu.json``: SR 70% mean over STT and DT there).
     """
 
     def init(state):
@@ -214,7 +217,7 @@ def box_servo(
     def act(carry, state, key):
         del key
         n, bearing, span = _measure(state.info["seg"] == 1, hfov)
-        return _servo(carry, n >= min_pixels, bearing, span, height_2m_frac, k_yaw, k_dist)
+        return _servo(carry, n >= min_pixels, bearing, span, hold_height, k_yaw, k_dist)
 
     return Policy("box_servo", init, act, privileged=True)
 
@@ -242,15 +245,15 @@ def _measure(mask, hfov: float):
     return n, bearing, (bottom - top + 1).astype(jnp.float32) / hgt
 
 
-def _servo(carry, seen, bearing, person, height_2m_frac: float, k_yaw: float, k_dist: float):
+def _servo(carry, seen, bearing, person, hold_height: float, k_yaw: float, k_dist: float):
     """The servo law of both image baselines: (new carry, command [3]) from what was measured.
 
     Seen: turn the bearing to 0 (``k_yaw``) and drive the apparent person height ``person`` (image
-    fraction) to ``height_2m_frac``; unseen: stand and turn towards the side the target was last seen.
+    fraction) to ``hold_height``; unseen: stand and turn towards the side the target was last seen.
     carry: (last seen bearing, steps since seen).
     """
     last_bearing, unseen = carry
-    dist_err = jnp.clip(height_2m_frac / jnp.maximum(person, 1e-3) - 1.0, -1.0, 1.0)
+    dist_err = jnp.clip(hold_height / jnp.maximum(person, 1e-3) - 1.0, -1.0, 1.0)
     vx = jnp.where(seen, k_dist * dist_err * 2.0, 0.0)
     wz = jnp.where(seen, k_yaw * bearing, jnp.where(last_bearing >= 0, 1.0, -1.0) * 0.9)
     new_carry = (jnp.where(seen, bearing, last_bearing), jnp.where(seen, 0, unseen + 1))

@@ -1,0 +1,157 @@
+"""The EVT-Bench main table on MJX-EVT: STT / DT / AT x {SR, TR, CR}, one and four views.
+
+Rows: trained TrackVLA++ policies (``--trackvla NAME=WORKDIR``, each on the views it was trained with), the
+privileged expert, the IBVS row with a perfect detector (`box_servo`, tuned by `tune_box_servo.py` on
+development banks), the colour-mask servo (the same law on colour-matched pixels: an image-only detector),
+random and stationary. Every row of a split plays the same episodes, drawn from ``common.EVAL_KEY``, which
+no training round and no tuning draws from (so rows are paired); 95% intervals.
+
+    python experiments/main_table.py eval --episodes 1024 --views 1 4 --trackvla full=runs/s64r3
+    python experiments/main_table.py report        # -> results/main_table.md from every main_table_*.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
+
+log = logging.getLogger("main_table")
+SPLITS = ("STT", "DT", "AT")
+RECORDS = ("success", "tracking_rate", "collision")
+BASELINES = ("expert", "box_servo", "color_servo", "random", "stationary")
+# the paper's Table (EVT-Bench, Habitat): SR / TR / CR on STT, DT, AT; for reference, not comparable
+PAPER = {  # as printed
+    "IBVS (GroundingDINO boxes)": ("42.9", "56.2", "3.75", "10.6", "28.4", "6.14", "15.2", "39.5", "4.90"),
+    "TrackVLA++ single view": ("86.0", "81.0", "2.10", "66.5", "68.8", "4.71", "51.2", "63.4", "15.9"),
+    "TrackVLA++ four views": ("90.9", "82.7", "1.50", "74.0", "73.7", "3.51", "55.9", "63.8", "15.1"),
+}
+
+
+def _trackvla_rows(specs, views: int):
+    """[(name, policy)] of the trained policies given as NAME=WORKDIR whose config has ``views`` views."""
+    from trackvla_jax import agent
+    from trackvla_jax.configs import from_json
+    from trackvla_jax.train.export import load_export_meta
+    from trackvla_jax.train.loop import export_dir, load_policy_params
+
+    rows = []
+    for spec in specs:
+        name, sep, workdir = spec.partition("=")
+        if not sep or not name or not workdir:
+            raise SystemExit(f"--trackvla: expected NAME=WORKDIR, got {spec!r}")
+        params_dir = export_dir(workdir)
+        cfg = from_json(load_export_meta(params_dir).get("config"))  # the config it was trained with
+        if cfg.model.num_views == views:
+            rows.append((name, agent.sim_policy(load_policy_params(params_dir, cfg), cfg.model, name=name)))
+    return rows
+
+
+def evaluate_rows(args) -> dict:
+    from trackvla_jax.sim import evaluate, policies
+    from trackvla_jax.sim.env import EnvConfig, make_env
+
+    out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
+    path = Path(args.out) / f"main_table_{common.slug(common.card())}.json"
+    t0 = time.perf_counter()
+    for views in args.views:
+        pols = _trackvla_rows(args.trackvla, views)
+        pols += [(name, policies.POLICIES[name]()) for name in BASELINES]
+        for i, split in enumerate(SPLITS):
+            env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))
+            worlds = min(args.worlds, args.episodes)
+            bank = evaluate.episode_bank(
+                env, jax.random.PRNGKey(common.EVAL_KEY + i), worlds, -(-args.episodes // worlds)
+            )
+            for name, pol in pols:
+                recs, timing = evaluate.run_episodes(
+                    env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, progress=False
+                )
+                out["rows"][f"{views}/{split}/{name}"] = {
+                    k: np.asarray(recs[k], float).tolist() for k in RECORDS
+                }
+                sr, tr = (100 * np.mean(recs[k]) for k in ("success", "tracking_rate"))
+                log.info("%d view(s) %s %-12s SR %5.1f%%  TR %5.1f%%  (%.0f s)", views, split, name, sr, tr,
+                         timing["wall_s"])  # fmt: skip
+            out["wall_s"] = time.perf_counter() - t0
+            common.write_json(path, out)  # after every split: a run cut short keeps what it measured
+    return out
+
+
+def _cell(x, k: str) -> str:
+    from trackvla_jax.sim import metrics
+
+    n = len(x["success"])
+    s = metrics.summarize(
+        {**{r: np.asarray(v) for r, v in x.items()}, "lost": np.zeros(n), "length": np.zeros(n)}
+    )
+    return f"{100 * s[k]['mean']:.1f} [{100 * s[k]['lo']:.1f}, {100 * s[k]['hi']:.1f}]"
+
+
+def report(args) -> str:
+    files = sorted(Path(args.out).glob("main_table_*.json"))
+    if not files:
+        raise SystemExit(f"--out: no main_table_*.json in {args.out}; run eval first")
+    head = (
+        "| views | policy | "
+        + " | ".join(f"{s} {k}" for s in SPLITS for k in ("SR %", "TR %", "CR %"))
+        + " |"
+    )
+    lines = ["# EVT-Bench main table on MJX-EVT (`experiments/main_table.py`)", ""]
+    for f in files:
+        r = json.loads(f.read_text())
+        lines += [f"## {r['card']}: {r['episodes']} episodes per cell, {r['image_size']} px", "", head,
+                  "|---|---|" + "---|" * 9]  # fmt: skip
+        names = dict.fromkeys(k.split("/", 2)[2] for k in r["rows"])
+        for views in sorted({int(k.split("/")[0]) for k in r["rows"]}):
+            for name in names:
+                cells = [r["rows"].get(f"{views}/{s}/{name}") for s in SPLITS]
+                if all(c is None for c in cells):
+                    continue
+                txt = [_cell(c, k) if c else "-" for c in cells for k in RECORDS]
+                lines.append(f"| {views} | {name} | " + " | ".join(txt) + " |")
+        lines.append("")
+    lines += ["The paper's rows (EVT-Bench in Habitat; another simulator, for reference only):", "", head,
+              "|---|---|" + "---|" * 9]  # fmt: skip
+    for name, cells in PAPER.items():
+        lines.append(f"| - | {name} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n"
+    path = Path(args.out) / "main_table.md"
+    tmp = path.with_suffix(".md.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)  # atomic
+    return text
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("modes", nargs="+", choices=["eval", "report"], help="run in this order")
+    p.add_argument("--episodes", type=int, default=1024, help="episodes per split (>= 1,000 for the table)")
+    p.add_argument("--worlds", type=int, default=1024)
+    p.add_argument("--views", type=int, nargs="+", default=[1, 4], choices=[1, 4])
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument("--trackvla", nargs="*", default=[], metavar="NAME=WORKDIR", help="trained policies")
+    p.add_argument("--out", default="results")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.episodes < 1 or args.worlds < 1:
+        raise SystemExit(f"--episodes/--worlds: expected >= 1, got {args.episodes}/{args.worlds}")
+    for mode in args.modes:
+        print(evaluate_rows(args)["wall_s"] if mode == "eval" else report(args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
