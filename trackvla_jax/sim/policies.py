@@ -5,9 +5,8 @@ A policy is a pair of pure functions over one world (vmap them for batches):
     carry = policy.init(state)                      # at the start of every episode
     carry, action = policy.act(carry, state, key)   # action: body-frame (vx, vy, wz)
 
-Only `expert` reads privileged data (`state.sim`, `state.info`) and `box_servo` the target's mask;
-`color_servo` sees what a learned policy
-sees: `state.obs` and `state.instruction`.
+Only `expert` reads privileged data (`state.sim`, `state.info`), and `box_servo` the target's mask;
+`color_servo` sees what a learned policy sees: `state.obs` and `state.instruction`.
 
 * `expert`: follows the target's own (collision-free) route and keeps `gap` metres of it behind the target,
   facing the target, sidestepping other humans. It is the upper-bound row and the data generator.
