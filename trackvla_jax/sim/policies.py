@@ -159,9 +159,6 @@ def color_servo(
     palette = jnp.asarray(hu.COLORS_RGB)
     chroma = palette / jnp.sum(palette, -1, keepdims=True)
 
-    def init(state):
-        return (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
-
     def act(carry, state, key):
         del key
         ins = state.instruction
@@ -189,7 +186,7 @@ def color_servo(
         person = span / jnp.where(pick == pants, 0.47, 0.35) * 0.9
         return _servo(carry, n >= 4, bearing, person, height_2m_frac, k_yaw, k_dist)
 
-    return Policy("color_servo", init, act)
+    return Policy("color_servo", _servo_init, act)
 
 
 def box_servo(
@@ -210,15 +207,12 @@ def box_servo(
     ``results/box_servo_tuning_cpu.json``: SR 70% mean over STT and DT there).
     """
 
-    def init(state):
-        return (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
-
     def act(carry, state, key):
         del key
         n, bearing, span = _measure(state.info["seg"] == 1, hfov)
         return _servo(carry, n >= min_pixels, bearing, span, hold_height, k_yaw, k_dist)
 
-    return Policy("box_servo", init, act, privileged=True)
+    return Policy("box_servo", _servo_init, act, privileged=True)
 
 
 def _measure(mask, hfov: float):
@@ -242,6 +236,12 @@ def _measure(mask, hfov: float):
     top = jnp.argmax(row_any)
     bottom = hgt - 1 - jnp.argmax(row_any[::-1])
     return n, bearing, (bottom - top + 1).astype(jnp.float32) / hgt
+
+
+def _servo_init(state):
+    """The image servos' carry at an episode's start: (last seen bearing 0, steps since seen 0)."""
+    del state
+    return (jnp.zeros((), jnp.float32), jnp.zeros((), jnp.int32))
 
 
 def _servo(carry, seen, bearing, person, hold_height: float, k_yaw: float, k_dist: float):
