@@ -14,19 +14,25 @@ RESULTS = ROOT / "results"
 
 
 @pytest.mark.parametrize(
-    ("script", "table", "patterns"),
+    ("script", "mode", "table", "patterns"),
     [
-        ("bench_backbones.py", "backbones.md", ("backbones_*.json", "qwen2_profile_*.json")),
-        ("bench_sim.py", "sim.md", ("sim_*.json",)),
-        ("bench_serve.py", "serve.md", ("serve_*.json",)),
+        (
+            "bench_backbones.py",
+            "--summary-only",
+            "backbones.md",
+            ("backbones_*.json", "qwen2_profile_*.json"),
+        ),
+        ("bench_sim.py", "--summary-only", "sim.md", ("sim_*.json",)),
+        ("bench_serve.py", "--summary-only", "serve.md", ("serve_*.json",)),
+        ("main_table.py", "report", "main_table.md", ("main_table_*.json",)),
     ],
 )
-def test_summary_tables_rebuild_from_their_json(tmp_path, script, table, patterns):
+def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, patterns):
     for pattern in patterns:
         for f in RESULTS.glob(pattern):
             shutil.copy(f, tmp_path / f.name)
     subprocess.run(
-        [sys.executable, str(ROOT / "experiments" / script), "--out", str(tmp_path), "--summary-only"],
+        [sys.executable, str(ROOT / "experiments" / script), mode, "--out", str(tmp_path)],
         check=True,
         capture_output=True,
         cwd=ROOT,
