@@ -94,12 +94,7 @@ def evaluate_rows(args) -> dict:
 
 
 def _pct(x) -> str:
-    from trackvla_jax.sim import metrics
-
-    s = metrics.summarize({**{k: np.asarray(v) for k, v in x.items()}, "lost": np.zeros(len(x["success"])),
-                           "length": np.zeros(len(x["success"]))})  # fmt: skip
-    cell = lambda k: f"{100 * s[k]['mean']:.1f} [{100 * s[k]['lo']:.1f}, {100 * s[k]['hi']:.1f}]"
-    return " | ".join(cell(k) for k in RECORDS)
+    return " | ".join(common.rate_cell(x, k) for k in RECORDS)
 
 
 def report(args) -> str:
@@ -124,7 +119,7 @@ def report(args) -> str:
             lines.append(f"| full - {name} | {cell(d['success'])} | {cell(d['tracking_rate'])} |")
         lines.append("")
     text = "\n".join(lines)
-    (Path(args.out) / "ablation.md").write_text(text)
+    common.write_text(Path(args.out) / "ablation.md", text)
     return text
 
 

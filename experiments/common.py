@@ -1,4 +1,5 @@
-"""Helpers shared by the benchmark and experiment scripts: timing, the card's limits, names, atomic JSON.
+"""Helpers shared by the benchmark and experiment scripts: timing, the card's limits, names, bank keys,
+atomic files, interval cells.
 
 Every script imports from here and from `trackvla_jax`, never from another script's private helpers.
 """
@@ -13,6 +14,9 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+
+from trackvla_jax.train.atomic import atomic_write
 
 SIM_STEPS = 20  # control steps per timed `random_rollout`
 
@@ -20,6 +24,7 @@ SIM_STEPS = 20  # control steps per timed `random_rollout`
 # baseline, diagnostics): banks drawn from DEV_KEY. No training round draws from either.
 EVAL_KEY = 424_242
 DEV_KEY = 515_151
+DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)  # band edges (m) of tables by the target's true distance
 
 
 def median_time(fn, *args, iters: int = 10) -> float:
@@ -99,13 +104,27 @@ def slug(text: str) -> str:
     return "".join(c if c.isalnum() else "_" for c in text.lower()).strip("_")
 
 
-def write_json(path: Path, obj) -> None:
-    """Write ``obj`` as JSON at ``path`` atomically (a temporary file renamed over it)."""
+def write_text(path: Path, text: str) -> None:
+    """Write ``text`` at ``path`` atomically (`trackvla_jax.train.atomic`), creating its folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(json.dumps(obj, indent=1))
-    tmp.replace(path)
+    atomic_write(path, lambda f: f.write(text.encode()))
+
+
+def write_json(path: Path, obj) -> None:
+    """Write ``obj`` as JSON at ``path`` atomically."""
+    write_text(path, json.dumps(obj, indent=1))
+
+
+def rate_cell(records: dict, key: str) -> str:
+    """``"mean [lo, hi]"`` in percent of one metric of per-episode ``records`` (lists [E] of success,
+    tracking_rate, collision, ...), with `sim.metrics.summarize`'s 95% interval."""
+    from trackvla_jax.sim import metrics
+
+    n = len(records["success"])
+    arrays = {"lost": np.zeros(n), "length": np.zeros(n), **{k: np.asarray(v) for k, v in records.items()}}
+    s = metrics.summarize(arrays)[key]
+    return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
 
 
 def free_port() -> int:

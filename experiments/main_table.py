@@ -90,16 +90,6 @@ def evaluate_rows(args) -> dict:
     return out
 
 
-def _cell(x, k: str) -> str:
-    from trackvla_jax.sim import metrics
-
-    n = len(x["success"])
-    s = metrics.summarize(
-        {**{r: np.asarray(v) for r, v in x.items()}, "lost": np.zeros(n), "length": np.zeros(n)}
-    )
-    return f"{100 * s[k]['mean']:.1f} [{100 * s[k]['lo']:.1f}, {100 * s[k]['hi']:.1f}]"
-
-
 def report(args) -> str:
     files = sorted(Path(args.out).glob("main_table_*.json"))
     if not files:
@@ -120,7 +110,7 @@ def report(args) -> str:
                 cells = [r["rows"].get(f"{views}/{s}/{name}") for s in SPLITS]
                 if all(c is None for c in cells):
                     continue
-                txt = [_cell(c, k) if c else "-" for c in cells for k in RECORDS]
+                txt = [common.rate_cell(c, k) if c else "-" for c in cells for k in RECORDS]
                 lines.append(f"| {views} | {name} | " + " | ".join(txt) + " |")
         lines.append("")
     lines += ["The paper's rows (EVT-Bench in Habitat; another simulator, for reference only):", "", head,
@@ -128,10 +118,7 @@ def report(args) -> str:
     for name, cells in PAPER.items():
         lines.append(f"| - | {name} | " + " | ".join(cells) + " |")
     text = "\n".join(lines) + "\n"
-    path = Path(args.out) / "main_table.md"
-    tmp = path.with_suffix(".md.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)  # atomic
+    common.write_text(Path(args.out) / "main_table.md", text)
     return text
 
 

@@ -43,7 +43,6 @@ from trackvla_jax.train.loop import load_policy_params
 
 log = logging.getLogger("perception_gap")
 NOISE = ((6.0, 0.3), (12.0, 0.6), (24.0, 1.2))  # (angle sd in degrees, distance sd in m)
-DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)  # band edges (m) of the token errors by true distance
 
 
 def noisy_true_token(cfg, angle_sd_deg: float, dist_sd_m: float):
@@ -124,7 +123,7 @@ def token_errors(env, policy, bank, polar) -> dict:
     }
 
 
-def _by_distance(true_dist, labelled, said_valid, dist_err, edges=DIST_BANDS) -> dict:
+def _by_distance(true_dist, labelled, said_valid, dist_err, edges=common.DIST_BANDS) -> dict:
     """Per band of true distance (m) over the steps labelled in view: how many, how often the model says
     ``<invalid>``, and its mean signed distance error where it names a sector (+ = says farther)."""
     out = {}

@@ -28,7 +28,6 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common
-from perception_gap import DIST_BANDS
 
 from trackvla_jax import polar_cot
 from trackvla_jax.configs import get_config
@@ -46,7 +45,7 @@ def coverage(cfg, params) -> dict:
     seen = alive & valid
     bands = {
         f"{lo:g}-{hi:g} m": float(((dist >= lo) & (dist < hi) & seen).sum() / max(seen.sum(), 1))
-        for lo, hi in itertools.pairwise(DIST_BANDS)
+        for lo, hi in itertools.pairwise(common.DIST_BANDS)
     }
     return {
         "frames": int(alive.sum()),
