@@ -45,7 +45,6 @@ __all__ = [
     "plan_route",
     "reference_steps",
     "route_position",
-    "sample_free_cell",
     "segment_clear",
     "step_humans",
 ]
@@ -281,14 +280,9 @@ def segment_clear(grid: PlanGrid, a, b, samples: int = 24, skip: float = 0.0):
     return jnp.all(grid.free[rc[:, 0], rc[:, 1]])
 
 
-def sample_free_cell(key, mask, weights=None):
-    """Uniformly random cell centre index (row, col) int32 [2] among True cells of ``mask`` [h, w]."""
-    u = jax.random.uniform(key, mask.shape)
-    return free_cell(u if weights is None else u * weights, mask)
-
-
 def free_cell(u, mask):
-    """The cell index (row, col) int32 [2] where ``u`` [h, w] is largest among True cells of ``mask``."""
+    """The cell index (row, col) int32 [2] where ``u`` [h, w] is largest among True cells of ``mask``: a
+    uniformly random such cell when ``u`` is uniform noise."""
     flat = jnp.argmax(jnp.where(mask, u + 1e-6, -1.0))
     return jnp.stack([flat // mask.shape[1], flat % mask.shape[1]]).astype(jnp.int32)
 
