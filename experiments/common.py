@@ -127,6 +127,21 @@ def rate_cell(records: dict, key: str) -> str:
     return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
 
 
+def trained_runs(specs) -> list:
+    """[(name, run config, parameters)] of the trained runs given as ``NAME=WORKDIR`` (a training workdir or
+    its params folder), each with the config it was trained with."""
+    from trackvla_jax.train.loop import load_policy_params, trained_config
+
+    rows = []
+    for spec in specs:
+        name, sep, workdir = spec.partition("=")
+        if not sep or not name or not workdir:
+            raise SystemExit(f"--trackvla: expected NAME=WORKDIR, got {spec!r}")
+        cfg = trained_config(workdir)
+        rows.append((name, cfg, load_policy_params(workdir, cfg)))
+    return rows
+
+
 def free_port() -> int:
     """A TCP port free on the loopback interface now (for a server started next)."""
     import socket

@@ -40,34 +40,19 @@ PAPER = {  # as printed
 }
 
 
-def _trackvla_rows(specs, views: int):
-    """[(name, policy)] of the trained policies given as NAME=WORKDIR whose config has ``views`` views."""
-    from trackvla_jax import agent
-    from trackvla_jax.configs import from_json
-    from trackvla_jax.train.export import load_export_meta
-    from trackvla_jax.train.loop import export_dir, load_policy_params
-
-    rows = []
-    for spec in specs:
-        name, sep, workdir = spec.partition("=")
-        if not sep or not name or not workdir:
-            raise SystemExit(f"--trackvla: expected NAME=WORKDIR, got {spec!r}")
-        params_dir = export_dir(workdir)
-        cfg = from_json(load_export_meta(params_dir).get("config"))  # the config it was trained with
-        if cfg.model.num_views == views:
-            rows.append((name, agent.sim_policy(load_policy_params(params_dir, cfg), cfg.model, name=name)))
-    return rows
-
-
 def evaluate_rows(args) -> dict:
+    from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
 
     out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
     path = Path(args.out) / f"main_table_{common.slug(common.card())}.json"
     t0 = time.perf_counter()
+    trained = common.trained_runs(args.trackvla)
     for views in args.views:
-        pols = _trackvla_rows(args.trackvla, views)
+        pols = [
+            (n, agent.sim_policy(p, c.model, name=n)) for n, c, p in trained if c.model.num_views == views
+        ]
         pols += [(name, policies.POLICIES[name]()) for name in BASELINES]
         for i, split in enumerate(SPLITS):
             env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))

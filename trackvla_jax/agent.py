@@ -24,13 +24,18 @@ from trackvla_jax.sim.robot import RobotConfig, waypoints_to_command
 __all__ = ["env_config", "episode_rig", "sim_policy", "true_token"]
 
 
-def env_config(cfg: RunConfig, camera_jitter: bool | None = None) -> EnvConfig:
+def env_config(
+    cfg: RunConfig, camera_jitter: bool | None = None, appearances: str | None = None
+) -> EnvConfig:
     """The MJX-EVT environment of a run: ``data.split``, the model's views and image size, and camera
-    randomisation when ``camera_jitter`` (None: ``data.camera_jitter``, as for training data)."""
+    randomisation when ``camera_jitter`` (None: ``data.camera_jitter``, as for training data); the
+    appearance partition ``appearances`` (None: ``data.appearances``, what training draws; evaluation
+    passes "all", the benchmark's)."""
     m, d = cfg.model, cfg.data
     jitter = d.camera_jitter if camera_jitter is None else camera_jitter
     kw = {"camera_jitter": CameraJitter()} if jitter else {}
-    return EnvConfig(split=d.split, num_views=m.num_views, image_size=m.image_size, **kw)
+    apps = d.appearances if appearances is None else appearances
+    return EnvConfig(split=d.split, num_views=m.num_views, image_size=m.image_size, appearances=apps, **kw)
 
 
 def episode_rig(state) -> tuple[jax.Array, jax.Array]:

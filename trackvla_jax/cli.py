@@ -65,14 +65,12 @@ def _checkpoint(args):
     (non-model fields only), checked against ``--config`` when given."""
     from pathlib import Path
 
-    from trackvla_jax.configs import from_json, override
-    from trackvla_jax.train.export import load_export_meta
-    from trackvla_jax.train.loop import export_dir, load_policy_params
+    from trackvla_jax.configs import override
+    from trackvla_jax.train.loop import load_policy_params, trained_config
 
     path = Path(args.checkpoint)
-    params_dir = export_dir(path)
     try:
-        cfg = from_json(load_export_meta(params_dir).get("config"))
+        cfg = trained_config(path)
     except (OSError, ValueError) as e:
         raise UsageError(
             f"--checkpoint: {path} holds no exported parameters with their config ({e})"
@@ -88,7 +86,7 @@ def _checkpoint(args):
                 f"({key} = {operator.attrgetter(key)(cfg)!r}); only non-model fields may be overridden here"
             )
         cfg = changed
-    return cfg, load_policy_params(params_dir, cfg)
+    return cfg, load_policy_params(path, cfg)
 
 
 def _mesh(args):

@@ -231,12 +231,16 @@ class DataConfig:
     steps: int = 300
     camera_jitter: bool = True
     seed: int = 0
+    # training draws no held-out appearance (`sim.holdout`), so the zero-shot protocol's targets are unseen
+    appearances: str = "seen"
 
     def __post_init__(self):
         for name in ("episodes", "worlds", "shard_episodes", "steps"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"data.{name}: expected an int >= 1, got {v!r}")
+        if self.appearances not in ("all", "seen"):
+            raise ValueError(f"data.appearances: expected 'seen' or 'all', got {self.appearances!r}")
 
 
 @dataclasses.dataclass(frozen=True)

@@ -118,7 +118,7 @@ def run_demo(
 
     # 3. evaluation on fresh episodes (a different key from the training data), same bank for every row
     t0 = time.perf_counter()
-    env = make_env(agent.env_config(cfg, camera_jitter=False))
+    env = make_env(agent.env_config(cfg, camera_jitter=False, appearances="all"))
     n = eval_episodes
     log.info("3/4 evaluating on %d fresh %s episodes", n, cfg.data.split)
     model_policy = agent.sim_policy(state.params, cfg.model, name="trackvla (tiny)")

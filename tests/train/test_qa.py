@@ -122,3 +122,12 @@ def test_qa_generators_on_hand_made_facts():
         q, a = qa._q_yes_no(rng, facts)
         if q[-2] == "pants":
             assert COLOR_NAMES.index(q[-3]) in palette
+
+
+def test_the_longest_question_has_max_question_words():
+    facts = {"visible": np.array([True, True]), "col": np.array([10.0, 50.0]), "width": 64,
+             "shirt": np.array([0, 1]), "pants": np.array([5, 1]), "hat": np.array([2, 2]),
+             "tall": np.array([True, False])}  # fmt: skip
+    tokens, answer = qa.qa_tokens(np.random.default_rng(0), [2], [facts], length=40)
+    assert int(np.argmax(answer[0])) == qa.MAX_QUESTION_WORDS  # a match question describing a hat
+    assert int((tokens[0] != PAD_ID).sum()) == qa.MAX_QUESTION_WORDS + qa.MAX_ANSWER_WORDS

@@ -47,7 +47,16 @@ from trackvla_jax.sim.apartment import generate_scene
 from trackvla_jax.sim.robot import RobotConfig, clip_command
 from trackvla_jax.sim.scene import Scene, SceneConfig
 
-__all__ = ["LABEL_PIXEL_FRAC", "Env", "EnvConfig", "SimState", "State", "make_env"]
+__all__ = [
+    "LABEL_PIXEL_FRAC",
+    "ZERO_SHOT_TASKS",
+    "Env",
+    "EnvConfig",
+    "SimState",
+    "State",
+    "make_env",
+    "zero_shot_config",
+]
 
 # Paper: a target with fewer than 2,500 mask pixels over all views at 640x480 is <invalid>.
 LABEL_PIXEL_FRAC = 2500.0 / (640 * 480)
@@ -63,6 +72,7 @@ class EnvConfig:
     hfov: float = math.pi / 2
     camera_height: float = 0.7
     protocol: str = "evt-bench"  # or "unrealcv"
+    appearances: str = "all"  # "seen" (training) / "unseen" (zero-shot): `sim.holdout`
     max_humans: int = 8
     min_others: int = 1
     k_nearest: int = 8
@@ -105,6 +115,7 @@ class EnvConfig:
             min_others=self.min_others,
             max_steps=self.eval_protocol.max_steps,
             dt=self.robot.control_dt,
+            appearances=self.appearances,
         )
 
     @property
@@ -259,3 +270,22 @@ def make_env(cfg: EnvConfig | None = None) -> Env:
     if not isinstance(cfg, EnvConfig):
         raise ValueError(f"cfg: expected an EnvConfig, got {type(cfg).__name__}")
     return Env(cfg)
+
+
+# The zero-shot protocol's tasks (Gym-UnrealCV's Single Target / Distractor / Unseen Objects): split and
+# the sampling weight of the objects training scenes never have (docs/design.md section 7).
+ZERO_SHOT_TASKS = {"single_target": ("STT", 0.0), "distractor": ("DT", 0.0), "unseen_objects": ("STT", 2.0)}
+ZERO_SHOT_SIZE = (14.0, 17.0)  # metres per side: larger apartments than any training draws (8-14 m)
+
+
+def zero_shot_config(task: str, num_views: int = 1, image_size: int = 64) -> EnvConfig:
+    """The `EnvConfig` of a zero-shot task (`ZERO_SHOT_TASKS`): the Gym-UnrealCV rules (500 steps, lost after
+    50 steps out of view), a held-out target appearance (`sim.holdout`), apartments of `ZERO_SHOT_SIZE`."""
+    if task not in ZERO_SHOT_TASKS:
+        raise ValueError(f"task: expected one of {sorted(ZERO_SHOT_TASKS)}, got {task!r}")
+    split, novel = ZERO_SHOT_TASKS[task]
+    scene = SceneConfig(min_size=ZERO_SHOT_SIZE[0], max_size=ZERO_SHOT_SIZE[1], novel_objects=novel)
+    return EnvConfig(
+        split=split, num_views=num_views, image_size=image_size, protocol="unrealcv", appearances="unseen",
+        scene=scene,
+    )  # fmt: skip

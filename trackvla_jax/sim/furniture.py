@@ -39,9 +39,18 @@ _TEMPLATES = np.array(
         [1, 0.15, 0.25, 0.15, 0.25, -1.0, -1.0, 0.00, 0.00, 0.3, 0.3, 0.3],  # pillar
         [1, 0.30, 0.50, 0.30, 0.50, 0.45, 0.75, 0.00, 0.00, 0.0, 0.5, 0.0],  # round table
         [1, 0.10, 0.15, 0.10, 0.15, 1.40, 1.80, 0.00, 0.00, 0.8, 0.5, 0.0],  # floor lamp
+        # never in training scenes: its weight is SceneConfig.novel_objects (0 by default)
+        [1, 0.17, 0.23, 0.17, 0.23, 1.50, 1.90, 0.00, 0.00, 0.2, 0.0, 0.0],  # mannequin
     ],
     np.float32,
 )
+
+
+_NOVEL = len(_TEMPLATES) - 1  # the template row of the objects training never sees
+_NOVEL_COLORS = np.array(
+    [[0.80, 0.12, 0.12], [0.12, 0.25, 0.80], [0.12, 0.62, 0.20], [0.92, 0.85, 0.12], [0.95, 0.50, 0.08]],
+    np.float32,
+)  # clothing-bright red, blue, green, yellow, orange
 
 
 def _choice(uu, weights):
@@ -54,7 +63,7 @@ def _furniture_candidates(d: UniformPool, cfg: SceneConfig, rooms, room_active, 
     """``max_furniture * furniture_tries`` candidates: template, size, room, pose (against a wall or free)."""
     nc, f32 = cfg.max_furniture * cfg.furniture_tries, jnp.float32
     u, randint = d.u, d.randint
-    tpl = jnp.asarray(_TEMPLATES)
+    tpl = jnp.asarray(_TEMPLATES).at[_NOVEL, 10].set(cfg.novel_objects)
     ttype = _choice(u((nc,)), tpl[:, 10])
     row = tpl[ttype]  # [nc, 12]
     kind = row[:, 0].astype(jnp.int32)
@@ -96,7 +105,9 @@ def _furniture_candidates(d: UniformPool, cfg: SceneConfig, rooms, room_active, 
     fyaw = jnp.where(against, wall_yaw, free_yaw).astype(f32)
     fhalf = jnp.stack([hx, hy], -1)
 
-    return dict(row=row, kind=kind, hx=hx, hy=hy, fz0=fz0, fz1=fz1, rb=rb, fc=fc, fyaw=fyaw, fhalf=fhalf)
+    return dict(
+        ttype=ttype, row=row, kind=kind, hx=hx, hy=hy, fz0=fz0, fz1=fz1, rb=rb, fc=fc, fyaw=fyaw, fhalf=fhalf
+    )
 
 
 def _inside_and_clear(cand: dict, bands, door_active):
@@ -181,6 +192,10 @@ def place_furniture(
     f_on, sel = _accept(cfg, cand, ok, n_target)
     row = cand["row"]
     f_color = jnp.clip(0.12 + 0.8 * u((nc, 3)), 0.0, 1.0)
+    if cfg.novel_objects > 0:  # a bright colour picked by the colour's own draw: the pool draws stay the same
+        pick = jnp.floor((f_color[:, 0] - 0.12) / 0.8 * len(_NOVEL_COLORS)).astype(jnp.int32)
+        bright = jnp.asarray(_NOVEL_COLORS)[jnp.clip(pick, 0, len(_NOVEL_COLORS) - 1)]
+        f_color = jnp.where((cand["ttype"] == _NOVEL)[:, None], bright, f_color)
     f_pattern = jnp.where(u((nc,)) < row[:, 11], randint(1, 4, (nc,)), PLAIN)
     f_scale = unif(0.08, 0.3, (nc,))
     return dict(

@@ -129,6 +129,9 @@ class SceneConfig:
     occ_margin: float = 0.25
     obstacle_max_z0: float = 2.0
     grid_pad: float = 0.5
+    # sampling weight of a furniture template training scenes never have (mannequins: the zero-shot
+    # protocol's unseen objects); 0 keeps them out
+    novel_objects: float = 0.0
 
     def __post_init__(self):
         for name in ("min_size", "max_size", "door_height", "wall_thickness", "resolution", "grid_pad"):
@@ -166,6 +169,9 @@ class SceneConfig:
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name}: expected a non-negative finite number of metres, got {v!r}")
+        v = self.novel_objects
+        if isinstance(v, bool) or not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            raise ValueError(f"novel_objects: expected a finite sampling weight >= 0, got {v!r}")
 
     @property
     def num_prisms(self) -> int:

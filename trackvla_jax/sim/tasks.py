@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from trackvla_jax.sim import holdout
 from trackvla_jax.sim import humans as hu
 from trackvla_jax.sim.scene import Scene
 from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, WordTokenizer
@@ -59,6 +60,7 @@ class TaskConfig:
     points_per_leg: int = 96
     tailgate_prob: float = 0.7  # DT/AT: chance of a tailgating look-alike
     tailgate_len: float = 6.0  # metres walked right behind the target
+    appearances: str = "all"  # or "seen" / "unseen": the zero-shot partition (`sim.holdout`)
 
     def __post_init__(self):
         if self.split not in SPLITS:
@@ -69,6 +71,10 @@ class TaskConfig:
             raise ValueError(f"min_others: expected 1..{self.max_humans - 1}, got {self.min_others}")
         if not 1 <= self.max_goals <= 3:
             raise ValueError(f"max_goals: expected 1..3, got {self.max_goals}")
+        if self.appearances not in holdout.APPEARANCE_MODES:
+            raise ValueError(
+                f"appearances: expected one of {holdout.APPEARANCE_MODES}, got {self.appearances!r}"
+            )
         lo, hi = self.start_dist
         if not 0.6 < lo <= hi:
             raise ValueError(f"start_dist: expected 0.6 < low <= high metres, got {self.start_dist}")
@@ -142,7 +148,17 @@ def _uniforms(keys, shape=()):
 _PALETTES = (hu.SHIRT_COLORS, hu.PANTS_COLORS, hu.HAT_COLORS)
 
 
-def _random_appearance(key, n: int) -> hu.Appearance:
+def _heights(u, tall, tall_band, short_band):
+    """float32 [H]: heights at ``u`` [H] in [0, 1) of the class's band (lo, hi) metres."""
+    return jnp.where(
+        tall,
+        tall_band[0] + u * (tall_band[1] - tall_band[0]),
+        short_band[0] + u * (short_band[1] - short_band[0]),
+    )
+
+
+def _random_appearance(key, n: int, mode: str = "all") -> hu.Appearance:
+    """``n`` independent appearances; ``mode`` (`sim.holdout`) keeps them seen, or the first one held out."""
     ks = jax.random.split(key, 6)
     # what jax.random.choice(ks[i], palette, (n,)) draws: palette[randint(ks[i], (n,), 0, len(palette))]
     idx = _randints(ks[:3], 0, [len(p) for p in _PALETTES], (n,))
@@ -151,11 +167,15 @@ def _random_appearance(key, n: int) -> hu.Appearance:
     hat = jnp.where(hat_u < 0.35, hat_color, -1)
     tall = tall_u < 0.5
     u = jax.random.uniform(ks[5], (n, 2))
-    height = jnp.where(
-        tall,
-        hu.TALL_HEIGHT[0] + u[:, 0] * (hu.TALL_HEIGHT[1] - hu.TALL_HEIGHT[0]),
-        hu.SHORT_HEIGHT[0] + u[:, 0] * (hu.SHORT_HEIGHT[1] - hu.SHORT_HEIGHT[0]),
-    )
+    height = _heights(u[:, 0], tall, hu.TALL_HEIGHT, hu.SHORT_HEIGHT)
+    if mode == "seen":
+        height = _heights(u[:, 0], tall, holdout.SEEN_TALL, holdout.SEEN_SHORT)
+        pants = holdout.allowed_pants(shirt, pants, jnp.full((n,), -1))
+    elif mode == "unseen":
+        first = jnp.arange(n) == 0
+        held = _heights(u[:, 0], tall, holdout.HELD_OUT_TALL, holdout.HELD_OUT_SHORT)
+        height = jnp.where(first, held, height)
+        pants = jnp.where(first, holdout.held_out_pants(shirt), pants)
     tone = u[:, 1:2]
     skin = (1 - tone) * jnp.array([0.93, 0.76, 0.62]) + tone * jnp.array([0.42, 0.28, 0.18])
     return hu.Appearance(shirt=shirt, pants=pants, hat=hat, tall=tall, height=height, skin=skin)
@@ -172,7 +192,7 @@ def _split_appearance(key, cfg: TaskConfig, lookalike: jax.Array) -> hu.Appearan
     """Target in slot 0; ``lookalike`` bool [H] marks humans that differ in exactly one attribute."""
     n = cfg.max_humans
     k_base, k_attr, k_fix, k_fix2, k_one = jax.random.split(key, 5)
-    app = _random_appearance(k_base, n)
+    app = _random_appearance(k_base, n, cfg.appearances)
     t_shirt, t_pants, t_hat, t_tall = app.shirt[0], app.pants[0], app.hat[0], app.tall[0]
     others = jnp.arange(n) > 0
     # everybody who is not a look-alike differs clearly: both shirt and pants differ from the target's
@@ -190,17 +210,23 @@ def _split_appearance(key, cfg: TaskConfig, lookalike: jax.Array) -> hu.Appearan
     alt_shirt = _resample(jnp.full((n,), t_shirt), lambda s: s == t_shirt, shirts[alt_s])
     alt_pants = _resample(jnp.full((n,), t_pants), lambda p: p == t_pants, pants_[alt_p])
     alt_hat = jnp.where(t_hat >= 0, -1, jnp.asarray(hu.HAT_COLORS)[jnp.arange(n) % len(hu.HAT_COLORS)])
+    if cfg.appearances == "seen":  # keep every outfit seen, each rule kept (module `sim.holdout`)
+        pants = holdout.allowed_pants(shirt, pants, jnp.where(clear, t_pants, -1))
+        alt_shirt = holdout.allowed_shirt(alt_shirt, jnp.full((n,), t_pants), jnp.full((n,), t_shirt))
+        alt_pants = holdout.allowed_pants(jnp.full((n,), t_shirt), alt_pants, jnp.full((n,), t_pants))
     la = lookalike & others
     shirt = jnp.where(la, jnp.where(which == 0, alt_shirt, t_shirt), shirt)
     pants = jnp.where(la, jnp.where(which == 1, alt_pants, t_pants), pants)
     hat = jnp.where(la, jnp.where(which == 2, alt_hat, t_hat), app.hat)
     tall = jnp.where(la, jnp.where(which == 3, ~t_tall, t_tall), app.tall)
     u = jax.random.uniform(k_one, (n,))
-    height = jnp.where(
-        la & (which == 3),
-        jnp.where(tall, hu.TALL_HEIGHT[0] + u * 0.14, hu.SHORT_HEIGHT[0] + u * 0.12),
-        jnp.where(la, app.height[0] + 0.02 * (u - 0.5), app.height),
-    )
+    flipped = jnp.where(tall, hu.TALL_HEIGHT[0] + u * 0.14, hu.SHORT_HEIGHT[0] + u * 0.12)  # full class range
+    near = app.height[0] + 0.02 * (u - 0.5)
+    if cfg.appearances == "seen":
+        flipped = _heights(u, tall, holdout.SEEN_TALL, holdout.SEEN_SHORT)
+        lo = jnp.where(tall, holdout.SEEN_TALL[0], holdout.SEEN_SHORT[0])
+        near = jnp.clip(near, lo, jnp.where(tall, holdout.SEEN_TALL[1], holdout.SEEN_SHORT[1]))
+    height = jnp.where(la & (which == 3), flipped, jnp.where(la, near, app.height))
     return app.replace(shirt=shirt, pants=pants, hat=hat, tall=tall, height=height)
 
 

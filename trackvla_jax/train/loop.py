@@ -28,7 +28,7 @@ from trackvla_jax.train.export import export_params, load_params
 from trackvla_jax.train.logs import MetricsLogger
 from trackvla_jax.train.step import TrainState, make_train_step
 
-__all__ = ["batch_for_step", "config_json", "export_dir", "fit", "load_policy_params"]
+__all__ = ["batch_for_step", "config_json", "export_dir", "fit", "load_policy_params", "trained_config"]
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +186,14 @@ def export_dir(workdir_or_params) -> Path:
     path = Path(workdir_or_params)
     # an export holds the items params/, meta/ and layout/; a workdir holds the export as params/
     return path if (path / "layout").is_dir() else path / "params"
+
+
+def trained_config(workdir_or_params) -> RunConfig:
+    """The `RunConfig` a parameter export (``workdir/params`` or that folder) was trained with."""
+    from trackvla_jax.configs import from_json
+    from trackvla_jax.train.export import load_export_meta
+
+    return from_json(load_export_meta(export_dir(workdir_or_params)).get("config"))
 
 
 def load_policy_params(workdir_or_params, cfg: RunConfig):

@@ -41,7 +41,7 @@ __all__ = [
 
 QA_KINDS = ("attribute", "count", "match", "yes_no")
 MATCH_MIN_SEPARATION = 0.1  # fraction of the image width between the two mean columns of a match question
-MAX_QUESTION_WORDS = 20  # the longest question (match, with a hat colour)
+MAX_QUESTION_WORDS = 21  # the longest question (match, with a hat colour)
 MAX_ANSWER_WORDS = 2
 
 _TOK = WordTokenizer()

@@ -1,0 +1,131 @@
+"""The zero-shot table on MJX-EVT: Gym-UnrealCV's rules on what training never draws, EL and SR.
+
+Tasks (`sim.env.ZERO_SHOT_TASKS`, each `sim.env.zero_shot_config`): Single Target (STT), Distractor (DT) and
+Unseen Objects (STT with mannequins, a furniture kind no training scene has). In every task the target
+wears a held-out outfit at a held-out height (`sim.holdout`; training draws ``data.appearances="seen"``)
+in an apartment larger than any training draws; 500 steps, lost after 50 steps out of the front view,
+EL = steps lasted, SR = episodes that last all 500. Rows: trained policies (``--trackvla NAME=WORKDIR``,
+marked when their run drew held-out appearances), the privileged expert, `box_servo` (perfect-detector
+IBVS), the colour servo, random, stationary; one bank per task from ``common.EVAL_KEY + 10 + task index``
+(nothing trains or tunes on it), every row on the same episodes; 95% intervals.
+
+    python experiments/zero_shot.py eval --episodes 1024 --trackvla run6=runs/s64r6
+    python experiments/zero_shot.py report        # -> results/zero_shot.md from every zero_shot_*.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
+
+log = logging.getLogger("zero_shot")
+RECORDS = ("success", "length", "tracking_rate", "collision", "lost")
+BASELINES = ("expert", "box_servo", "color_servo", "random", "stationary")
+TITLES = {"single_target": "Single Target", "distractor": "Distractor", "unseen_objects": "Unseen Objects"}
+# the paper's Gym-UnrealCV table (EL / SR per task; another simulator, for reference only)
+PAPER = {"TrackVLA++ (front view)": ("500", "100", "484", "92", "500", "100"),
+         "TrackVLA": ("500", "100", "474", "91", "500", "100"),
+         "EVT": ("490", "95", "459", "81", "480", "96")}  # fmt: skip
+
+
+def evaluate_rows(args) -> dict:
+    from trackvla_jax import agent
+    from trackvla_jax.sim import evaluate, policies
+    from trackvla_jax.sim.env import ZERO_SHOT_TASKS, make_env, zero_shot_config
+
+    out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
+    path = Path(args.out) / f"zero_shot_{common.slug(common.card())}.json"
+    t0 = time.perf_counter()
+    pols = []
+    for name, cfg, params in common.trained_runs(args.trackvla):
+        if cfg.model.num_views != 1:
+            raise SystemExit(
+                f"--trackvla {name}: the zero-shot table is single-view; {name} has {cfg.model.num_views}"
+            )
+        label = name if cfg.data.appearances == "seen" else f"{name} (saw held-out appearances)"
+        pols.append((label, agent.sim_policy(params, cfg.model, name=label)))
+    pols += [(name, policies.POLICIES[name]()) for name in BASELINES]
+    for i, task in enumerate(ZERO_SHOT_TASKS):
+        env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
+        worlds = min(args.worlds, args.episodes)
+        key = jax.random.PRNGKey(common.EVAL_KEY + 10 + i)
+        bank = evaluate.episode_bank(env, key, worlds, -(-args.episodes // worlds))
+        for name, pol in pols:
+            recs, timing = evaluate.run_episodes(
+                env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, progress=False
+            )
+            out["rows"][f"{task}/{name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+            log.info("%-14s %-12s EL %5.1f  SR %5.1f%%  (%.0f s)", task, name, np.mean(recs["length"]),
+                     100 * np.mean(recs["success"]), timing["wall_s"])  # fmt: skip
+        out["wall_s"] = time.perf_counter() - t0
+        common.write_json(path, out)  # after every task: a run cut short keeps what it measured
+    return out
+
+
+def _el_cell(rec: dict) -> str:
+    from trackvla_jax.sim import metrics
+
+    s = metrics.summarize({k: np.asarray(v) for k, v in rec.items()})
+    return f"{s['length']['mean']:.0f} [{s['length']['lo']:.0f}, {s['length']['hi']:.0f}]"
+
+
+def report(args) -> str:
+    files = sorted(Path(args.out).glob("zero_shot_*.json"))
+    if not files:
+        raise SystemExit(f"--out: no zero_shot_*.json in {args.out}; run eval first")
+    head = "| policy | " + " | ".join(f"{t} EL | {t} SR %" for t in TITLES.values()) + " |"
+    lines = ["# Zero-shot table on MJX-EVT (`experiments/zero_shot.py`)", ""]
+    for f in files:
+        r = json.loads(f.read_text())
+        lines += [f"## {r['card']}: {r['episodes']} episodes per cell, 1 view, {r['image_size']} px", "",
+                  head, "|---|" + "---|" * 6]  # fmt: skip
+        for name in dict.fromkeys(k.split("/", 1)[1] for k in r["rows"]):
+            cells = [r["rows"].get(f"{t}/{name}") for t in TITLES]
+            txt = [
+                x for c in cells for x in ((_el_cell(c), common.rate_cell(c, "success")) if c else ("-", "-"))
+            ]
+            lines.append(f"| {name} | " + " | ".join(txt) + " |")
+        lines.append("")
+    lines += ["The paper's Gym-UnrealCV rows (another simulator, for reference only):",
+              "", head, "|---|" + "---|" * 6]  # fmt: skip
+    for name, cells in PAPER.items():
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    text = "\n".join(lines) + "\n"
+    common.write_text(Path(args.out) / "zero_shot.md", text)
+    return text
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("modes", nargs="+", choices=["eval", "report"], help="run in this order")
+    p.add_argument("--episodes", type=int, default=1024, help="episodes per task")
+    p.add_argument("--worlds", type=int, default=1024)
+    p.add_argument("--image-size", type=int, default=64)
+    p.add_argument(
+        "--trackvla", nargs="*", default=[], metavar="NAME=WORKDIR", help="trained 1-view policies"
+    )
+    p.add_argument("--out", default="results")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.episodes < 1 or args.worlds < 1:
+        raise SystemExit(f"--episodes/--worlds: expected >= 1, got {args.episodes}/{args.worlds}")
+    for mode in args.modes:
+        print(evaluate_rows(args)["wall_s"] if mode == "eval" else report(args))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
