@@ -62,7 +62,7 @@ def evaluate_rows(args) -> dict:
         env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
         worlds = min(args.worlds, args.episodes)
         key = jax.random.PRNGKey(common.EVAL_KEY + 10 + i)
-        bank = evaluate.episode_bank(env, key, worlds, -(-args.episodes // worlds))
+        bank = evaluate.episode_bank(env, key, worlds, -(-args.episodes // worlds), reset_batch=256)
         for name, pol in pols:
             recs, timing = evaluate.run_episodes(
                 env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, progress=False

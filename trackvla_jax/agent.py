@@ -11,6 +11,9 @@ evaluation, DAgger collection and videos.
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import jax
 from flax import nnx
 
@@ -71,16 +74,27 @@ def sim_policy(
     instead of its own: a privileged diagnostic of what the action head and the TIM do with given reasoning
     (``reasoning`` may also return a function of the model's own token, see `policy.policy_step`).
     """
+    return dataclasses.replace(_binder(cfg, command_horizon, reasoning)(params), name=name)
+
+
+@functools.lru_cache(maxsize=64)
+def _binder(cfg: ModelConfig, command_horizon: int, reasoning):
+    """``params -> Policy``, one function per (config, horizon, reasoning): the policy's ``bind``, so
+    evaluations of equal policies at other parameters (or under other names) share one compiled program."""
     robot = RobotConfig()
 
-    def init(state):
-        return policy_lib.init_carry(cfg)
+    def bind(params):
+        def init(state):
+            return policy_lib.init_carry(cfg)
 
-    def act(carry, state, key):
-        token = None if reasoning is None else reasoning(state, key)
-        carry, out = policy_lib.policy_step(
-            params, carry, state.obs, state.instruction, *episode_rig(state), reasoning_token=token
-        )
-        return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
+        def act(carry, state, key):
+            token = None if reasoning is None else reasoning(state, key)
+            carry, out = policy_lib.policy_step(
+                params, carry, state.obs, state.instruction, *episode_rig(state), reasoning_token=token
+            )
+            return carry, waypoints_to_command(robot, out.waypoints, command_horizon)
 
-    return Policy(name=name, init=init, act=act, privileged=reasoning is not None)
+        privileged = reasoning is not None
+        return Policy(name="trackvla", init=init, act=act, privileged=privileged, params=params, bind=bind)
+
+    return bind

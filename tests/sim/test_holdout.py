@@ -6,9 +6,10 @@ import pytest
 
 from trackvla_jax import agent
 from trackvla_jax.configs import CONFIGS, DataConfig
-from trackvla_jax.sim import holdout, tasks
+from trackvla_jax.sim import furniture, holdout, tasks
 from trackvla_jax.sim import humans as hu
 from trackvla_jax.sim.apartment import generate_scene
+from trackvla_jax.sim.env import ZERO_SHOT_TASKS, zero_shot_config
 from trackvla_jax.tokenizer import COLOR_NAMES
 
 WORLDS = 24
@@ -73,3 +74,25 @@ def test_training_configs_draw_seen_appearances_and_evaluation_all():
         DataConfig(appearances="unseen")
     with pytest.raises(ValueError, match="appearances"):
         tasks.TaskConfig(appearances="novel")
+
+
+def _mannequins(scene) -> int:
+    p = scene.prisms
+    bright = np.isin(np.asarray(p.color).round(2), np.asarray(furniture._NOVEL_COLORS).round(2)).all(-1)
+    tall = np.asarray(p.z1 - p.z0) > 1.45
+    return int((np.asarray(p.active) & (np.asarray(p.kind) == 1) & tall & bright).sum())
+
+
+def test_zero_shot_tasks_hold_out_layouts_and_objects_that_training_never_draws():
+    train_scene = agent.env_config(CONFIGS["tiny"]).scene
+    assert train_scene.novel_objects == 0
+    for task in ZERO_SHOT_TASKS:
+        cfg = zero_shot_config(task)
+        assert cfg.eval_protocol.max_steps == 500 and cfg.appearances == "unseen"
+        assert cfg.scene.min_size >= train_scene.max_size  # every side longer than any training side
+    key = jax.random.PRNGKey(4)
+    novel = jax.jit(generate_scene, static_argnums=1)(key, zero_shot_config("unseen_objects").scene)
+    plain = jax.jit(generate_scene, static_argnums=1)(key, zero_shot_config("single_target").scene)
+    assert _mannequins(novel) >= 1 and _mannequins(plain) == 0
+    with pytest.raises(ValueError, match="task"):
+        zero_shot_config("unseen_people")

@@ -104,3 +104,17 @@ def test_equal_environments_are_interchangeable():
     assert a == b and hash(a) == hash(b) and a != c
     assert EpisodeBank(a) == EpisodeBank(b) and EpisodeBank(a) != EpisodeBank(c)
     assert evaluate._reset_many(a) is evaluate._reset_many(b)
+
+
+def test_a_bank_reset_in_batches_keeps_every_episode_in_its_place():
+    # 6 episodes in batches of 4 (the fixture's compiled size): keys 0-3, then 4, 5 and two of padding
+    batched = evaluate.episode_bank(ENV, jax.random.PRNGKey(5), 3, 2, reset_batch=4)
+    keys = jax.random.split(jax.random.PRNGKey(5), 6)  # key i does not depend on the count (threefry)
+    tail = evaluate._reset_many(ENV)(keys[np.array([4, 5, 4, 5])])
+    flat = lambda t: jax.tree.map(lambda x: np.asarray(x).reshape(x.shape[0] * x.shape[1], *x.shape[2:]), t)
+    for a, head, rest in zip(
+        *(jax.tree.leaves(t) for t in (flat(batched), flat(_bank()), tail)), strict=True
+    ):
+        assert a.shape[0] == 6
+        np.testing.assert_array_equal(a[:4], head)  # the first batch is the one-shot bank of 4
+        np.testing.assert_array_equal(a[4:], np.asarray(rest)[:2])  # the padded batch: its lanes are theirs

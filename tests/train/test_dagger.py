@@ -100,7 +100,7 @@ def test_fit_online_resume_and_cli_in_a_fresh_process():
     reset of this module's environment compiled by the tests above."""
     script = Path(__file__).parent / "online_check.py"
     r = subprocess.run(
-        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(script)],
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", "-n", "0", str(script)],
         capture_output=True, text=True, timeout=2400, cwd=Path(__file__).parents[2],
         env=dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1e9"),
     )  # fmt: skip

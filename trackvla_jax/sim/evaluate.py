@@ -34,10 +34,24 @@ _RECORD_DTYPES = {
 }  # fmt: skip
 
 
-def episode_bank(env: Env, key, num_worlds: int, episodes_per_world: int) -> State:
-    """States [num_worlds, episodes_per_world] of freshly reset episodes (deterministic per key)."""
-    keys = jax.random.split(key, num_worlds * episodes_per_world)
-    states = _reset_many(env)(keys)
+def episode_bank(
+    env: Env, key, num_worlds: int, episodes_per_world: int, reset_batch: int | None = None
+) -> State:
+    """States [num_worlds, episodes_per_world] of freshly reset episodes (deterministic per key).
+
+    ``reset_batch`` resets that many episodes per call (one compiled program, the last batch padded), so
+    the memory a reset needs while it runs stays bounded (~1 MB an episode in 17 m apartments); None resets
+    them all at once. The two agree up to float rounding (XLA vectorises a batch of another size otherwise).
+    """
+    n = num_worlds * episodes_per_world
+    keys = jax.random.split(key, n)
+    if reset_batch is None or n <= reset_batch:
+        states = _reset_many(env)(keys)
+    else:
+        pad = -n % reset_batch
+        keys = jnp.concatenate([keys, jnp.broadcast_to(keys[:1], (pad, *keys.shape[1:]))])
+        parts = [_reset_many(env)(keys[i : i + reset_batch]) for i in range(0, n + pad, reset_batch)]
+        states = jax.tree.map(lambda *xs: jnp.concatenate(xs)[:n], *parts)
     return jax.tree.map(lambda x: x.reshape(num_worlds, episodes_per_world, *x.shape[1:]), states)
 
 
@@ -48,10 +62,31 @@ def _reset_many(env: Env | EpisodeBank):
     return jax.jit(jax.vmap(env.reset))
 
 
-def _make_chunk(env: Env, policy: Policy, chunk: int):
-    """Jitted ``(states, carries, keys, start) -> (states, carries, events)``: ``chunk`` steps of every world
-    (`rollout.rollout` over `wrappers.EpisodeBank`), events [chunk, W] saying which episode ended where."""
-    banked, pol = EpisodeBank(env), episodic(policy)
+def _chunk(env: Env, policy: Policy, chunk: int):
+    """(run, params): the chunk program of ``policy`` and the parameters to pass it. A policy with ``bind``
+    gets the one program of its (environment, bind, chunk), cached; any other a program of its own."""
+    if policy.bind is None:
+        return _make_chunk(env, lambda _: policy, chunk), None
+    return _cached_chunk(env, policy.bind, chunk), policy.params
+
+
+def _replicated(params, like):
+    """``params`` copied to every device of the mesh of sharding ``like`` (a placed bank's), if it has one."""
+    if params is None or not isinstance(like, jax.sharding.NamedSharding):
+        return params
+    return jax.device_put(params, jax.sharding.NamedSharding(like.mesh, jax.sharding.PartitionSpec()))
+
+
+@functools.lru_cache(maxsize=16)
+def _cached_chunk(env: Env, bind, chunk: int):
+    return _make_chunk(env, bind, chunk)
+
+
+def _make_chunk(env: Env, bind, chunk: int):
+    """Jitted ``(params, states, carries, keys, start) -> (states, carries, events)``: ``chunk`` steps of
+    every world (`rollout.rollout` over `wrappers.EpisodeBank`) with the policy ``bind(params)``, events
+    [chunk, W] saying which episode ended where."""
+    banked = EpisodeBank(env)
 
     def record(tr):
         return {
@@ -62,12 +97,13 @@ def _make_chunk(env: Env, policy: Policy, chunk: int):
             **tr.next_state.info["terminal"],
         }
 
-    def one(state, carry, key, start):
+    def one(params, state, carry, key, start):
+        pol = episodic(bind(params))
         state, carry, events = rollout(banked, pol, state, carry, key, chunk, record, start)
         return state, carry, events
 
-    run = jax.vmap(one, in_axes=(0, 0, 0, None), out_axes=(0, 0, 1))
-    return jax.jit(run, donate_argnums=(0, 1))
+    run = jax.vmap(one, in_axes=(None, 0, 0, 0, None), out_axes=(0, 0, 1))
+    return jax.jit(run, donate_argnums=(1, 2))
 
 
 def run_episodes(
@@ -98,13 +134,14 @@ def run_episodes(
     t0 = time.perf_counter()
     if bank is None:
         bank = episode_bank(env, k_bank, num_worlds, per_world)
+    run, params = _chunk(env, policy, chunk)
     if place is not None:
         bank = place(bank)
+        params = _replicated(params, jax.tree.leaves(bank)[0].sharding)
     state = _reset_many(EpisodeBank(env))(bank)  # fresh buffers: ``bank`` is not donated
     carry = jax.vmap(policy.init)(state)
     keys = jax.random.split(k_run, num_worlds)
     out = {k: np.zeros((num_worlds, per_world), dt) for k, dt in _RECORD_DTYPES.items()}
-    run = _make_chunk(env, policy, chunk)
     max_steps = env.cfg.eval_protocol.max_steps * per_world + per_world
     bar = None
     if progress:
@@ -113,7 +150,7 @@ def run_episodes(
         bar = tqdm(total=num_worlds * per_world, desc=f"{policy.name} on {env.cfg.split}", unit="ep")
     steps = 0
     while steps < max_steps:
-        state, carry, events = run(state, carry, keys, jnp.int32(steps))
+        state, carry, events = run(params, state, carry, keys, jnp.int32(steps))
         steps += chunk
         events, done = jax.device_get((events, state.done))  # one transfer per chunk
         t, w = np.nonzero(events["finished"])

@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -45,10 +46,19 @@ __all__ = [
 
 @dataclasses.dataclass(frozen=True)
 class Policy:
+    """``init(state) -> carry`` and ``act(carry, state, key) -> (carry, command [3])``, pure and vmap-able.
+
+    A learned policy may also give its ``params`` and ``bind(params) -> Policy``, the same policy at other
+    parameters: `sim.evaluate` then compiles one program per (environment, ``bind``) and passes the
+    parameters as its argument, so equal policies at other parameters reuse it.
+    """
+
     name: str
     init: Callable
     act: Callable
     privileged: bool = False
+    params: Any = None
+    bind: Callable | None = None
 
 
 def _world_to_body(yaw, v):

@@ -15,7 +15,7 @@ Files: an episode is fully determined by its reset key (derived from the run's s
 world) and its executed commands, so ``rounds/round-00000.npz`` (commands [W, T, 3], 3.6 KB per
 300-step episode) is all that is written of the data, atomically, before training on it. A resumed run
 restores the newest checkpoint (one per round) and re-simulates the buffer's rounds from these files
-(`sim.policies.replay` through the same collection code), then goes on.
+(the collection program with its learner replaced by the recorded commands), then goes on.
 """
 
 from __future__ import annotations
@@ -96,9 +96,30 @@ def init_buffer(cfg: RunConfig) -> Buffer:
     )
 
 
+def _learner(params, cfg: RunConfig, actions, replay) -> policies.Policy:
+    """The learner of a collection: the model at ``params`` or, where ``replay`` (a traced bool [], not
+    batched: a real branch, the model does not run), the recorded commands ``actions`` [T, 3] (carry:
+    (the model's carry, the step index))."""
+    model, record = agent.sim_policy(params, cfg.model), policies.replay(actions)
+
+    def init(state):
+        return (model.init(state), record.init(state))
+
+    def act(carry, state, key):
+        c_model, t = carry
+        t, recorded = record.act(t, state, key)
+        c_model, action = jax.lax.cond(
+            replay, lambda: (c_model, recorded), lambda: model.act(c_model, state, key)
+        )
+        return (c_model, t), action
+
+    return policies.Policy("learner or replay", init, act)
+
+
 @functools.lru_cache(maxsize=8)
 def _collector(cfg: RunConfig):
-    """jit((params, reset keys, act keys, beta, noise, actions | None) -> (Buffer rows, episode records))."""
+    """jit((params, reset keys, act keys, beta, noise, actions, replay) -> (Buffer rows, executed commands,
+    episode records)): one program for collecting (``replay`` False) and re-simulating a round."""
     env_cfg = agent.env_config(cfg)
     env = make_env(env_cfg)
     expert = policies.expert(env_cfg.robot)
@@ -118,8 +139,8 @@ def _collector(cfg: RunConfig):
 
     lo, hi = cfg.dagger.teacher_gap
 
-    def one(params, state, key, beta, noise, actions):
-        learner = agent.sim_policy(params, cfg.model) if actions is None else policies.replay(actions)
+    def one(params, state, key, beta, noise, actions, replay):
+        learner = _learner(params, cfg, actions, replay)
         k_gap = jax.random.fold_in(key, _GAP_SALT)
         gap = lo if lo == hi else jax.random.uniform(k_gap, (), minval=lo, maxval=hi)
         teacher = policies.expert(env_cfg.robot, gap=gap)  # drives; ``expert`` (nominal) relabels
@@ -127,9 +148,9 @@ def _collector(cfg: RunConfig):
         final, _, recs = rollout(env, pol, state, pol.init(state), key, steps, record)
         return recs, metrics.record(protocol, final.metrics)
 
-    def run(params, reset_keys, act_keys, beta, noise, actions):
+    def run(params, reset_keys, act_keys, beta, noise, actions, replay):
         states = jax.vmap(env.reset)(reset_keys)
-        fn = lambda s, k, a: one(params, s, k, beta, noise, a)
+        fn = lambda s, k, a: one(params, s, k, beta, noise, a, replay)
         recs, episodes = jax.vmap(fn)(states, act_keys, actions)
         rows = Buffer(
             obs=recs["obs"], label=recs["label"], camera=recs["camera"], waypoints=recs["waypoints"],
@@ -145,19 +166,24 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None):
     """Round ``round_index``'s episodes: (`Buffer` rows [W], executed commands [W, T, 3], records [W]).
 
     With ``actions`` (a round's saved commands) the learner is replaced by their open-loop replay and
-    ``params`` is not used: the same episodes come back, re-simulated.
+    ``params`` is not used (None will do): the same episodes come back, re-simulated, by the same program.
     """
+    from trackvla_jax import model as model_lib
+
     d = cfg.dagger
     reset_keys, act_keys = round_keys(cfg, round_index)
-    beta = jnp.float32(0.0 if actions is not None else d.beta(round_index))
+    replay = actions is not None
+    beta = jnp.float32(0.0 if replay else d.beta(round_index))
     noise = jnp.float32(d.noise)
-    if actions is not None:
-        want = (d.worlds, cfg.data.steps, 3)
-        if tuple(np.shape(actions)) != want:
-            raise ValueError(f"actions: expected {want} (worlds, steps, 3), got {np.shape(actions)}")
-        actions = jnp.asarray(actions, jnp.float32)
-        params = None  # not used by the replay: one compiled re-simulation whatever the caller passes
-    return _collector(cfg)(params, reset_keys, act_keys, beta, noise, actions)
+    want = (d.worlds, cfg.data.steps, 3)
+    if replay and tuple(np.shape(actions)) != want:
+        raise ValueError(f"actions: expected {want} (worlds, steps, 3), got {np.shape(actions)}")
+    actions = jnp.asarray(actions, jnp.float32) if replay else jnp.zeros(want, jnp.float32)
+    if params is None:  # a replay runs no model: any parameters of the right shapes serve
+        params = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), model_lib.abstract_params(cfg.model))
+    # committed to one device, as a run's are: collecting and replaying share one compiled program
+    params = jax.device_put(params, jax.local_devices()[0])
+    return _collector(cfg)(params, reset_keys, act_keys, beta, noise, actions, jnp.asarray(replay))
 
 
 @functools.partial(jax.jit, donate_argnums=0, static_argnums=2)
