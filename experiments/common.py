@@ -6,7 +6,9 @@ Every script imports from here and from `trackvla_jax`, never from another scrip
 
 from __future__ import annotations
 
+import argparse
 import json
+import logging
 import os
 import statistics
 import time
@@ -140,6 +142,40 @@ def trained_runs(specs) -> list:
         cfg = trained_config(workdir)
         rows.append((name, cfg, load_policy_params(workdir, cfg)))
     return rows
+
+
+def table_parser(doc: str, trackvla_help="trained policies", episodes_help=None) -> argparse.ArgumentParser:
+    """The command line of a table script: its modes (eval, report; run in the order given), ``--trackvla``
+    (the trained runs, NAME=WORKDIR), ``--out`` and, with ``episodes_help``, ``--episodes`` (1,024),
+    ``--worlds`` (1,024) and ``--image-size`` (64); the script adds its own."""
+    p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("modes", nargs="+", choices=["eval", "report"], help="run in this order")
+    p.add_argument("--trackvla", nargs="*", default=[], metavar="NAME=WORKDIR", help=trackvla_help)
+    p.add_argument("--out", default="results")
+    if episodes_help:
+        p.add_argument("--episodes", type=int, default=1024, help=episodes_help)
+        p.add_argument("--worlds", type=int, default=1024)
+        p.add_argument("--image-size", type=int, default=64)
+    return p
+
+
+def run_modes(args, evaluate_rows, report) -> int:
+    """Run a table script's modes in order (eval prints its wall seconds, report its table), after logging
+    is set up and the sizes checked."""
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    sizes = {k: getattr(args, k) for k in ("episodes", "worlds", "frames", "batch") if hasattr(args, k)}
+    if any(v < 1 for v in sizes.values()):
+        raise SystemExit(f"{'/'.join('--' + k for k in sizes)}: expected >= 1, got {sizes}")
+    for mode in args.modes:
+        print(evaluate_rows(args)["wall_s"] if mode == "eval" else report(args))
+    return 0
+
+
+def write_table(out_dir, name: str, lines: list[str]) -> str:
+    """``lines`` joined into the markdown file ``out_dir/name`` (atomically); returns the text."""
+    text = "\n".join(lines) + "\n"
+    write_text(Path(out_dir) / name, text)
+    return text
 
 
 def free_port() -> int:

@@ -12,7 +12,6 @@ no training round and no tuning draws from (so rows are paired); 95% intervals.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -102,27 +101,15 @@ def report(args) -> str:
               "|---|---|" + "---|" * 9]  # fmt: skip
     for name, cells in PAPER.items():
         lines.append(f"| - | {name} | " + " | ".join(cells) + " |")
-    text = "\n".join(lines) + "\n"
-    common.write_text(Path(args.out) / "main_table.md", text)
-    return text
+    return common.write_table(args.out, "main_table.md", lines)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("modes", nargs="+", choices=["eval", "report"], help="run in this order")
-    p.add_argument("--episodes", type=int, default=1024, help="episodes per split (>= 1,000 for the table)")
-    p.add_argument("--worlds", type=int, default=1024)
+    p = common.table_parser(
+        __doc__, "trained policies", episodes_help="episodes per split (>= 1,000 for the table)"
+    )
     p.add_argument("--views", type=int, nargs="+", default=[1, 4], choices=[1, 4])
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument("--trackvla", nargs="*", default=[], metavar="NAME=WORKDIR", help="trained policies")
-    p.add_argument("--out", default="results")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    if args.episodes < 1 or args.worlds < 1:
-        raise SystemExit(f"--episodes/--worlds: expected >= 1, got {args.episodes}/{args.worlds}")
-    for mode in args.modes:
-        print(evaluate_rows(args)["wall_s"] if mode == "eval" else report(args))
-    return 0
+    return common.run_modes(p.parse_args(argv), evaluate_rows, report)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ FPS: one frame at a time (batch 1, jitted, median of repeated calls) on this mac
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -225,27 +224,17 @@ def report(args) -> str:
     lines += ["The paper's rows (SYNTH-PEDES pairs, another task and machine; for reference only):", "",
               "| model | ACC % | FPS |", "|---|---|---|"]  # fmt: skip
     lines += [f"| {name} | {acc} | {fps} |" for name, (acc, fps) in PAPER.items()]
-    text = "\n".join(lines) + "\n"
-    common.write_text(Path(args.out) / "recognition.md", text)
-    return text
+    return common.write_table(args.out, "recognition.md", lines)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("modes", nargs="+", choices=["eval", "report"], help="run in this order")
+    p = common.table_parser(__doc__)
     p.add_argument("--frames", type=int, default=1024, help="frames per kind of other person")
     p.add_argument("--batch", type=int, default=256)
-    p.add_argument("--trackvla", nargs="*", default=[], metavar="NAME=WORKDIR", help="trained policies")
-    p.add_argument("--out", default="results")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    if args.frames < 1 or args.batch < 1:
-        raise SystemExit(f"--frames/--batch: expected >= 1, got {args.frames}/{args.batch}")
-    for mode in args.modes:
-        if mode == "eval" and not args.trackvla:
-            raise SystemExit("--trackvla: eval needs at least one NAME=WORKDIR")
-        print(evaluate_rows(args)["wall_s"] if mode == "eval" else report(args))
-    return 0
+    if "eval" in args.modes and not args.trackvla:
+        raise SystemExit("--trackvla: eval needs at least one NAME=WORKDIR")
+    return common.run_modes(args, evaluate_rows, report)
 
 
 if __name__ == "__main__":

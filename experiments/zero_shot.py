@@ -15,7 +15,6 @@ IBVS), the colour servo, random, stationary; one bank per task from ``common.EVA
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import sys
@@ -103,28 +102,12 @@ def report(args) -> str:
               "", head, "|---|" + "---|" * 6]  # fmt: skip
     for name, cells in PAPER.items():
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    text = "\n".join(lines) + "\n"
-    common.write_text(Path(args.out) / "zero_shot.md", text)
-    return text
+    return common.write_table(args.out, "zero_shot.md", lines)
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("modes", nargs="+", choices=["eval", "report"], help="run in this order")
-    p.add_argument("--episodes", type=int, default=1024, help="episodes per task")
-    p.add_argument("--worlds", type=int, default=1024)
-    p.add_argument("--image-size", type=int, default=64)
-    p.add_argument(
-        "--trackvla", nargs="*", default=[], metavar="NAME=WORKDIR", help="trained 1-view policies"
-    )
-    p.add_argument("--out", default="results")
-    args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
-    if args.episodes < 1 or args.worlds < 1:
-        raise SystemExit(f"--episodes/--worlds: expected >= 1, got {args.episodes}/{args.worlds}")
-    for mode in args.modes:
-        print(evaluate_rows(args)["wall_s"] if mode == "eval" else report(args))
-    return 0
+    p = common.table_parser(__doc__, "trained 1-view policies", episodes_help="episodes per task")
+    return common.run_modes(p.parse_args(argv), evaluate_rows, report)
 
 
 if __name__ == "__main__":

@@ -25,6 +25,8 @@ RESULTS = ROOT / "results"
         ("bench_sim.py", "--summary-only", "sim.md", ("sim_*.json",)),
         ("bench_serve.py", "--summary-only", "serve.md", ("serve_*.json",)),
         ("main_table.py", "report", "main_table.md", ("main_table_*.json",)),
+        ("zero_shot.py", "report", "zero_shot.md", ("zero_shot_*.json",)),
+        ("recognition.py", "report", "recognition.md", ("recognition_*.json",)),
     ],
 )
 def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, patterns):
