@@ -35,6 +35,12 @@ if __package__ in (None, ""):
 import common
 
 log = logging.getLogger("recognition")
+INTRO = (
+    "Two people side by side 2-3 m in front of the robot; the described one wears a held-out appearance "
+    "(`sim.holdout`), the other is a look-alike (one attribute differs) or distinct (shirt and pants "
+    'differ). Polar-CoT: the person nearer the first step\'s reasoning token; text head: "left" against '
+    '"right" for the match question. FPS: one frame at a time; 95% intervals.'
+)
 KINDS = {"look-alike": "DT", "distinct": "STT"}
 PAPER = {"TrackVLA++ (front view)": ("87.5", "4.8"), "TrackVLA++ w/o Polar-CoT": ("83.0", "5.2")}
 
@@ -203,15 +209,17 @@ def report(args) -> str:
         "| views | other person | model (Polar-CoT loss weight) | Polar-CoT ACC % | valid token % "
         "| text ACC % | FPS Polar-CoT | FPS text |"
     )
-    lines = ["# Recognition on MJX-EVT (`experiments/recognition.py`)", ""]
+    lines = ["# Recognition on MJX-EVT (`experiments/recognition.py`)", "", INTRO, ""]
     for f in files:
         r = json.loads(f.read_text())
         lines += [f"## {r['card']}: {r['frames']} frames per kind, held-out descriptions", "", head,
                   "|---|---|---|---|---|---|---|---|"]  # fmt: skip
-        for key, right in r["true_token"].items():
+        for key, t in r["true_token"].items():
             views, kind = key.split("/")
+            valid = 100 * np.mean(t["valid"])
             lines.append(
-                f"| {views} | {kind} | the true token (privileged) | {_cell(right)} | 100.0 | - | - | - |"
+                f"| {views} | {kind} | the true token (privileged) | {_cell(t['right'])} | {valid:.1f} "
+                "| - | - | - |"
             )
         for key, row in r["rows"].items():
             views, kind, name = key.split("/", 2)

@@ -31,6 +31,12 @@ if __package__ in (None, ""):
 import common
 
 log = logging.getLogger("zero_shot")
+INTRO = (
+    "Gym-UnrealCV rules: 500 steps, lost after 50 steps with the target out of the front view; "
+    "EL = steps lasted, SR = episodes lasting all 500. Held out of training: the target's outfit "
+    "and height (`sim.holdout`), apartments of 14-17 m (training: 8-14 m) and, in Unseen Objects, "
+    "mannequins. One bank per task (`EVAL_KEY` + 10 + task), every row on it; 95% intervals."
+)
 RECORDS = ("success", "length", "tracking_rate", "collision", "lost")
 BASELINES = ("expert", "box_servo", "color_servo", "random", "stationary")
 TITLES = {"single_target": "Single Target", "distractor": "Distractor", "unseen_objects": "Unseen Objects"}
@@ -86,7 +92,7 @@ def report(args) -> str:
     if not files:
         raise SystemExit(f"--out: no zero_shot_*.json in {args.out}; run eval first")
     head = "| policy | " + " | ".join(f"{t} EL | {t} SR %" for t in TITLES.values()) + " |"
-    lines = ["# Zero-shot table on MJX-EVT (`experiments/zero_shot.py`)", ""]
+    lines = ["# Zero-shot table on MJX-EVT (`experiments/zero_shot.py`)", "", INTRO, ""]
     for f in files:
         r = json.loads(f.read_text())
         lines += [f"## {r['card']}: {r['episodes']} episodes per cell, 1 view, {r['image_size']} px", "",
