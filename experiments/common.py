@@ -26,7 +26,15 @@ SIM_STEPS = 20  # control steps per timed `random_rollout`
 # baseline, diagnostics): banks drawn from DEV_KEY. No training round draws from either.
 EVAL_KEY = 424_242
 DEV_KEY = 515_151
-DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)  # band edges (m) of tables by the target's true distance
+DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)
+# the reference rows of the tables, in their order (`trackvla_jax.sim.policies.POLICIES`)
+BASELINES = (
+    "expert",
+    "box_servo",
+    "color_servo",
+    "random",
+    "stationary",
+)  # band edges (m) of tables by the target's true distance
 
 
 def median_time(fn, *args, iters: int = 10) -> float:
@@ -123,8 +131,9 @@ def rate_cell(records: dict, key: str) -> str:
     tracking_rate, collision, ...), with `sim.metrics.summarize`'s 95% interval."""
     from trackvla_jax.sim import metrics
 
-    n = len(records["success"])
-    arrays = {"lost": np.zeros(n), "length": np.zeros(n), **{k: np.asarray(v) for k, v in records.items()}}
+    n = len(records[key])
+    metrics_keys = ("success", "tracking_rate", "collision", "lost", "length")
+    arrays = {k: np.zeros(n) for k in metrics_keys} | {k: np.asarray(v) for k, v in records.items()}
     s = metrics.summarize(arrays)[key]
     return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
 

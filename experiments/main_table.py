@@ -30,7 +30,6 @@ import common
 log = logging.getLogger("main_table")
 SPLITS = ("STT", "DT", "AT")
 RECORDS = ("success", "tracking_rate", "collision")
-BASELINES = ("expert", "box_servo", "color_servo", "random", "stationary")
 # the paper's Table (EVT-Bench, Habitat): SR / TR / CR on STT, DT, AT; for reference, not comparable
 PAPER = {  # as printed
     "IBVS (GroundingDINO boxes)": ("42.9", "56.2", "3.75", "10.6", "28.4", "6.14", "15.2", "39.5", "4.90"),
@@ -52,7 +51,7 @@ def evaluate_rows(args) -> dict:
         pols = [
             (n, agent.sim_policy(p, c.model, name=n)) for n, c, p in trained if c.model.num_views == views
         ]
-        pols += [(name, policies.POLICIES[name]()) for name in BASELINES]
+        pols += [(name, policies.POLICIES[name]()) for name in common.BASELINES]
         for i, split in enumerate(SPLITS):
             env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))
             worlds = min(args.worlds, args.episodes)

@@ -170,11 +170,7 @@ def evaluate(name, params, cfg, frames: dict, batch: int) -> dict:
 
 
 def _cell(right) -> str:
-    from trackvla_jax.sim import metrics
-
-    s = metrics.summarize({"success": right, "collision": right, "lost": right, "tracking_rate": right,
-                           "length": right})["success"]  # fmt: skip
-    return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
+    return common.rate_cell({"success": right}, "success")
 
 
 def evaluate_rows(args) -> dict:

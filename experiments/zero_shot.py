@@ -38,7 +38,6 @@ INTRO = (
     "mannequins. One bank per task (`EVAL_KEY` + 10 + task), every row on it; 95% intervals."
 )
 RECORDS = ("success", "length", "tracking_rate", "collision", "lost")
-BASELINES = ("expert", "box_servo", "color_servo", "random", "stationary")
 TITLES = {"single_target": "Single Target", "distractor": "Distractor", "unseen_objects": "Unseen Objects"}
 # the paper's Gym-UnrealCV table (EL / SR per task; another simulator, for reference only)
 PAPER = {"TrackVLA++ (front view)": ("500", "100", "484", "92", "500", "100"),
@@ -62,7 +61,7 @@ def evaluate_rows(args) -> dict:
             )
         label = name if cfg.data.appearances == "seen" else f"{name} (saw held-out appearances)"
         pols.append((label, agent.sim_policy(params, cfg.model, name=label)))
-    pols += [(name, policies.POLICIES[name]()) for name in BASELINES]
+    pols += [(name, policies.POLICIES[name]()) for name in common.BASELINES]
     for i, task in enumerate(ZERO_SHOT_TASKS):
         env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
         worlds = min(args.worlds, args.episodes)
