@@ -23,7 +23,11 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-_XLA_FLAGS = {"xla_llvm_disable_expensive_passes": "true", "xla_cpu_use_fusion_emitters": "false"}
+_XLA_FLAGS = {
+    "xla_llvm_disable_expensive_passes": "true",
+    "xla_cpu_use_fusion_emitters": "false",
+    "xla_backend_optimization_level": "2",
+}
 for _flag, _value in _XLA_FLAGS.items():
     if _flag not in os.environ.get("XLA_FLAGS", ""):  # a value set by the caller wins
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --{_flag}={_value}").strip()
@@ -35,3 +39,22 @@ settings.register_profile(
     "dev", max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow]
 )
 settings.load_profile(os.environ.get("HYPOTHESIS_PROFILE", "ci"))
+
+
+# Files whose tests take longest on 2 cores (compile-bound; measured with --durations), handed to the
+# workers first so that no long file starts last while the other worker idles. Order only: every test runs.
+_HEAVY_FIRST = (
+    "tests/train/test_dagger.py",
+    "tests/test_model.py",
+    "tests/sim/test_env.py",
+    "tests/test_policy.py",
+    "tests/sim/test_wrappers.py",
+    "tests/test_sharding.py",
+    "tests/sim/test_tasks.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(_HEAVY_FIRST)}
+    # a stable sort: the other files keep their order
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))

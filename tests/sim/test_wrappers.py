@@ -30,15 +30,22 @@ def _alone(policy, states):
     return np.asarray(obs), np.asarray(done), jax.device_get(rec)
 
 
+def _flat():
+    """The bank's 4 episodes world-major ([4] leaves): world 0's two first."""
+    return jax.tree.map(lambda x: x.reshape(4, *x.shape[2:]), _bank())
+
+
 def test_auto_reset_keeps_the_terminal_observation_and_metrics():
     bank = jax.tree.map(lambda x: x[0], _bank())
-    pol = policies.stationary()
+    # a policy with a carry (a leak into the second episode would show); the 4 episodes alone are the
+    # program the evaluation test below compiles too
+    pol = policies.color_servo()
     second = jax.tree.map(lambda x: x[1], bank)
-    obs, done, rec = _alone(pol, bank)
-    (obs1, obs2), (done1, done2) = obs, done
+    obs, done, rec = _alone(pol, _flat())
+    (obs1, obs2), (done1, done2) = obs[:2], done[:2]
     rec1, rec2 = ({k: v[i] for k, v in rec.items()} for i in (0, 1))
     end1, end2 = int(np.argmax(done1)), int(np.argmax(done2))  # the steps that ended each episode
-    assert done1[end1] and done2[end2] and end1 + 1 + end2 < 2 * STEPS
+    assert done1[end1] and done2[end2]  # each within STEPS, so both fit the 2 * STEPS below
 
     env, wpol = EpisodeBank(ENV), episodic(pol)
     keep = lambda tr: {
@@ -77,7 +84,7 @@ def test_evaluation_equals_every_banked_episode_played_alone():
     pol = policies.color_servo()  # carries state from step to step: a leaked carry would show
     recs, timing = evaluate.run_episodes(ENV, pol, None, 4, 2, chunk=40, progress=False, bank=bank)
     assert timing["worlds"] == 2
-    flat = jax.tree.map(lambda x: x.reshape(4, *x.shape[2:]), bank)  # world-major, as the records are
+    flat = _flat()  # world-major, as the records are
     _, _, want = _alone(pol, flat)
     for k, v in want.items():
         np.testing.assert_allclose(recs[k], v, err_msg=k)
