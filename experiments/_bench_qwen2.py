@@ -31,6 +31,7 @@ from flax import nnx
 if __package__ in (None, ""):  # run as a script from anywhere: make the package importable
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from trackvla_jax import flops
 from trackvla_jax.nn.qwen2 import Qwen2, count_params, init_cache
 from trackvla_jax.nn.qwen2_config import QWEN2_7B, Qwen2Config
 
@@ -44,14 +45,6 @@ def _timed(fn, *args):
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     return out, time.perf_counter() - t0
-
-
-def _layer_matmul_flops(cfg: Qwen2Config, tokens: int, keys: float) -> float:
-    """FLOPs of all decoder layers for ``tokens`` queries attending over ``keys`` slots each (on average)."""
-    d, f = cfg.hidden_size, cfg.intermediate_size
-    proj = d * (cfg.q_dim + 2 * cfg.kv_dim) + cfg.q_dim * d + 3 * d * f
-    attn = 2 * cfg.num_attention_heads * cfg.head_dim * keys  # scores and weighted values, per query
-    return 2.0 * cfg.num_hidden_layers * tokens * (proj + attn)
 
 
 def bench_qwen2(
@@ -129,8 +122,8 @@ def bench_qwen2(
     # tied: the embedding is the head and is read whole; untied: the head plus one embedding row per token
     read_params = n_params if cfg.tie_word_embeddings else n_params - embed_rows + cfg.hidden_size * batch
     head_flops = 2.0 * batch * cfg.hidden_size * cfg.vocab_size
-    prefill_flops = batch * _layer_matmul_flops(cfg, seq_len, cache_len) + head_flops
-    causal_flops = batch * _layer_matmul_flops(cfg, seq_len, (seq_len + 1) / 2) + head_flops
+    prefill_flops = batch * flops.llm_forward(cfg, seq_len, cache_len) + head_flops
+    causal_flops = batch * flops.llm_forward(cfg, seq_len, (seq_len + 1) / 2) + head_flops
     cache_bytes = 2 * cfg.num_hidden_layers * batch * cache_len * cfg.kv_dim * itemsize
     return {
         "device": str(jax.devices()[0]),

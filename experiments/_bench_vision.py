@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from trackvla_jax import flops
 from trackvla_jax.nn import dinov2, siglip, vit
 
 __all__ = ["bench_vision", "forward_flops"]
@@ -62,17 +63,8 @@ def _config(name):
 
 def forward_flops(cfg, batch: int, height: int, width: int) -> float:
     """Matmul FLOPs of one forward pass (2 per multiply-add) at ``batch`` images of ``height x width``."""
-    p, d = cfg.patch_size, cfg.hidden_size
-    patches = (height // p) * (width // p)
-    is_siglip = isinstance(cfg, siglip.SiglipVisionConfig)
-    tokens = patches if is_siglip else 1 + cfg.num_register_tokens + patches
-    ffn = cfg.intermediate_size if is_siglip else cfg.ffn_hidden
-    ffn_mats = 3 if (not is_siglip and cfg.use_swiglu_ffn) else 2
-    per_layer = 4 * tokens * d * d + 2 * tokens * tokens * d + ffn_mats * tokens * d * ffn
-    total = patches * p * p * cfg.num_channels * d + cfg.num_hidden_layers * per_layer
-    if is_siglip and cfg.use_head:
-        total += 2 * tokens * d * d + 2 * d * d + 2 * tokens * d + 2 * d * ffn
-    return 2.0 * batch * total
+    head = isinstance(cfg, siglip.SiglipVisionConfig) and cfg.use_head
+    return batch * sum(flops.tower_forward(cfg, height, width, pooling_head=head))
 
 
 def _build(cfg, dtype, attn_impl: str, remat: bool):

@@ -3,8 +3,10 @@
 For each device count n in --devices (default 1, 2, 4, ... up to all): a (data=1, fsdp=n) mesh over the
 first n devices, a per-device batch fixed by --per-device-batch (weak scaling), synthetic batches of the
 config's shapes, `sharding.sharded_train_step`; reports samples/s, scaling efficiency vs n=1 and MFU from
-XLA's own FLOP count (``compiled.cost_analysis()``) against the card's dense bf16 peak. Then the MJX-EVT
-evaluation driver with worlds sharded over n devices.
+the analytic FLOP count (`trackvla_jax.flops.train_step`) against the card's dense bf16 peak and against
+the bf16 matmul rate measured in the same run. XLA's own count is kept beside it: it sees each scanned
+layer stack once, so it is far below the work done. Then the MJX-EVT evaluation driver with worlds sharded
+over n devices.
 
     python experiments/bench_scaling.py --config small --out results           # on the multi-GPU machine
     XLA_FLAGS=--xla_force_host_platform_device_count=4 python experiments/bench_scaling.py --config tiny \
@@ -25,11 +27,17 @@ import numpy as np
 
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from trackvla_jax import sharding
+import common
+
+from trackvla_jax import flops, sharding
 from trackvla_jax.configs import get_config, override
 from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.data import random_batch
+from trackvla_jax.train.qa import MAX_ANSWER_WORDS, MAX_QUESTION_WORDS
+
+QA_TOKENS = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS + 2  # the QA length of `random_batch`
 
 #: dense bf16 peak FLOP/s per device, by device kind substring
 PEAKS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
@@ -40,7 +48,7 @@ def peak_flops() -> float | None:
     return next((v for k, v in PEAKS.items() if k in kind), None)
 
 
-def bench_train(cfg, n: int, per_device: int, steps: int) -> dict:
+def bench_train(cfg, n: int, per_device: int, steps: int, matmul_tflops: float | None) -> dict:
     mesh = sharding.make_mesh(data=1, fsdp=n, devices=jax.devices()[:n])
     cfg = override(
         override(cfg, f"train.batch_size={per_device * n}"), f"train.qa_batch_size={per_device * n}"
@@ -59,7 +67,8 @@ def bench_train(cfg, n: int, per_device: int, steps: int) -> dict:
     )
     cost = lowered.compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
-    flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
+    work = flops.train_step(cfg, QA_TOKENS)
     t0 = time.perf_counter()
     for _ in range(steps):
         state, m = step(state, batch)
@@ -73,8 +82,11 @@ def bench_train(cfg, n: int, per_device: int, steps: int) -> dict:
         "step_s": dt,
         "samples_per_s": samples / dt,
         "compile_s": compile_s,
-        "flops_per_step": flops,
-        "mfu": flops / dt / (peak * n) if peak and np.isfinite(flops) else None,
+        "flops_per_step": work["total"],
+        "flops_by_part": work,
+        "xla_flops_scan_bodies_once": xla_flops,
+        "mfu": work["total"] / dt / (peak * n) if peak else None,
+        "of_measured_matmul": work["total"] / dt / (matmul_tflops * 1e12 * n) if matmul_tflops else None,
         "loss": float(m["loss/total"]),
     }
 
@@ -116,9 +128,11 @@ def main() -> None:
         f"{total} x {kind}; config {cfg.name}; per-device batch {args.per_device_batch} (+ as many QA)",
         flush=True,
     )
+    ceilings = common.card_ceilings() if jax.devices()[0].platform == "gpu" else {}
+    matmul = ceilings.get("matmul_tflops")
     train_rows, eval_rows = [], []
     for n in counts:
-        row = bench_train(cfg, n, args.per_device_batch, args.steps)
+        row = bench_train(cfg, n, args.per_device_batch, args.steps, matmul)
         base = train_rows[0]["samples_per_s"] / train_rows[0]["devices"] if train_rows else None
         row["efficiency"] = row["samples_per_s"] / (n * base) if base else 1.0
         train_rows.append(row)
@@ -130,19 +144,34 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     tag = kind.replace(" ", "_")
     (out / f"scaling_{cfg.name}_{tag}.json").write_text(
-        json.dumps({"device": kind, "config": cfg.name, "train": train_rows, "eval": eval_rows}, indent=1)
+        json.dumps(
+            {
+                "device": kind,
+                "config": cfg.name,
+                "ceilings": ceilings,
+                "train": train_rows,
+                "eval": eval_rows,
+            },
+            indent=1,
+        )
     )
     lines = [
         f"# Scaling: `{cfg.name}` train step on {kind} ({os.cpu_count()} host cores)",
         "",
-        "| devices | global batch | step s | samples/s | weak-scaling eff. | MFU |",
-        "|---|---|---|---|---|---|",
+        "FLOPs per step from `trackvla_jax.flops` (analytic); MFU against the dense bf16 peak, and the "
+        "share of the bf16 matmul rate measured in this run "
+        f"({f'{matmul:.0f} TFLOP/s' if matmul else 'measured on GPUs only'}).",
+        "",
+        "| devices | global batch | step s | samples/s | weak-scaling eff. | TFLOP/step | MFU "
+        "| of measured |",
+        "|---|---|---|---|---|---|---|---|",
     ]
+    pct = lambda x: f"{100 * x:.1f}%" if x is not None else "n/a"
     for r in train_rows:
-        mfu = f"{100 * r['mfu']:.1f}%" if r["mfu"] is not None else "n/a"
         lines.append(
             f"| {r['devices']} | {r['global_batch']} | {r['step_s']:.3f} | {r['samples_per_s']:.1f} | "
-            f"{100 * r['efficiency']:.0f}% | {mfu} |"
+            f"{100 * r['efficiency']:.0f}% | {r['flops_per_step'] / 1e12:.3g} | {pct(r['mfu'])} | "
+            f"{pct(r['of_measured_matmul'])} |"
         )
     if eval_rows:
         lines += ["", "| devices | worlds | world-steps/s |", "|---|---|---|"]
