@@ -150,8 +150,9 @@ def policy_step(
     """One control step of the TrackVLA++ policy (module docstring: the six stages).
 
     Args:
-      params: model parameters (`model.init_params` / a checkpoint), float32 masters; cast to
-        ``cfg.compute_dtype`` here.
+      params: model parameters (`model.init_params` / a checkpoint), cast to ``cfg.compute_dtype`` here:
+        float32 masters are cast at every step, weights already in that dtype (what
+        `train.loop.load_policy_params` gives) pass through unchanged.
       carry: `PolicyCarry` from `init_carry` or the previous step (its ``cfg`` selects the model).
       obs: uint8 [N, H, W, 3] the current views. instruction: int [L <= instruction_len] word ids.
       hfov, offset: the cameras' rig, used to place the TIM candidate strip (may be traced, e.g. a

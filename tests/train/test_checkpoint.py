@@ -283,7 +283,7 @@ def test_shipped_checkpoint_is_the_named_config_and_loads():
     from pathlib import Path
 
     from trackvla_jax.configs import CONFIGS, from_json
-    from trackvla_jax.model import count_params
+    from trackvla_jax.model import cast_floating, count_params
     from trackvla_jax.train.export import load_export_meta
     from trackvla_jax.train.loop import load_policy_params
 
@@ -295,10 +295,17 @@ def test_shipped_checkpoint_is_the_named_config_and_loads():
     named = CONFIGS["scratch64"]
     named = dataclasses.replace(named, data=dataclasses.replace(named.data, appearances="all"))
     assert cfg == named, "the shipped checkpoint was trained with another scratch64 config"
-    params = load_policy_params(path, cfg)
-    leaves = jax.tree.leaves(params)
+    masters = load_policy_params(path, cfg, masters=True)
+    leaves = jax.tree.leaves(masters)
     assert sum(x.size for x in leaves) == count_params(cfg.model)["total"]
     assert all(x.dtype == jnp.float32 and bool(jnp.all(jnp.isfinite(x))) for x in leaves)
+    # for inference: cast once to the compute dtype (bfloat16 here), the values policy_step would cast to
+    params = load_policy_params(path, cfg)
+    assert all(x.dtype == jnp.bfloat16 for x in jax.tree.leaves(params))
+    for a, b in zip(
+        jax.tree.leaves(cast_floating(masters, jnp.bfloat16)), jax.tree.leaves(params), strict=True
+    ):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 def _damage(step_dir, kind: str) -> None:

@@ -196,7 +196,14 @@ def trained_config(workdir_or_params) -> RunConfig:
     return from_json(load_export_meta(export_dir(workdir_or_params)).get("config"))
 
 
-def load_policy_params(workdir_or_params, cfg: RunConfig):
-    """Parameters exported by `fit` (``workdir/params`` or that folder), restored onto ``cfg``'s model."""
+def load_policy_params(workdir_or_params, cfg: RunConfig, masters: bool = False):
+    """Parameters exported by `fit` (``workdir/params`` or that folder), restored onto ``cfg``'s model.
+
+    For inference the floating leaves come in the model's compute dtype (``model.compute_dtype``), cast
+    once here: `policy.policy_step` casts what it is given, and weights already in that dtype pass through,
+    so no step re-reads float32 masters to cast them. ``masters=True`` keeps the stored float32 (to train
+    on from them).
+    """
     path = export_dir(workdir_or_params)
-    return load_params(path, target=model_lib.abstract_params(cfg.model))
+    params = load_params(path, target=model_lib.abstract_params(cfg.model))
+    return params if masters else model_lib.cast_floating(params, cfg.model.dtype)
