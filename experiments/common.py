@@ -26,15 +26,9 @@ SIM_STEPS = 20  # control steps per timed `random_rollout`
 # baseline, diagnostics): banks drawn from DEV_KEY. No training round draws from either.
 EVAL_KEY = 424_242
 DEV_KEY = 515_151
-DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)
+DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)  # band edges (m) of tables by the target's true distance
 # the reference rows of the tables, in their order (`trackvla_jax.sim.policies.POLICIES`)
-BASELINES = (
-    "expert",
-    "box_servo",
-    "color_servo",
-    "random",
-    "stationary",
-)  # band edges (m) of tables by the target's true distance
+BASELINES = ("expert", "box_servo", "color_servo", "random", "stationary")
 
 
 def median_time(fn, *args, iters: int = 10) -> float:
