@@ -6,7 +6,9 @@ identical computation load the executable instead (set ``JAX_COMPILATION_CACHE_D
 across sessions). The XLA flags cut compile time, which dominates the suite: the LLVM flag skips
 expensive optimisation passes, and CPU fusions go through XLA's classic elemental emitters rather than
 the MLIR fusion emitters (a 30-step MJX rollout: 75 s to compile instead of 135-170 s on a loaded 2-core
-machine, and it runs no slower). Subprocesses and notebook kernels inherit both.
+machine, and it runs no slower); LLVM at optimisation level 2 instead of 3 compiles a batched MJX reset
+in ~8 s instead of ~13.5 s (a tiny train step 11.5 s instead of 13.2 s) and runs them as fast. Subprocesses
+and notebook kernels inherit both.
 """
 
 import atexit
