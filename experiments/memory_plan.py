@@ -1,0 +1,126 @@
+"""Training memory per device from a config's sizes: what fits on 1 and on 8 GPUs with FSDP and remat.
+
+An analytic estimate, to be checked against XLA's ``memory_analysis`` of the compiled step on the card:
+* state, sharded over the n FSDP devices: float32 masters (every parameter), AdamW's two float32 moments
+  and the float32 gradient (trained parameters only; frozen towers get `optax.set_to_zero`);
+* the compute-dtype copy of every parameter that `train.step.loss_fn` casts, counted whole on each device
+  (the worst case: XLA may gather it one layer at a time instead);
+* activations for the per-device batch (global batch / n): with remat, each decoder and trained tower layer
+  keeps its input, and one layer is live at a time: its attention scores and probabilities (float32,
+  the XLA kernel; a fused kernel keeps none), its MLP hidden state and its outputs. Frozen towers run
+  forward only: one layer of the whole batch's images at a time. The uint8 frames of the batch.
+
+    python experiments/memory_plan.py --config paper-7b small --devices 1 8 --out results
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import jax.numpy as jnp
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
+
+from trackvla_jax.configs import get_config
+from trackvla_jax.model import count_params
+from trackvla_jax.nn.dinov2 import Dinov2Config
+from trackvla_jax.train.qa import MAX_ANSWER_WORDS, MAX_QUESTION_WORDS
+
+CARDS_GB = {"H100 80GB": 80, "H200": 141}
+QA_TOKENS = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS + 2
+
+
+def _layer_live(batch: float, tokens: int, d: int, ffn: int, heads: int, itemsize: int) -> float:
+    """Bytes live while one layer runs over ``batch`` sequences: scores and probabilities (float32), the
+    MLP hidden state, q/k/v and two outputs of width ``d`` (compute dtype)."""
+    scores = 2 * batch * heads * tokens * tokens * 4
+    return scores + batch * tokens * (2 * ffn + 5 * d) * itemsize
+
+
+def _tower(t, size: int) -> tuple[int, int, int, int]:
+    """(tokens, width, FFN width, heads) of a tower at ``size`` px."""
+    grid = (size // t.patch_size) ** 2
+    if isinstance(t, Dinov2Config):
+        return grid + 1 + t.num_register_tokens, t.hidden_size, t.ffn_hidden, t.num_attention_heads
+    return grid, t.hidden_size, t.intermediate_size, t.num_attention_heads
+
+
+def plan(cfg, devices: int) -> dict[str, float]:
+    """Estimated bytes per device by part, and ``total``, for ``cfg`` on ``devices`` FSDP devices."""
+    m, t = cfg.model, cfg.train
+    if not m.remat:
+        raise ValueError(f"model.remat: the estimate assumes remat=True, {cfg.name} has it off")
+    it = jnp.dtype(m.dtype).itemsize
+    counts = count_params(m)
+    towers = counts["siglip"] + counts["dinov2"]
+    trained = counts["total"] - (0 if m.train_vision else towers)
+    b, bq = t.batch_size / devices, t.qa_batch_size / devices
+    k, n = m.history, m.num_views
+    llm = m.llm
+    seq, qa_seq = m.tokens_per_step, n * m.fine_grid**2 + QA_TOKENS
+    saved_llm = llm.num_hidden_layers * (b * seq + bq * qa_seq) * llm.hidden_size * it
+    live_llm = max(
+        _layer_live(b, seq, llm.hidden_size, llm.intermediate_size, llm.num_attention_heads, it),
+        _layer_live(bq, qa_seq, llm.hidden_size, llm.intermediate_size, llm.num_attention_heads, it),
+    )
+    images = n * (b * (k + 1) + bq)
+    saved_towers, live_towers = 0.0, 0.0
+    for name in ("siglip", "dinov2"):
+        tower = getattr(m, name)
+        tokens, d, ffn, heads = _tower(tower, m.tower_input(name))
+        live_towers = max(live_towers, _layer_live(images, tokens, d, ffn, heads, it))
+        if m.train_vision:
+            grad_images = n * (b * (k + 1 if m.history_grad else 1) + bq)
+            saved_towers += tower.num_hidden_layers * grad_images * tokens * d * it
+    out = {
+        "masters": 4 * counts["total"] / devices,
+        "adam_moments": 8 * trained / devices,
+        "gradients": 4 * trained / devices,
+        "compute_copy": it * counts["total"],
+        "saved_layer_inputs": saved_llm + saved_towers,
+        "live_layer": max(live_llm, live_towers),
+        "frames": (b * (k + 1) + bq) * n * m.image_size**2 * 3,
+    }
+    return out | {"total": sum(out.values())}
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--config", nargs="+", default=["paper-7b", "small"])
+    ap.add_argument("--devices", type=int, nargs="+", default=[1, 8])
+    ap.add_argument("--out", type=Path, default=Path("results"))
+    args = ap.parse_args(argv)
+    rows = [
+        {"config": name, "devices": n, **plan(get_config(name), n)}
+        for name in args.config
+        for n in args.devices
+    ]
+    parts = [k for k in rows[0] if k not in ("config", "devices")]
+    gb = lambda x: f"{x / 1e9:.1f}"
+    lines = [
+        "# Training memory per device (analytic estimate, `experiments/memory_plan.py`)",
+        "",
+        "FSDP over the devices, remat on, each config's own batch (tracking + QA) split over the devices. "
+        "GB = 1e9 bytes. Not yet checked against XLA's memory analysis on a card.",
+        "",
+        "| config | devices | " + " | ".join(p.replace("_", " ") for p in parts) + " | fits |",
+        "|---|---|" + "---|" * (len(parts) + 1),
+    ]
+    for r in rows:
+        fits = ", ".join(c for c, cap in CARDS_GB.items() if r["total"] <= cap * 1e9) or "neither card"
+        lines.append(
+            f"| {r['config']} | {r['devices']} | " + " | ".join(gb(r[p]) for p in parts) + f" | {fits} |"
+        )
+    common.write_json(args.out / "memory_plan.json", rows)
+    common.write_text(args.out / "memory_plan.md", "\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()
