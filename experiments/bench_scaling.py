@@ -35,9 +35,6 @@ from trackvla_jax import flops, sharding
 from trackvla_jax.configs import get_config, override
 from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.data import random_batch
-from trackvla_jax.train.qa import MAX_ANSWER_WORDS, MAX_QUESTION_WORDS
-
-QA_TOKENS = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS + 2  # the QA length of `random_batch`
 
 #: dense bf16 peak FLOP/s per device, by device kind substring
 PEAKS = {"H100": 989e12, "H200": 989e12, "A100": 312e12}
@@ -68,7 +65,7 @@ def bench_train(cfg, n: int, per_device: int, steps: int, matmul_tflops: float |
     cost = lowered.compile().cost_analysis()
     cost = cost[0] if isinstance(cost, list) else cost
     xla_flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
-    work = flops.train_step(cfg, QA_TOKENS)
+    work = flops.train_step(cfg, batch["qa"]["tokens"].shape[1])
     t0 = time.perf_counter()
     for _ in range(steps):
         state, m = step(state, batch)

@@ -27,13 +27,12 @@ if __package__ in (None, ""):
 
 import common
 
+from trackvla_jax import flops
 from trackvla_jax.configs import get_config
 from trackvla_jax.model import count_params
-from trackvla_jax.nn.dinov2 import Dinov2Config
-from trackvla_jax.train.qa import MAX_ANSWER_WORDS, MAX_QUESTION_WORDS
+from trackvla_jax.train.data import RANDOM_QA_LEN
 
 CARDS_GB = {"H100 80GB": 80, "H200": 141}
-QA_TOKENS = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS + 2
 
 
 def _layer_live(batch: float, tokens: int, d: int, ffn: int, heads: int, itemsize: int) -> float:
@@ -41,14 +40,6 @@ def _layer_live(batch: float, tokens: int, d: int, ffn: int, heads: int, itemsiz
     MLP hidden state, q/k/v and two outputs of width ``d`` (compute dtype)."""
     scores = 2 * batch * heads * tokens * tokens * 4
     return scores + batch * tokens * (2 * ffn + 5 * d) * itemsize
-
-
-def _tower(t, size: int) -> tuple[int, int, int, int]:
-    """(tokens, width, FFN width, heads) of a tower at ``size`` px."""
-    grid = (size // t.patch_size) ** 2
-    if isinstance(t, Dinov2Config):
-        return grid + 1 + t.num_register_tokens, t.hidden_size, t.ffn_hidden, t.num_attention_heads
-    return grid, t.hidden_size, t.intermediate_size, t.num_attention_heads
 
 
 def plan(cfg, devices: int) -> dict[str, float]:
@@ -63,7 +54,7 @@ def plan(cfg, devices: int) -> dict[str, float]:
     b, bq = t.batch_size / devices, t.qa_batch_size / devices
     k, n = m.history, m.num_views
     llm = m.llm
-    seq, qa_seq = m.tokens_per_step, n * m.fine_grid**2 + QA_TOKENS
+    seq, qa_seq = m.tokens_per_step, n * m.fine_grid**2 + RANDOM_QA_LEN  # the benchmarks' QA length
     saved_llm = llm.num_hidden_layers * (b * seq + bq * qa_seq) * llm.hidden_size * it
     live_llm = max(
         _layer_live(b, seq, llm.hidden_size, llm.intermediate_size, llm.num_attention_heads, it),
@@ -73,7 +64,8 @@ def plan(cfg, devices: int) -> dict[str, float]:
     saved_towers, live_towers = 0.0, 0.0
     for name in ("siglip", "dinov2"):
         tower = getattr(m, name)
-        tokens, d, ffn, heads = _tower(tower, m.tower_input(name))
+        _, tokens, ffn, _ = flops.tower_sizes(tower, m.tower_input(name))
+        d, heads = tower.hidden_size, tower.num_attention_heads
         live_towers = max(live_towers, _layer_live(images, tokens, d, ffn, heads, it))
         if m.train_vision:
             grad_images = n * (b * (k + 1 if m.history_grad else 1) + bq)

@@ -9,11 +9,10 @@ from trackvla_jax import flops
 from trackvla_jax import model as model_lib
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import CONFIGS, get_config, override
-from trackvla_jax.train import qa
 from trackvla_jax.train import step as step_lib
-from trackvla_jax.train.data import random_batch
+from trackvla_jax.train.data import RANDOM_QA_LEN, random_batch
 
-QA_TOKENS = qa.MAX_QUESTION_WORDS + qa.MAX_ANSWER_WORDS + 2  # the QA length of `random_batch`
+QA_TOKENS = RANDOM_QA_LEN
 # wide enough that products dominate elementwise work (which the analytic count leaves out)
 UNSCANNED = (
     "model.siglip.hidden_size=128", "model.siglip.intermediate_size=512", "model.siglip.num_hidden_layers=1",

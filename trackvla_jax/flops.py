@@ -18,7 +18,7 @@ from trackvla_jax.nn.dinov2 import Dinov2Config
 from trackvla_jax.nn.qwen2_config import Qwen2Config
 from trackvla_jax.nn.siglip import SiglipVisionConfig
 
-__all__ = ["llm_forward", "policy_step", "tower_forward", "train_step"]
+__all__ = ["llm_forward", "policy_step", "tower_forward", "tower_sizes", "train_step"]
 
 
 def _vit_layer(t: int, d: int, ffn: int, swiglu: bool) -> float:
@@ -26,6 +26,17 @@ def _vit_layer(t: int, d: int, ffn: int, swiglu: bool) -> float:
     attention = 2 * t * d * 3 * d + 2 * 2 * t * t * d + 2 * t * d * d  # qkv, scores and values, output
     mlp = 2 * t * d * ffn * (3 if swiglu else 2)
     return attention + mlp
+
+
+def tower_sizes(
+    tower: SiglipVisionConfig | Dinov2Config, height: int, width: int | None = None
+) -> tuple[int, int, int, bool]:
+    """(patches, tokens, FFN width, SwiGLU) of one ``height x width`` image (square when ``width`` is None)
+    through a vision tower: DINOv2 adds its class and register tokens to the patches."""
+    grid = (height // tower.patch_size) * ((height if width is None else width) // tower.patch_size)
+    if isinstance(tower, Dinov2Config):
+        return grid, grid + 1 + tower.num_register_tokens, tower.ffn_hidden, tower.use_swiglu_ffn
+    return grid, grid, tower.intermediate_size, False
 
 
 def tower_forward(
@@ -37,12 +48,8 @@ def tower_forward(
     """(patch embedding, encoder layers) FLOPs of one ``height x width`` image (square when ``width`` is
     None) through a vision tower; ``pooling_head`` adds SigLIP's attention-pooling head to the layers."""
     p, d = tower.patch_size, tower.hidden_size
-    grid = (height // p) * ((height if width is None else width) // p)
+    grid, t, ffn, swiglu = tower_sizes(tower, height, width)
     embed = 2 * grid * p * p * tower.num_channels * d
-    if isinstance(tower, Dinov2Config):
-        t, ffn, swiglu = grid + 1 + tower.num_register_tokens, tower.ffn_hidden, tower.use_swiglu_ffn
-    else:
-        t, ffn, swiglu = grid, tower.intermediate_size, False
     layers = tower.num_hidden_layers * _vit_layer(t, d, ffn, swiglu)
     if pooling_head:  # one probe query: q and o on one token, k and v on all, its MLP on one token
         layers += 2 * (2 * d * d + 2 * t * d * d + 2 * t * d + 2 * d * ffn)

@@ -33,6 +33,7 @@ import numpy as np
 from flax import struct
 
 from trackvla_jax import agent
+from trackvla_jax import model as model_lib
 from trackvla_jax.configs import RunConfig
 from trackvla_jax.sim import metrics, policies
 from trackvla_jax.sim.env import make_env
@@ -168,8 +169,6 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None):
     With ``actions`` (a round's saved commands) the learner is replaced by their open-loop replay and
     ``params`` is not used (None will do): the same episodes come back, re-simulated, by the same program.
     """
-    from trackvla_jax import model as model_lib
-
     d = cfg.dagger
     reset_keys, act_keys = round_keys(cfg, round_index)
     replay = actions is not None

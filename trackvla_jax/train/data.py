@@ -28,7 +28,9 @@ from trackvla_jax.train.qa import (
 )
 from trackvla_jax.train.shards import read_store
 
-__all__ = ["Dataset", "random_batch", "sample_view_mask"]
+__all__ = ["RANDOM_QA_LEN", "Dataset", "random_batch", "sample_view_mask"]
+
+RANDOM_QA_LEN = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS + 2  # tokens of a `random_batch` QA sample
 
 
 def _check_rng(rng) -> None:
@@ -238,7 +240,7 @@ def random_batch(cfg, rng: np.random.Generator, batch: int = 4, qa: int = 4) -> 
         }
     }
     if qa:
-        length = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS + 2
+        length = RANDOM_QA_LEN
         tokens = rng.integers(2, m.text_vocab, (qa, length)).astype(np.int32)
         tokens[:, -1] = PAD_ID
         answer = np.zeros((qa, length), bool)
