@@ -120,15 +120,18 @@ def write_json(path: Path, obj) -> None:
     write_text(path, json.dumps(obj, indent=1))
 
 
-def rate_cell(records: dict, key: str) -> str:
-    """``"mean [lo, hi]"`` in percent of one metric of per-episode ``records`` (lists [E] of success,
-    tracking_rate, collision, ...), with `sim.metrics.summarize`'s 95% interval."""
+def rate_cell(records: dict, key: str, percent: bool = True) -> str:
+    """``"mean [lo, hi]"`` of one metric of per-episode ``records`` (lists [E] of success, tracking_rate,
+    collision, ..., length), with `sim.metrics.summarize`'s 95% interval: in percent to one decimal, or
+    (``percent=False``, e.g. the episode length) as it is, rounded."""
     from trackvla_jax.sim import metrics
 
     n = len(records[key])
     metrics_keys = ("success", "tracking_rate", "collision", "lost", "length")
     arrays = {k: np.zeros(n) for k in metrics_keys} | {k: np.asarray(v) for k, v in records.items()}
     s = metrics.summarize(arrays)[key]
+    if not percent:
+        return f"{s['mean']:.0f} [{s['lo']:.0f}, {s['hi']:.0f}]"
     return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
 
 

@@ -79,13 +79,6 @@ def evaluate_rows(args) -> dict:
     return out
 
 
-def _el_cell(rec: dict) -> str:
-    from trackvla_jax.sim import metrics
-
-    s = metrics.summarize({k: np.asarray(v) for k, v in rec.items()})
-    return f"{s['length']['mean']:.0f} [{s['length']['lo']:.0f}, {s['length']['hi']:.0f}]"
-
-
 def report(args) -> str:
     files = sorted(Path(args.out).glob("zero_shot_*.json"))
     if not files:
@@ -98,9 +91,9 @@ def report(args) -> str:
                   head, "|---|" + "---|" * 6]  # fmt: skip
         for name in dict.fromkeys(k.split("/", 1)[1] for k in r["rows"]):
             cells = [r["rows"].get(f"{t}/{name}") for t in TITLES]
-            txt = [
-                x for c in cells for x in ((_el_cell(c), common.rate_cell(c, "success")) if c else ("-", "-"))
-            ]
+            pairs = [(common.rate_cell(c, "length", False), common.rate_cell(c, "success")) if c else ("-", "-")
+                     for c in cells]  # fmt: skip
+            txt = [x for pair in pairs for x in pair]
             lines.append(f"| {name} | " + " | ".join(txt) + " |")
         lines.append("")
     lines += ["The paper's Gym-UnrealCV rows (another simulator, for reference only):",

@@ -48,6 +48,12 @@ def test_video_records_the_carry_after_each_step():
     traj = video.record_episode(ENV, rep, jax.random.PRNGKey(1), steps=6, token_fn=lambda carry: carry)
     np.testing.assert_array_equal(traj["token"], np.arange(1, 7))  # the replay's step count after acting
     assert traj["obs"].shape == (6, 1, 32, 32, 3) and traj["robot"].shape == (6, 3)
+    # entry t is the state step t acted in: the reset observation first, then the one step 1 led to
+    state = jax.jit(ENV.reset)(jax.random.split(jax.random.PRNGKey(1))[0])
+    np.testing.assert_array_equal(traj["obs"][0], np.asarray(state.obs))
+    state = jax.jit(ENV.step)(state, jnp.asarray([0.3, 0.0, 0.2]))
+    np.testing.assert_array_equal(traj["obs"][1], np.asarray(state.obs))
+    np.testing.assert_allclose(traj["robot"][1], np.asarray(state.info["robot_pose"]), atol=1e-6)
 
 
 def test_expert_keeps_the_route_gap_it_is_given():

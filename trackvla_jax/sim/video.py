@@ -28,20 +28,22 @@ __all__ = ["record_episode", "write_video"]
 def record_episode(env: Env, policy: Policy, key, steps: int | None = None, token_fn=None) -> dict:
     """Play one episode from ``env.reset(key)``; returns numpy arrays over time (T = steps run).
 
-    ``token_fn(carry) -> int32 []`` may extract the policy's predicted reasoning token from its carry (for
-    drawing); without it the ground-truth label is drawn.
+    Entry t is the state step t acted in (its observation, poses, label) with the token the policy
+    predicted from that observation; ``done[t]``: the episode ended with step t. ``token_fn(carry) -> int32
+    []`` extracts the predicted reasoning token from the carry after acting (for drawing); without it the
+    ground-truth label is drawn.
     """
     steps = steps or env.cfg.eval_protocol.max_steps
     k_reset, k_run = jax.random.split(key)
     state = jax.jit(env.reset)(k_reset)
 
     def record(tr):
-        s2 = tr.next_state
-        tok = token_fn(tr.next_carry) if token_fn is not None else s2.info["label"]
+        s = tr.state
+        tok = token_fn(tr.next_carry) if token_fn is not None else s.info["label"]
         return {
-            "obs": s2.obs, "seg": s2.info["seg"], "robot": s2.info["robot_pose"], "humans": s2.sim.humans.xy,
-            "token": tok, "label": s2.info["label"], "done": s2.done, "dist": s2.info["target_rel"][1],
-            "following": s2.metrics.following,
+            "obs": s.obs, "seg": s.info["seg"], "robot": s.info["robot_pose"], "humans": s.sim.humans.xy,
+            "token": tok, "label": s.info["label"], "done": tr.next_state.done, "dist": s.info["target_rel"][1],
+            "following": s.metrics.following,
         }  # fmt: skip
 
     run = lambda s: rollout(env, policy, s, policy.init(s), k_run, steps, record)[2]
@@ -136,7 +138,7 @@ def _frames(env: Env, traj: dict, every: int = 1):
         ax.set_ylim(y - 5, y + 5)
         ax.set_aspect("equal")
         ax.tick_params(labelsize=6)
-        state = "following" if traj["following"][t] else "not following"
+        state = "start" if t == 0 else "following" if traj["following"][t] else "not following"
         ax.set_title(f"t={t}  d={traj['dist'][t]:.2f} m  {state}", fontsize=8)
         fig.suptitle(title, fontsize=9)
         fig.canvas.draw()
