@@ -91,8 +91,8 @@ def report(args) -> str:
                   head, "|---|" + "---|" * 6]  # fmt: skip
         for name in dict.fromkeys(k.split("/", 1)[1] for k in r["rows"]):
             cells = [r["rows"].get(f"{t}/{name}") for t in TITLES]
-            pairs = [(common.rate_cell(c, "length", False), common.rate_cell(c, "success")) if c else ("-", "-")
-                     for c in cells]  # fmt: skip
+            cell = lambda c: (common.rate_cell(c, "length", False), common.rate_cell(c, "success"))
+            pairs = [cell(c) if c else ("-", "-") for c in cells]
             txt = [x for pair in pairs for x in pair]
             lines.append(f"| {name} | " + " | ".join(txt) + " |")
         lines.append("")

@@ -42,8 +42,8 @@ def record_episode(env: Env, policy: Policy, key, steps: int | None = None, toke
         tok = token_fn(tr.next_carry) if token_fn is not None else s.info["label"]
         return {
             "obs": s.obs, "seg": s.info["seg"], "robot": s.info["robot_pose"], "humans": s.sim.humans.xy,
-            "token": tok, "label": s.info["label"], "done": tr.next_state.done, "dist": s.info["target_rel"][1],
-            "following": s.metrics.following,
+            "token": tok, "label": s.info["label"], "dist": s.info["target_rel"][1],
+            "following": s.metrics.following, "done": tr.next_state.done,
         }  # fmt: skip
 
     run = lambda s: rollout(env, policy, s, policy.init(s), k_run, steps, record)[2]
