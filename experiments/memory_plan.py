@@ -11,6 +11,13 @@ An analytic estimate, to be checked against XLA's ``memory_analysis`` of the com
   forward only: one layer of the whole batch's images at a time. The uint8 frames of the batch.
 
     python experiments/memory_plan.py --config paper-7b small --devices 1 8 --out results
+
+``--xla`` also compiles each config's sharded training step for shapes alone (nothing is allocated) on as
+many local devices and reads XLA's memory analysis of the partitioned program (arguments + outputs -
+aliased + temporaries, per device). On a CPU, give it the devices with
+``XLA_FLAGS=--xla_force_host_platform_device_count=8``; XLA:CPU's buffer assignment is not the GPU's
+(it has no fused attention and may widen bfloat16 arithmetic), so read it as a check of the plan's size
+classes, not of a card's peak.
 """
 
 from __future__ import annotations
@@ -82,32 +89,95 @@ def plan(cfg, devices: int) -> dict[str, float]:
     return out | {"total": sum(out.values())}
 
 
+def xla_memory(cfg, devices: int) -> dict[str, float]:
+    """XLA's memory analysis (bytes per device) of ``cfg``'s training step compiled on ``devices`` local
+    devices (FSDP), from abstract state and batch."""
+    import jax
+    import numpy as np
+
+    from trackvla_jax import sharding
+    from trackvla_jax.train import step as step_lib
+    from trackvla_jax.train.data import random_batch
+
+    if jax.device_count() < devices:
+        raise SystemExit(
+            f"--xla: {devices} devices wanted, {jax.device_count()} present (on a CPU set "
+            f"XLA_FLAGS=--xla_force_host_platform_device_count={devices})"
+        )
+    t = cfg.train
+    mesh = sharding.make_mesh(data=1, fsdp=devices, devices=jax.devices()[:devices])
+    state = jax.eval_shape(lambda: step_lib.init_train_state(cfg))
+    one = random_batch(cfg, np.random.default_rng(0), 1, qa=1 if t.qa_batch_size else 0)
+    sizes = {"track": t.batch_size, "qa": t.qa_batch_size}
+    batch = {
+        part: jax.tree.map(lambda x, b=sizes[part]: jax.ShapeDtypeStruct((b, *x.shape[1:]), x.dtype), tree)
+        for part, tree in one.items()
+    }
+    compiled = step_lib.sharded_train_step(cfg, mesh, state).lower(state, batch).compile()
+    ma = compiled.memory_analysis()
+    out = {
+        "arguments": ma.argument_size_in_bytes,
+        "outputs": ma.output_size_in_bytes,
+        "aliased": ma.alias_size_in_bytes,
+        "temporaries": ma.temp_size_in_bytes,
+    }
+    return out | {"total": out["arguments"] + out["outputs"] - out["aliased"] + out["temporaries"]}
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--config", nargs="+", default=["paper-7b", "small"])
     ap.add_argument("--devices", type=int, nargs="+", default=[1, 8])
     ap.add_argument("--out", type=Path, default=Path("results"))
+    ap.add_argument("--xla", action="store_true", help="also XLA's memory analysis (docstring)")
     args = ap.parse_args(argv)
     rows = [
         {"config": name, "devices": n, **plan(get_config(name), n)}
         for name in args.config
         for n in args.devices
     ]
-    parts = [k for k in rows[0] if k not in ("config", "devices")]
+    if args.xla:
+        import jax
+
+        for r in rows:
+            print(f"compiling {r['config']} on {r['devices']} device(s) for its memory analysis", flush=True)
+            platform = jax.devices()[0].platform
+            r["xla"] = xla_memory(get_config(r["config"]), r["devices"]) | {"platform": platform}
+    parts = [k for k in rows[0] if k not in ("config", "devices", "xla")]
     gb = lambda x: f"{x / 1e9:.1f}"
+    xla = [r["xla"] for r in rows if "xla" in r]
+    checked = (
+        f"The XLA columns: the compiled step's memory analysis per device on {xla[0]['platform']} "
+        "(`--xla`, module docstring); state = arguments, temporaries = XLA's scratch."
+        if xla
+        else "Not checked against XLA's memory analysis (`--xla`)."
+    )
     lines = [
         "# Training memory per device (analytic estimate, `experiments/memory_plan.py`)",
         "",
         "FSDP over the devices, remat on, each config's own batch (tracking + QA) split over the devices. "
-        "GB = 1e9 bytes. Not yet checked against XLA's memory analysis on a card.",
+        f"GB = 1e9 bytes. {checked}",
         "",
-        "| config | devices | " + " | ".join(p.replace("_", " ") for p in parts) + " | fits |",
-        "|---|---|" + "---|" * (len(parts) + 1),
+        "| config | devices | "
+        + " | ".join(p.replace("_", " ") for p in parts)
+        + " | fits |"
+        + (" XLA state | XLA temporaries | XLA total | fits (XLA) |" if xla else ""),
+        "|---|---|" + "---|" * (len(parts) + 1) + ("---|" * 4 if xla else ""),
     ]
+    fit = lambda total: ", ".join(c for c, cap in CARDS_GB.items() if total <= cap * 1e9) or "neither card"
     for r in rows:
-        fits = ", ".join(c for c, cap in CARDS_GB.items() if r["total"] <= cap * 1e9) or "neither card"
+        fits = fit(r["total"])
+        x = r.get("xla")
+        extra = (
+            f" {gb(x['arguments'])} | {gb(x['temporaries'])} | {gb(x['total'])} | {fit(x['total'])} |"
+            if x
+            else ""
+        )
         lines.append(
-            f"| {r['config']} | {r['devices']} | " + " | ".join(gb(r[p]) for p in parts) + f" | {fits} |"
+            f"| {r['config']} | {r['devices']} | "
+            + " | ".join(gb(r[p]) for p in parts)
+            + f" | {fits} |"
+            + extra
         )
     common.write_json(args.out / "memory_plan.json", rows)
     common.write_text(args.out / "memory_plan.md", "\n".join(lines) + "\n")

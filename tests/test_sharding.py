@@ -22,10 +22,11 @@ def test_sharded_step_and_cross_mesh_checkpoint():
     r = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=1200)
     assert r.returncode == 0, r.stdout[-4000:] + r.stderr[-4000:]
     for line in (
-        "OK sharded step 4x2",
+        "OK sharded step 2x4",
         "OK sharded init == single-device init",
-        "OK checkpoint 4x2 -> 8x1",
+        "OK checkpoint 2x4 -> 8x1",
         "OK worlds sharding",
+        "OK batch split inside the step",
     ):
         assert line in r.stdout
 

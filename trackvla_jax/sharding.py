@@ -12,6 +12,9 @@ parameter gets logical axis names from `PARAM_RULES` (first matching regex on it
 axes (``embed`` -> ``fsdp``; ``batch`` -> ``("data", "fsdp")``). A dimension whose size does not divide by its
 mesh axis stays replicated. Optimizer moments follow their parameter (same path suffix and shape). XLA's
 SPMD partitioner inserts the all-gathers and reduce-scatters; nothing here is hand-written communication.
+Activations get one hint: `constrain_batch` keeps axis 0 of each layer's input split over the batch axes
+while a mesh is set (`jax.set_mesh`, as `train.step.sharded_train_step` does); without it the partitioner
+follows the sharded kernels instead, gathers the batch and runs every device on all of it.
 
 Several hosts: call `initialize_distributed` first (flags from the CLI, or SLURM / Kubernetes environment
 detection by ``jax.distributed.initialize``); the mesh then spans every process's devices.
@@ -33,6 +36,7 @@ __all__ = [
     "MESH_AXES",
     "PARAM_RULES",
     "batch_sharding",
+    "constrain_batch",
     "initialize_distributed",
     "logical_axes",
     "make_mesh",
@@ -178,6 +182,18 @@ def batch_sharding(mesh: Mesh, tree):
         return NamedSharding(mesh, PartitionSpec(("data", "fsdp")))
 
     return jax.tree.map(one, tree)
+
+
+def constrain_batch(x: jax.Array) -> jax.Array:
+    """``x`` [B, ...] with axis 0 constrained to the ``batch`` mesh axes of the mesh set by `jax.set_mesh`
+    (inside a jitted function); unchanged without such a mesh or when B does not split over it."""
+    mesh = jax.sharding.get_abstract_mesh()
+    if mesh.empty or not set(MESH_AXES) <= set(mesh.axis_names):
+        return x
+    spec = _spec(mesh, tuple(x.shape[:1]), ("batch",))
+    if spec == PartitionSpec(None):
+        return x
+    return jax.lax.with_sharding_constraint(x, PartitionSpec(*spec, *(None,) * (x.ndim - 1)))
 
 
 def worlds_sharding(mesh: Mesh, tree):

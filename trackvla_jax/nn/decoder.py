@@ -19,6 +19,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from trackvla_jax.nn.qwen2_config import Qwen2Config
+from trackvla_jax.sharding import constrain_batch
 
 __all__ = ["attention", "layer", "rms_norm", "rope", "rope_tables", "run_layers"]
 
@@ -77,6 +78,7 @@ def layer(config: Qwen2Config, p: dict, h: jax.Array, cos_sin, allowed: jax.Arra
     ``(k_all, v_all, index, start)``: the cache buffers
     [L, B, M, Kv, hd], this layer's index and the first slot to write. Returns (h, None or (k_all, v_all)).
     """
+    h = constrain_batch(h)
     b, t, _ = h.shape
     eps, hd = config.rms_norm_eps, config.head_dim
     x = rms_norm(h, p["attn_norm"], eps)

@@ -26,6 +26,7 @@ import numpy as np
 from flax import nnx
 
 from trackvla_jax._checks import check_field_types
+from trackvla_jax.sharding import constrain_batch
 
 __all__ = [
     "ACTIVATIONS",
@@ -369,7 +370,7 @@ def run_stacked(layers: nnx.Module, x: jax.Array, *, remat: bool = False) -> jax
     graphdef, state = nnx.split(layers)
 
     def body(h, layer_state):
-        return nnx.merge(graphdef, layer_state)(h), None
+        return nnx.merge(graphdef, layer_state)(constrain_batch(h)), None
 
     if remat:
         body = jax.checkpoint(body, prevent_cse=False)

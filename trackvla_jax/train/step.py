@@ -206,13 +206,19 @@ def _jitted_step(cfg: RunConfig):
 
 def make_train_step(cfg: RunConfig):
     """``train_step(state, batch) -> (state, metrics)``: jitted (compiled once per config and batch shapes),
-    with ``state`` donated (its buffers are reused for the new state)."""
+    with ``state`` donated (its buffers are reused for the new state); ``train_step.lower(state, batch)``
+    lowers it (arrays or ``jax.ShapeDtypeStruct`` leaves)."""
     jitted = _jitted_step(cfg)
 
     def train_step(state: TrainState, batch: dict):
         _check_batch(cfg, batch)
         return jitted(state, batch)
 
+    def lower(state, batch):
+        _check_batch(cfg, batch)
+        return jitted.lower(state, batch)
+
+    train_step.lower = lower
     return train_step
 
 
@@ -227,6 +233,8 @@ def sharded_train_step(cfg, mesh: Mesh, state):
     """`train_step` compiled for ``mesh``: state sharded by `train_state_shardings`, batch over devices.
 
     Returns ``step(state, batch) -> (state, metrics)``; the state is donated, metrics are replicated.
+    ``step.lower(state, batch)`` lowers it for shapes alone (``jax.ShapeDtypeStruct`` leaves; the batch is
+    given the sharding ``step`` would put it on), e.g. for the compiled program's memory analysis.
     """
     state_sh = sharding.train_state_shardings(state, mesh)
     fn = jax.jit(
@@ -239,6 +247,17 @@ def sharded_train_step(cfg, mesh: Mesh, state):
     def step(state, batch):
         _check_batch(cfg, batch)
         batch = sharding.shard_tree(batch, sharding.batch_sharding(mesh, batch))
-        return fn(state, batch)
+        with jax.set_mesh(mesh):  # traced under the mesh: `sharding.constrain_batch` applies
+            return fn(state, batch)
 
+    def lower(state, batch):
+        _check_batch(cfg, batch)
+        shardings = sharding.batch_sharding(mesh, batch)
+        batch = jax.tree.map(
+            lambda x, sh: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sh), batch, shardings
+        )
+        with jax.set_mesh(mesh):
+            return fn.lower(state, batch)
+
+    step.lower = lower
     return step
