@@ -193,16 +193,16 @@ def main(argv=None) -> None:
     on_gpu = jax.devices()[0].platform == "gpu"
     ceilings = common.card_ceilings() if on_gpu else common.card_ceilings(n=1024, nbytes=1 << 26)
     print(f"{kind}: {ceilings}", flush=True)
+    name = get_config(args.config, args.set).name
     results = []
-    for views in args.views:
+    for views in args.views:  # the files are rewritten after each view count: a cut run keeps what it has
         m = get_config(args.config, [*args.set, f"model.num_views={views}"]).model
         results.append(bench_config(m, args.batch, args.iters, ceilings, args.profile))
         print(results[-1], flush=True)
-    name = get_config(args.config, args.set).name
-    summary = {"config": name, "set": args.set, "device": kind, "ceilings": ceilings, "results": results}
-    common.write_json(args.out / f"policy_{name}_{tag}.json", summary)
-    lines = report(name, kind, ceilings, results)
-    common.write_text(args.out / f"policy_{name}_{tag}.md", "\n".join(lines) + "\n")
+        summary = {"config": name, "set": args.set, "device": kind, "ceilings": ceilings, "results": results}
+        common.write_json(args.out / f"policy_{name}_{tag}.json", summary)
+        lines = report(name, kind, ceilings, results)
+        common.write_text(args.out / f"policy_{name}_{tag}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 
