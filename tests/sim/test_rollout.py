@@ -52,8 +52,9 @@ def test_video_records_the_carry_after_each_step():
     state = jax.jit(ENV.reset)(jax.random.split(jax.random.PRNGKey(1))[0])
     np.testing.assert_array_equal(traj["obs"][0], np.asarray(state.obs))
     state = jax.jit(ENV.step)(state, jnp.asarray([0.3, 0.0, 0.2]))
-    np.testing.assert_array_equal(traj["obs"][1], np.asarray(state.obs))
     np.testing.assert_allclose(traj["robot"][1], np.asarray(state.info["robot_pose"]), atol=1e-6)
+    # another compiled program: a pixel on a rounding boundary may move one level (tests/sim/test_wrappers)
+    assert np.abs(traj["obs"][1].astype(np.int16) - np.asarray(state.obs, np.int16)).max() <= 1
 
 
 def test_expert_keeps_the_route_gap_it_is_given():
