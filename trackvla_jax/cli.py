@@ -123,6 +123,9 @@ def _setup_logging() -> None:
 
 
 def _demo(args: argparse.Namespace) -> int:
+    from trackvla_jax import compile_flags
+
+    compile_flags.use_fast_cpu_compiles()  # a short CPU job: compiling outweighs running
     from trackvla_jax.demo import run_demo
 
     _setup_logging()

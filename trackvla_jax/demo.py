@@ -41,20 +41,21 @@ def _row(name: str, summary: dict) -> str:
     return f"| {name} | {pct('success')} | {pct('tracking_rate')} | {pct('collision')} | {length:.0f} |"
 
 
-def _video(env, policy, cfg, seed: int, results: Path) -> Path:
-    """One fresh episode of ``policy`` with its Polar-CoT sector drawn, as ``results/demo_episode.mp4``."""
+def _video(env, policy, cfg, seed: int, results: Path, start) -> Path:
+    """Episode ``start`` of ``policy`` with its Polar-CoT sector drawn, as ``results/demo_episode.mp4``."""
     from trackvla_jax.sim import video as video_lib
 
     log.info("4/4 recording an episode video")
     traj = video_lib.record_episode(
         env, policy, jax.random.PRNGKey(20_000 + seed), steps=min(cfg.data.steps, 200),
-        token_fn=lambda carry: carry.prev_token,
+        token_fn=lambda carry: carry.prev_token, state=start,
     )  # fmt: skip
     return video_lib.write_video(env, traj, results / "demo_episode.mp4", every=3)
 
 
-def _evaluate(env, pols, n: int, seed: int) -> dict:
-    """{policy name: summary, per-episode tracking rates, wall time} on one bank of ``n`` fresh episodes."""
+def _evaluate(env, pols, n: int, seed: int) -> tuple[dict, object]:
+    """({policy name: summary, per-episode tracking rates, wall time}, the bank [n, 1]) on one bank of ``n``
+    fresh episodes."""
     from trackvla_jax.sim import evaluate, metrics
 
     bank = evaluate.episode_bank(env, jax.random.PRNGKey(10_000 + seed), n, 1)
@@ -69,7 +70,7 @@ def _evaluate(env, pols, n: int, seed: int) -> dict:
         }
         tr, sr = summary["tracking_rate"]["mean"], summary["success"]["mean"]
         log.info("   %-16s TR %.1f%%  SR %.1f%%", pol.name, 100 * tr, 100 * sr)
-    return rows
+    return rows, bank
 
 
 def run_demo(
@@ -122,12 +123,14 @@ def run_demo(
     n = eval_episodes
     log.info("3/4 evaluating on %d fresh %s episodes", n, cfg.data.split)
     model_policy = agent.sim_policy(state.params, cfg.model, name="trackvla (tiny)")
-    rows = _evaluate(env, (model_policy, *(policies.POLICIES[b]() for b in _BASELINES)), n, seed)
+    pols = policies.menu((model_policy, *(policies.POLICIES[b]() for b in _BASELINES)))  # one compile
+    rows, bank = _evaluate(env, pols, n, seed)
     timings["eval_s"] = time.perf_counter() - t0
 
     # 4. video + report
     t0 = time.perf_counter()
-    video_path = _video(env, model_policy, cfg, seed, results) if video else None
+    first = jax.tree.map(lambda x: x[0, 0], bank)  # the first evaluation episode (its reset is compiled)
+    video_path = _video(env, model_policy, cfg, seed, results, first) if video else None
     timings["video_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
 
@@ -208,5 +211,9 @@ def _markdown(r: dict) -> str:
         "",
     ]  # fmt: skip
     if r.get("video"):
-        lines += [f"Video of one episode with the predicted Polar-CoT sector: `{Path(r['video']).name}`.", ""]
+        lines += [
+            f"Video of the first evaluation episode (up to 200 steps) with the predicted Polar-CoT sector: "
+            f"`{Path(r['video']).name}`.",
+            "",
+        ]
     return "\n".join(lines)

@@ -51,6 +51,12 @@ def test_video_records_the_carry_after_each_step():
     # entry t is the state step t acted in: the reset observation first, then the one step 1 led to
     state = jax.jit(ENV.reset)(jax.random.split(jax.random.PRNGKey(1))[0])
     np.testing.assert_array_equal(traj["obs"][0], np.asarray(state.obs))
+    # started from that reset state instead of its key: the same episode (the same program)
+    again = video.record_episode(ENV, rep, jax.random.PRNGKey(1), 6, lambda carry: carry, state=state)
+    for k in ("obs", "robot", "token", "done"):
+        np.testing.assert_array_equal(again[k], traj[k], err_msg=k)
+    with pytest.raises(ValueError, match="state: expected the State of one world"):
+        video.record_episode(ENV, rep, jax.random.PRNGKey(1), 6, state=jax.tree.map(lambda x: x[None], state))
     state = jax.jit(ENV.step)(state, jnp.asarray([0.3, 0.0, 0.2]))
     np.testing.assert_allclose(traj["robot"][1], np.asarray(state.info["robot_pose"]), atol=1e-6)
     # another compiled program: a pixel on a rounding boundary may move one level (tests/sim/test_wrappers)

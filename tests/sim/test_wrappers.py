@@ -89,11 +89,20 @@ def test_auto_reset_keeps_the_terminal_observation_and_metrics():
     _same_frames(r["obs"][-1], obs2[end2])
 
 
+@functools.cache
+def _evaluated(menu: bool):
+    """`run_episodes` of the colour servo on the bank (a policy that carries state from step to step, so a
+    leaked carry would show): alone, or as one row of a `policies.menu` after the random policy."""
+    pol = policies.color_servo()
+    if menu:
+        pol = policies.menu((policies.random_policy(), pol))[1]
+    return evaluate.run_episodes(ENV, pol, None, 4, 2, chunk=40, progress=False, bank=_bank())
+
+
 def test_evaluation_equals_every_banked_episode_played_alone():
     """`run_episodes` (chunks of the banked rollout, carries restarted per episode) == each episode alone."""
-    bank = _bank()
-    pol = policies.color_servo()  # carries state from step to step: a leaked carry would show
-    recs, timing = evaluate.run_episodes(ENV, pol, None, 4, 2, chunk=40, progress=False, bank=bank)
+    recs, timing = _evaluated(menu=False)
+    pol = policies.color_servo()
     assert timing["worlds"] == 2
     flat = _flat()  # world-major, as the records are
     _, _, want = _alone(pol, flat)
@@ -101,6 +110,19 @@ def test_evaluation_equals_every_banked_episode_played_alone():
         np.testing.assert_allclose(recs[k], v, err_msg=k)
     np.testing.assert_array_equal(recs["lookalikes"], np.asarray(flat.sim.lookalikes))
     np.testing.assert_array_equal(recs["tailgater"], np.asarray(flat.sim.tailgater))
+
+
+def test_a_menu_row_plays_as_its_policy_alone():
+    # the colour servo as row 1 of a menu: the switch picks its branch, its carry restarts per episode
+    # and its keys are its own, so its records equal its own evaluation's (same bank, same keys)
+    got, _ = _evaluated(menu=True)
+    want, _ = _evaluated(menu=False)
+    for k, v in want.items():
+        np.testing.assert_allclose(got[k], v, err_msg=k)
+    rows = policies.menu((policies.stationary(), policies.color_servo()))
+    assert [p.name for p in rows] == ["stationary", "color_servo"] and rows[0].bind is rows[1].bind
+    with pytest.raises(ValueError, match="pols: expected a non-empty sequence of Policy"):
+        policies.menu(())
 
 
 def test_bank_arguments_are_checked():

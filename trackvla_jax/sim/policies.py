@@ -20,13 +20,14 @@ Only `expert` reads privileged data (`state.sim`, `state.info`), and `box_servo`
 * `mixture`: the DAgger / DART data policy: per step the expert's command (with noise) with probability
   beta, else the learner's; both carries advance every step, so the expert can relabel any visited state.
 * `replay`: recorded commands played open loop (re-simulates an episode from its reset key).
+* `menu`: several policies as one program, so an evaluation of them all on one bank compiles once.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import jax
@@ -39,8 +40,8 @@ from trackvla_jax.sim.robot import RobotConfig
 from trackvla_jax.tokenizer import COLOR_NAMES, WordTokenizer
 
 __all__ = [
-    "POLICIES", "Policy", "box_servo", "color_servo", "expert", "mixture", "random_policy", "replay",
-    "stationary",
+    "POLICIES", "Policy", "box_servo", "color_servo", "expert", "menu", "mixture", "random_policy",
+    "replay", "stationary",
 ]  # fmt: skip
 
 
@@ -336,6 +337,50 @@ def replay(actions) -> Policy:
         return t + 1, actions[jnp.minimum(t, actions.shape[0] - 1)]
 
     return Policy("replay", init, act)
+
+
+def menu(pols: Sequence[Policy]) -> tuple[Policy, ...]:
+    """``pols`` as policies of one shared ``bind``: `sim.evaluate` then compiles a single rollout for all.
+
+    Returned policy i acts as ``pols[i]`` (same name, commands and keys) with parameters (i, every policy's
+    ``params``); its step is a `lax.switch` on i, which stays a branch (not a select of all) under a vmap
+    over worlds because i is not batched. carry: the tuple of every policy's carry (the others stay as
+    ``init`` left them). A policy with ``bind`` is rebound to its parameters, so they are an argument of
+    the program, not constants in it. Compiling the environment once instead of once a policy is what
+    saves: on CPU it is most of a short evaluation's time.
+    """
+    pols = tuple(pols)
+    if not pols or not all(isinstance(p, Policy) for p in pols):
+        raise ValueError(f"pols: expected a non-empty sequence of Policy, got {pols!r}")
+    privileged = any(p.privileged for p in pols)
+
+    def bind(params):
+        index, each = params
+        bound = [p if p.bind is None else p.bind(q) for p, q in zip(pols, each, strict=True)]
+
+        def init(state):
+            return tuple(b.init(state) for b in bound)
+
+        def branch(j):
+            def run(carry, state, key):
+                c, action = bound[j].act(carry[j], state, key)
+                return (*carry[:j], c, *carry[j + 1 :]), jnp.asarray(action, jnp.float32)
+
+            return run
+
+        def act(carry, state, key):
+            return jax.lax.switch(index, [branch(j) for j in range(len(bound))], carry, state, key)
+
+        return Policy("menu", init, act, privileged)
+
+    each = tuple(p.params for p in pols)
+    return tuple(
+        dataclasses.replace(
+            bind((jnp.int32(i), each)), name=p.name, privileged=p.privileged,
+            params=(jnp.int32(i), each), bind=bind,
+        )
+        for i, p in enumerate(pols)
+    )  # fmt: skip
 
 
 POLICIES = {

@@ -25,17 +25,23 @@ from trackvla_jax.sim.rollout import rollout
 __all__ = ["record_episode", "write_video"]
 
 
-def record_episode(env: Env, policy: Policy, key, steps: int | None = None, token_fn=None) -> dict:
+def record_episode(
+    env: Env, policy: Policy, key, steps: int | None = None, token_fn=None, state=None
+) -> dict:
     """Play one episode from ``env.reset(key)``; returns numpy arrays over time (T = steps run).
 
     Entry t is the state step t acted in (its observation, poses, label) with the token the policy
     predicted from that observation; ``done[t]``: the episode ended with step t. ``token_fn(carry) -> int32
     []`` extracts the predicted reasoning token from the carry after acting (for drawing); without it the
-    ground-truth label is drawn.
+    ground-truth label is drawn. ``state``: a reset `State` of one world to start from instead (e.g. an
+    episode of an evaluation bank, whose reset is compiled already); ``key`` then draws the policy's keys.
     """
     steps = steps or env.cfg.eval_protocol.max_steps
     k_reset, k_run = jax.random.split(key)
-    state = jax.jit(env.reset)(k_reset)
+    if state is None:
+        state = jax.jit(env.reset)(k_reset)
+    elif jnp.ndim(state.done) != 0:
+        raise ValueError(f"state: expected the State of one world, got done of shape {jnp.shape(state.done)}")
 
     def record(tr):
         s = tr.state
