@@ -1,4 +1,5 @@
-"""Worlds shared by the camera and renderer tests: generated scenes with humans, hand-made scenes, rigs."""
+"""Worlds shared by the camera and renderer tests: generated scenes with humans, hand-made scenes, rigs;
+and the check that frames of the same states from two compiled programs agree (`same_frames`)."""
 
 import math
 
@@ -63,3 +64,14 @@ def rig_params(height=0.7, hfov=math.pi / 2, offset=(0.0, 0.0)):
     return C.CameraParams(
         height=jnp.float32(height), hfov=jnp.float32(hfov), offset=jnp.asarray(offset, jnp.float32)
     )
+
+
+def same_frames(got, want):
+    """uint8 frames of the same states rendered by two separately compiled programs: XLA may contract the
+    shading's float arithmetic differently in each, which moves a pixel by one level where its value lies
+    on a rounding boundary (seen on an AMD EPYC without AVX-512: 6 of 172,032 values). A wrong frame
+    differs by far more; everything else in these tests is compared exactly."""
+    got, want = np.asarray(got, np.int16), np.asarray(want, np.int16)
+    assert got.shape == want.shape, (got.shape, want.shape)
+    off = np.abs(got - want)
+    assert off.max(initial=0) <= 1 and (off > 0).mean() <= 1e-3, (off.max(initial=0), (off > 0).sum())

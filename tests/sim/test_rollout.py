@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from render_worlds import same_frames
 
 from trackvla_jax.sim import policies, video
 from trackvla_jax.sim.env import EnvConfig, make_env
@@ -59,8 +60,7 @@ def test_video_records_the_carry_after_each_step():
         video.record_episode(ENV, rep, jax.random.PRNGKey(1), 6, state=jax.tree.map(lambda x: x[None], state))
     state = jax.jit(ENV.step)(state, jnp.asarray([0.3, 0.0, 0.2]))
     np.testing.assert_allclose(traj["robot"][1], np.asarray(state.info["robot_pose"]), atol=1e-6)
-    # another compiled program: a pixel on a rounding boundary may move one level (tests/sim/test_wrappers)
-    assert np.abs(traj["obs"][1].astype(np.int16) - np.asarray(state.obs, np.int16)).max() <= 1
+    same_frames(traj["obs"][1], state.obs)  # another compiled program: a pixel may move one level
 
 
 def test_expert_keeps_the_route_gap_it_is_given():

@@ -5,6 +5,7 @@ import functools
 import jax
 import numpy as np
 import pytest
+from render_worlds import same_frames
 
 from trackvla_jax.sim import evaluate, metrics, policies
 from trackvla_jax.sim.env import EnvConfig, make_env
@@ -35,17 +36,6 @@ def _flat():
     return jax.tree.map(lambda x: x.reshape(4, *x.shape[2:]), _bank())
 
 
-def _same_frames(got, want):
-    """uint8 frames of the same states rendered by two separately compiled programs: XLA may contract the
-    shading's float arithmetic differently in each, which moves a pixel by one level where its value lies
-    on a rounding boundary (seen on an AMD EPYC without AVX-512: 6 of 172,032 values). A wrong frame
-    differs by far more; everything else in these tests is compared exactly."""
-    got, want = np.asarray(got, np.int16), np.asarray(want, np.int16)
-    assert got.shape == want.shape, (got.shape, want.shape)
-    off = np.abs(got - want)
-    assert off.max(initial=0) <= 1 and (off > 0).mean() <= 1e-3, (off.max(initial=0), (off > 0).sum())
-
-
 def test_auto_reset_keeps_the_terminal_observation_and_metrics():
     bank = jax.tree.map(lambda x: x[0], _bank())
     # a policy with a carry (a leak into the second episode would show); the 4 episodes alone are the
@@ -71,22 +61,22 @@ def test_auto_reset_keeps_the_terminal_observation_and_metrics():
     )
     r = jax.device_get(r)
     # the first episode, then at its last step the terminal observation and metrics are kept ...
-    _same_frames(r["obs"][:end1], obs1[:end1])
+    same_frames(r["obs"][:end1], obs1[:end1])
     assert np.flatnonzero(r["finished"]).tolist() == [end1, end1 + 1 + end2]
-    _same_frames(r["terminal_obs"][end1], obs1[end1])
+    same_frames(r["terminal_obs"][end1], obs1[end1])
     for k, v in rec1.items():
         np.testing.assert_array_equal(r["terminal"][k][end1], v, err_msg=k)
     # ... while the world has moved on to the second banked episode, from its reset state
-    _same_frames(r["obs"][end1], second.obs)
+    same_frames(r["obs"][end1], second.obs)
     assert r["episode"][end1] == 1 and r["first"][end1] and not r["done"][end1]
     b = end1 + 1  # the second episode's steps, as played alone
-    _same_frames(r["obs"][b : b + end2 + 1], obs2[: end2 + 1])
-    _same_frames(r["terminal_obs"][b + end2], obs2[end2])
+    same_frames(r["obs"][b : b + end2 + 1], obs2[: end2 + 1])
+    same_frames(r["terminal_obs"][b + end2], obs2[end2])
     for k, v in rec2.items():
         np.testing.assert_array_equal(r["terminal"][k][b + end2], v, err_msg=k)
     # after the last banked episode the world stays frozen and done
     assert r["done"][b + end2 :].all() and (r["episode"][b + end2 :] == 2).all()
-    _same_frames(r["obs"][-1], obs2[end2])
+    same_frames(r["obs"][-1], obs2[end2])
 
 
 @functools.cache
