@@ -85,7 +85,7 @@ def evaluate_rows(args) -> dict:
             cfg = row_config(name, args.config, args.set)
             params = load_policy_params(Path(args.workdir) / name, cfg)
             pols.append(agent.sim_policy(params, cfg.model, name=name))
-        for pol in (*pols, policies.expert(), policies.color_servo()):
+        for pol in policies.menu((*pols, policies.expert(), policies.color_servo())):  # one compile
             recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank)
             out["rows"][f"{split}/{pol.name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
             log.info("%s %-14s SR %.1f%%", split, pol.name, 100 * np.mean(recs["success"]))

@@ -75,14 +75,16 @@ def main(argv=None):
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     table, content = {}, {}
+    names = args.policies.split(",")
+    rows = dict(zip(names, policies.menu([policies.POLICIES[n]() for n in names])))  # one compile a split
     for split in args.splits.split(","):
         env = make_env(EnvConfig(split=split, num_views=args.views, image_size=args.image_size))
         per_world = -(-args.episodes // args.worlds)
         bank = evaluate.episode_bank(env, jax.random.PRNGKey(2026), args.worlds, per_world)
-        for name in args.policies.split(","):
+        for name, pol in rows.items():
             t0 = time.perf_counter()
             recs, _ = evaluate.run_episodes(
-                env, policies.POLICIES[name](), jax.random.PRNGKey(7), args.episodes, args.worlds, bank=bank
+                env, pol, jax.random.PRNGKey(7), args.episodes, args.worlds, bank=bank
             )
             s = metrics.summarize(recs)
             table[(split, name)] = s

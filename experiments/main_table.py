@@ -52,6 +52,7 @@ def evaluate_rows(args) -> dict:
             (n, agent.sim_policy(p, c.model, name=n)) for n, c, p in trained if c.model.num_views == views
         ]
         pols += [(name, policies.POLICIES[name]()) for name in common.BASELINES]
+        pols = list(zip([n for n, _ in pols], policies.menu([p for _, p in pols])))  # one compile a split
         for i, split in enumerate(SPLITS):
             env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))
             worlds = min(args.worlds, args.episodes)

@@ -62,6 +62,7 @@ def evaluate_rows(args) -> dict:
         label = name if cfg.data.appearances == "seen" else f"{name} (saw held-out appearances)"
         pols.append((label, agent.sim_policy(params, cfg.model, name=label)))
     pols += [(name, policies.POLICIES[name]()) for name in common.BASELINES]
+    pols = list(zip([n for n, _ in pols], policies.menu([p for _, p in pols])))  # one compile a task
     for i, task in enumerate(ZERO_SHOT_TASKS):
         env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
         worlds = min(args.worlds, args.episodes)
