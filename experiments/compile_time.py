@@ -8,7 +8,7 @@ cache), which times three of the demo's programs, each lowered and compiled expl
 
     python experiments/compile_time.py --out results
 
-Writes ``compile_time_<device>.json`` / ``.md`` into ``--out``; prints the table last.
+Writes ``compile_time_cpu.json`` / ``.md`` into ``--out``; prints the table last.
 """
 
 from __future__ import annotations

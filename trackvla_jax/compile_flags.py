@@ -4,11 +4,13 @@
     compile_flags.use_fast_cpu_compiles()    # before JAX starts its backend; returns whether it applied
 
 The LLVM flag skips expensive optimisation passes; CPU fusions go through XLA's classic elemental emitters
-instead of the MLIR fusion emitters; LLVM runs at optimisation level 2 instead of 3. Together they cut the
-compile of MJX-EVT's programs about in half on a 2-core CPU and leave training speed as it was (figures
-in docs/design.md, section 9). The flags are added to ``XLA_FLAGS`` (one the caller set keeps its value)
-only when the process will run on the CPU: ``JAX_PLATFORMS=cpu``, or no accelerator plugin installed. This
-module imports nothing of JAX, so importing it starts no backend.
+instead of the MLIR fusion emitters; LLVM runs at optimisation level 2 instead of 3. On a 2-core CPU they
+cut compile times to 0.4-0.7 of XLA's defaults; a train step runs as fast, the simulator's programs
+1.2-1.4x slower (`experiments/compile_time.py`, docs/design.md section 9), which a short job gains back
+many times over. Results then agree with a run under XLA's defaults only to rounding. The flags are added
+to ``XLA_FLAGS`` (one the caller set keeps its value) only when the process will run on the CPU:
+``JAX_PLATFORMS=cpu``, or no accelerator plugin installed. This module imports nothing of JAX, so
+importing it starts no backend.
 """
 
 from __future__ import annotations
