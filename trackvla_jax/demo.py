@@ -212,7 +212,7 @@ def _markdown(r: dict) -> str:
     ]  # fmt: skip
     if r.get("video"):
         lines += [
-            f"Video of the first evaluation episode (up to 200 steps) with the predicted Polar-CoT sector: "
+            f"Video of the first evaluation episode with the predicted Polar-CoT sector: "
             f"`{Path(r['video']).name}`.",
             "",
         ]
