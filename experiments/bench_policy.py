@@ -20,6 +20,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx
 
 if __package__ in (None, ""):
@@ -32,6 +33,7 @@ from trackvla_jax import flops
 from trackvla_jax import model as model_lib
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import get_config
+from trackvla_jax.nn import fp8
 
 STAGES = ("encode", "projector", "prefill", "act")
 # the parameter groups (`model.count_params`) each stage reads
@@ -101,14 +103,26 @@ def batched_step(m, batch: int):
     return step, carry, obs, instr
 
 
+def weight_bytes(m) -> dict[str, int]:
+    """Bytes of each parameter group as inference holds them: floating leaves in the compute dtype,
+    fp8-stored kernels (``model.llm.weight_format=fp8``) one byte a weight."""
+    out: dict[str, int] = {}
+    compute = jnp.dtype(m.dtype).itemsize
+    for path, leaf in jax.tree_util.tree_leaves_with_path(model_lib.abstract_params(m)):
+        group = str(getattr(path[0], "key", path[0]))
+        dtype = jnp.dtype(leaf.dtype)
+        size = dtype.itemsize if fp8.is_fp8(leaf) or not jnp.issubdtype(dtype, jnp.floating) else compute
+        out[group] = out.get(group, 0) + size * int(np.prod(leaf.shape))
+    return out
+
+
 def floors(m, ceilings: dict, batch: int) -> dict[str, float]:
     """Floor seconds of each stage for ``batch`` robots and their sum (``total``)."""
     work = flops.policy_step(m)
-    counts = model_lib.count_params(m)
-    itemsize = jnp.dtype(m.dtype).itemsize
+    stored = weight_bytes(m)
     out = {}
     for stage in STAGES:
-        weights = itemsize * sum(counts.get(g, 0) for g in STAGE_GROUPS[stage])
+        weights = sum(stored.get(g, 0) for g in STAGE_GROUPS[stage])
         out[stage] = max(
             batch * work[stage] / (ceilings["matmul_tflops"] * 1e12), weights / (ceilings["read_tbps"] * 1e12)
         )
@@ -145,9 +159,9 @@ def bench_config(m, batches, iters: int, ceilings: dict, profile: Path | None) -
     }
 
 
-def report(name: str, kind: str, ceilings: dict, results: list[dict]) -> list[str]:
+def report(name: str, kind: str, ceilings: dict, results: list[dict], sets=()) -> list[str]:
     lines = [
-        f"# Policy step: `{name}` on {kind}",
+        f"# Policy step: `{name}`{' with `' + ' '.join(sets) + '`' if sets else ''} on {kind}",
         "",
         f"Card limits measured in the same run: bf16 matmul {ceilings['matmul_tflops']:.3g} TFLOP/s, "
         f"read {ceilings['read_tbps']:.3g} TB/s. Floor = the longer of FLOPs at that rate and one read of "
@@ -188,21 +202,23 @@ def main(argv=None) -> None:
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--profile", type=Path, default=None, help="write a profiler trace under this folder")
     ap.add_argument("--out", type=Path, default=Path("results"))
+    ap.add_argument("--tag", default="", help="a file-name part for runs with --set (e.g. fp8)")
     args = ap.parse_args(argv)
     kind, tag = common.device_kind()
     on_gpu = jax.devices()[0].platform == "gpu"
     ceilings = common.card_ceilings() if on_gpu else common.card_ceilings(n=1024, nbytes=1 << 26)
     print(f"{kind}: {ceilings}", flush=True)
     name = get_config(args.config, args.set).name
+    stem = f"policy_{name}_{args.tag + '_' if args.tag else ''}{tag}"
     results = []
     for views in args.views:  # the files are rewritten after each view count: a cut run keeps what it has
         m = get_config(args.config, [*args.set, f"model.num_views={views}"]).model
         results.append(bench_config(m, args.batch, args.iters, ceilings, args.profile))
         print(results[-1], flush=True)
         summary = {"config": name, "set": args.set, "device": kind, "ceilings": ceilings, "results": results}
-        common.write_json(args.out / f"policy_{name}_{tag}.json", summary)
-        lines = report(name, kind, ceilings, results)
-        common.write_text(args.out / f"policy_{name}_{tag}.md", "\n".join(lines) + "\n")
+        common.write_json(args.out / f"{stem}.json", summary)
+        lines = report(name, kind, ceilings, results, args.set)
+        common.write_text(args.out / f"{stem}.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 
 

@@ -302,3 +302,38 @@ def test_loss_reads_the_field_of_view_from_the_batch_camera():
     moved[:, 3] = 0.3  # the camera 0.3 m left of the robot centre
     other = float(loss(params, dict(batch, track=dict(batch["track"], camera=moved))))
     assert abs(other - base) > 1e-5 * abs(base)
+
+
+def test_fp8_llm_policy_step_equals_dense_step_on_the_dequantized_weights():
+    """`model.quantize_params` through the real policy step: the fp8 model plays exactly like the dense
+    model whose LLM kernels hold the rounded values, and close to the unrounded one."""
+    from trackvla_jax.nn import fp8
+
+    cfg = small_run().model
+    cfg8 = override(small_run(), "model.llm.weight_format=fp8").model
+    params = model_lib.init_params(cfg, 5)
+    params8 = model_lib.quantize_params(params, cfg8)
+    layers8 = params8["llm"]["layers"]
+    assert layers8["gate_up_kernel"][...].dtype == jnp.float8_e4m3fn
+    assert model_lib.cast_floating(params8, jnp.bfloat16)["llm"]["layers"]["o_kernel"][...].dtype == (
+        jnp.float8_e4m3fn
+    )
+    rounded = jax.tree.map(lambda x: x, params)
+    for k in fp8.KERNELS:
+        rounded["llm"]["layers"][k].set_value(
+            fp8.dequantize(layers8[k][...], layers8[fp8.scale_name(k)][...], jnp.float32)
+        )
+    rng = np.random.default_rng(1)
+    obs = rng.integers(0, 256, (cfg.num_views, 64, 64, 3), dtype=np.uint8)
+    instr = rng.integers(2, cfg.text_vocab, (9,)).astype(np.int32)
+    step, outs = jax.jit(policy_lib.policy_step), {}
+    for name, c, p in (("fp8", cfg8, params8), ("rounded", cfg, rounded), ("dense", cfg, params)):
+        outs[name] = step(p, policy_lib.init_carry(c), obs, instr)[1]
+    np.testing.assert_allclose(outs["fp8"].reasoning_logits, outs["rounded"].reasoning_logits, atol=1e-5)
+    np.testing.assert_allclose(outs["fp8"].waypoints, outs["rounded"].waypoints, atol=1e-5)
+    drift = np.abs(outs["fp8"].reasoning_logits - outs["dense"].reasoning_logits)
+    assert 0 < drift.max() < 0.25 * np.std(outs["dense"].reasoning_logits)
+    with pytest.raises(ValueError, match=r"expected llm\.weight_format='fp8'"):
+        model_lib.quantize_params(params, cfg)
+    with pytest.raises(ValueError, match=r"model\.llm\.weight_format: 'fp8' stores inference weights"):
+        step_lib.init_train_state(override(small_run(), "model.llm.weight_format=fp8"))

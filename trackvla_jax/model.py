@@ -21,6 +21,7 @@ from flax import nnx
 from trackvla_jax import tim
 from trackvla_jax._checks import check_rank, is_concrete
 from trackvla_jax.configs import ModelConfig
+from trackvla_jax.nn import fp8
 from trackvla_jax.nn.dinov2 import Dinov2
 from trackvla_jax.nn.heads import ActionHead, Projector, init_reasoning_rows
 from trackvla_jax.nn.qwen2 import KVCache, Qwen2
@@ -37,6 +38,7 @@ __all__ = [
     "count_params",
     "graphdef",
     "init_params",
+    "quantize_params",
 ]
 
 _SIGLIP_MEAN, _SIGLIP_STD = (0.5, 0.5, 0.5), (0.5, 0.5, 0.5)
@@ -56,9 +58,11 @@ def _normalize(x: jax.Array, mean, std) -> jax.Array:
 
 
 def cast_floating(tree, dtype):
-    """Cast every floating leaf of ``tree`` to ``dtype`` (mixed precision: f32 master -> compute dtype)."""
+    """Cast every floating leaf of ``tree`` to ``dtype`` (mixed precision: f32 master -> compute dtype);
+    fp8-stored kernels (`nn.fp8`) stay as they are, the decoder dequantizes them layer by layer."""
     dtype = jnp.dtype(dtype)
-    return jax.tree.map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
+    castable = lambda x: jnp.issubdtype(x.dtype, jnp.floating) and not fp8.is_fp8(x)
+    return jax.tree.map(lambda x: x.astype(dtype) if castable(x) else x, tree)
 
 
 class TrackVLA(nnx.Module):
@@ -418,6 +422,21 @@ def check_params(params, cfg: ModelConfig) -> None:
     if len(got_map) != len(want):
         extra = sorted(set(got_map) - {jax.tree_util.keystr(k) for k, _ in want})
         raise ValueError(f"params: entries the config's model does not have, e.g. {extra[:3]}")
+
+
+def quantize_params(params, cfg: ModelConfig) -> nnx.State:
+    """Dense parameters of ``cfg``'s model -> the same model's parameters with the LLM's decoder kernels
+    in fp8 (`nn.fp8.quantize_stack`), for ``cfg`` with ``llm.weight_format="fp8"``. Other leaves keep
+    their dtype (cast them first, e.g. `cast_floating` to the compute dtype)."""
+    if cfg.llm.weight_format != "fp8":
+        raise ValueError(f"cfg: expected llm.weight_format='fp8', got {cfg.llm.weight_format!r}")
+    dense = dataclasses.replace(cfg, llm=dataclasses.replace(cfg.llm, weight_format="dense"))
+    check_params(params, dense)
+    pure = nnx.State(params).to_pure_dict()
+    pure["llm"]["layers"] = fp8.quantize_stack(pure["llm"]["layers"])
+    out = jax.tree.map(lambda x: x, abstract_params(cfg))  # a copy: the abstract state is cached
+    nnx.replace_by_pure_dict(out, pure)
+    return out
 
 
 def init_params(cfg: ModelConfig, key) -> nnx.State:

@@ -18,6 +18,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from trackvla_jax.nn import fp8
 from trackvla_jax.nn.qwen2_config import Qwen2Config
 from trackvla_jax.sharding import constrain_batch
 
@@ -106,8 +107,8 @@ def layer(config: Qwen2Config, p: dict, h: jax.Array, cos_sin, allowed: jax.Arra
 def run_layers(config: Qwen2Config, stacked: dict, h: jax.Array, cos_sin, allowed: jax.Array, cache_kv):
     """Scan `layer` over the stacked parameters. ``cache_kv``: None or (k_all, v_all, start)."""
 
-    def cast(p):
-        return jax.tree.map(lambda a: a.astype(h.dtype), p)
+    def cast(p):  # one layer's weights to the compute dtype; fp8 kernels dequantized (`nn.fp8`)
+        return fp8.dequantize_layer(p, h.dtype)
 
     def maybe_remat(body):
         return jax.checkpoint(body, prevent_cse=False) if config.remat else body

@@ -42,6 +42,7 @@ import numpy as np
 from flax import nnx, struct
 
 from trackvla_jax._checks import check_axis, check_positive_int, check_rank, is_concrete
+from trackvla_jax.nn import fp8
 from trackvla_jax.nn.decoder import rms_norm, rope_tables, run_layers
 from trackvla_jax.nn.loading import (
     Rule,
@@ -166,10 +167,18 @@ class DecoderStack(nnx.Module):
         self.mlp_norm = nnx.Param(jnp.ones((n, d), pd))
         self.gate_up_kernel = _normal(rngs, (n, d, 2 * f), pd)
         self.down_kernel = _normal(rngs, (n, f, d), pd)
+        self._names = tuple(name for name, _, _ in _LAYER_PARAMS)
+        if config.weight_format == "fp8":  # E4M3 kernels with their scales (`nn.fp8`)
+            for name in fp8.KERNELS:
+                kernel, scale = fp8.quantize(getattr(self, name)[...])
+                setattr(self, name, nnx.Param(kernel))
+                setattr(self, fp8.scale_name(name), nnx.Param(scale))
+            self._names += tuple(fp8.scale_name(name) for name in fp8.KERNELS)
 
     def arrays(self) -> dict[str, jax.Array]:
-        """The stacked parameters as plain arrays, the ``xs`` of the layer scan."""
-        return {name: getattr(self, name)[...] for name, _, _ in _LAYER_PARAMS}
+        """The stacked parameters as plain arrays, the ``xs`` of the layer scan (with the fp8 format, the
+        E4M3 kernels and their ``*_scale`` arrays)."""
+        return {name: getattr(self, name)[...] for name in self._names}
 
 
 def _token_mask(attention_mask, batch: int, length: int) -> jax.Array:
@@ -405,6 +414,11 @@ def from_pretrained(
 
 def hf_state_dict(model: Qwen2) -> dict[str, np.ndarray]:
     """The model's parameters under HF names and layouts (host numpy arrays)."""
+    if model.config.weight_format != "dense":
+        raise ValueError(
+            f"model: weight_format {model.config.weight_format!r} has no HF layout; save the dense "
+            "parameters it was made from"
+        )
     out = {"model.embed_tokens.weight": np.asarray(model.embed_tokens[...])}
     for name, keys, is_linear in _LAYER_PARAMS:
         stacked = np.asarray(getattr(model.layers, name)[...])

@@ -13,6 +13,7 @@ from typing import Any
 import jax.numpy as jnp
 
 from trackvla_jax._checks import check_positive_int
+from trackvla_jax.nn.fp8 import WEIGHT_FORMATS
 from trackvla_jax.nn.vit import ATTENTION_IMPLS
 
 __all__ = ["CONFIGS", "QWEN2_0_5B", "QWEN2_1_5B", "QWEN2_7B", "Qwen2Config"]
@@ -36,6 +37,8 @@ class Qwen2Config:
       attn_impl: ``"xla"`` (explicit einsums, float32 scores) or ``"cudnn"`` (cuDNN's fused attention
         through `jax.nn.dot_product_attention`: NVIDIA GPUs, float16/bfloat16). Not part of a checkpoint.
       dtype: compute dtype. param_dtype: storage dtype of the parameters.
+      weight_format: ``"dense"`` (the decoder kernels in ``param_dtype``) or ``"fp8"`` (E4M3 with one
+        scale per output channel, `nn.fp8`; inference only, made from dense parameters).
     """
 
     vocab_size: int
@@ -54,6 +57,7 @@ class Qwen2Config:
     attn_impl: str = "xla"
     dtype: Any = jnp.float32
     param_dtype: Any = jnp.float32
+    weight_format: str = "dense"
 
     def __post_init__(self):
         for name in (
@@ -84,6 +88,8 @@ class Qwen2Config:
             check_positive_int("scan_unroll", self.scan_unroll)
         if self.attn_impl not in ATTENTION_IMPLS:
             raise ValueError(f"attn_impl: expected one of {ATTENTION_IMPLS}, got {self.attn_impl!r}")
+        if self.weight_format not in WEIGHT_FORMATS:
+            raise ValueError(f"weight_format: expected one of {WEIGHT_FORMATS}, got {self.weight_format!r}")
         if not self.rope_theta > 0:
             raise ValueError(f"rope_theta: expected a positive base, got {self.rope_theta}")
         if not self.rms_norm_eps >= 0:

@@ -202,8 +202,16 @@ def load_policy_params(workdir_or_params, cfg: RunConfig, masters: bool = False)
     For inference the floating leaves come in the model's compute dtype (``model.compute_dtype``), cast
     once here: `policy.policy_step` casts what it is given, and weights already in that dtype pass through,
     so no step re-reads float32 masters to cast them. ``masters=True`` keeps the stored float32 (to train
-    on from them).
+    on from them). With ``model.llm.weight_format="fp8"`` the stored dense parameters are cast, then the
+    LLM's decoder kernels quantized to fp8 once (`model.quantize_params`).
     """
     path = export_dir(workdir_or_params)
-    params = load_params(path, target=model_lib.abstract_params(cfg.model))
-    return params if masters else model_lib.cast_floating(params, cfg.model.dtype)
+    fmt = cfg.model.llm.weight_format
+    if fmt != "dense" and masters:
+        raise ValueError(f"masters: float32 masters are dense; got model.llm.weight_format={fmt!r}")
+    dense = dataclasses.replace(cfg.model, llm=dataclasses.replace(cfg.model.llm, weight_format="dense"))
+    params = load_params(path, target=model_lib.abstract_params(dense))
+    if masters:
+        return params
+    params = model_lib.cast_floating(params, cfg.model.dtype)
+    return params if fmt == "dense" else model_lib.quantize_params(params, cfg.model)

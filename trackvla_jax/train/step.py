@@ -57,6 +57,11 @@ def _schedule(cfg: RunConfig):
 def make_optimizer(cfg: RunConfig, params) -> optax.GradientTransformation:
     """AdamW + warmup/cosine + clipping; the vision towers get zero updates unless ``train_vision``."""
     t = cfg.train
+    if cfg.model.llm.weight_format != "dense":
+        raise ValueError(
+            f"model.llm.weight_format: {cfg.model.llm.weight_format!r} stores inference weights; train "
+            "with 'dense' and load the trained parameters with it (train.loop.load_policy_params)"
+        )
     decay_mask = jax.tree.map(lambda x: x.ndim >= 2, params)
     tx = optax.chain(
         optax.clip_by_global_norm(t.clip_norm),
