@@ -36,6 +36,10 @@ def test_logical_axes_and_mesh_errors():
     assert sharding.logical_axes("llm/embed_tokens", 2) == ("vocab", "embed")
     assert sharding.logical_axes("dinov2/layers/attn/o/kernel", 3) == ("layers", "mlp", "embed")
     assert sharding.logical_axes("llm/norm", 1) == (None,)
+    # an fp8 kernel's scale takes its kernel's layer and output axes
+    for kernel in ("qkv", "o", "gate_up", "down"):
+        k_axes = sharding.logical_axes(f"llm/layers/{kernel}_kernel", 3)
+        assert sharding.logical_axes(f"llm/layers/{kernel}_scale", 2) == (k_axes[0], k_axes[2])
     with pytest.raises(ValueError, match="mesh"):
         sharding.make_mesh(data=3, fsdp=1)
     with pytest.raises(ValueError, match="at most one -1"):

@@ -68,6 +68,10 @@ PARAM_RULES: tuple[tuple[str, tuple[str, ...]], ...] = (
     (r"llm/layers/o_kernel$", ("layers", "heads", "embed")),
     (r"llm/layers/gate_up_kernel$", ("layers", "embed", "mlp")),
     (r"llm/layers/down_kernel$", ("layers", "mlp", "embed")),
+    # fp8-stored kernels' per-output-channel scales (`nn.fp8`) follow their kernel's output axis
+    (r"llm/layers/qkv_scale$", ("layers", "heads")),
+    (r"llm/layers/(o|down)_scale$", ("layers", "embed")),
+    (r"llm/layers/gate_up_scale$", ("layers", "mlp")),
     (r"(siglip|dinov2)/layers/(attn/(q|k|v)|mlp/(fc1|w1|w2|weights_in))/kernel$", ("layers", "embed", "mlp")),
     (r"(siglip|dinov2)/layers/(attn/o|mlp/(fc2|w3|weights_out))/kernel$", ("layers", "mlp", "embed")),
     (r"projector/fc1/kernel$", ("channels", "embed")),
