@@ -90,6 +90,22 @@ def random_rollout(env, worlds: int):
     return rollout
 
 
+def first_episodes(env, policy, bank, record) -> dict:
+    """``record(Transition) -> dict`` (`sim.rollout.rollout`) at every step of the first episode of each
+    world of ``bank`` (states [W, E]), played for the protocol's full length, as numpy arrays [W, T, ...];
+    steps after an episode ended are included (mask them with ``~transition.state.done``)."""
+    from trackvla_jax.sim.rollout import rollout
+
+    first = jax.tree.map(lambda b: b[:, 0], bank)
+
+    def one(state, key):
+        steps = env.cfg.eval_protocol.max_steps
+        return rollout(env, policy, state, policy.init(state), key, steps, record)[2]
+
+    keys = jax.random.split(jax.random.PRNGKey(0), first.done.shape[0])
+    return jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(first, keys))
+
+
 def card() -> str:
     """The name of JAX's first device (the GPU's model, or the platform)."""
     d = jax.devices()[0]

@@ -40,7 +40,6 @@ from trackvla_jax.demo import paired_difference
 from trackvla_jax.sim import evaluate, metrics
 from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.policies import Policy
-from trackvla_jax.sim.rollout import rollout
 from trackvla_jax.train.loop import load_policy_params, trained_config
 
 log = logging.getLogger("fp8_drift")
@@ -66,7 +65,6 @@ def shadow(dense: Policy, other: Policy) -> Policy:
 def shadow_stats(env, pol: Policy, bank) -> dict:
     """Agreement of the two policies of `shadow` along the driver's trajectories (first episode of every
     world of ``bank``; steps before the episode ends)."""
-    first = jax.tree.map(lambda b: b[:, 0], bank)
 
     def record(tr):
         c_dense, c_other, a_other = tr.next_carry
@@ -75,12 +73,7 @@ def shadow_stats(env, pol: Policy, bank) -> dict:
             "live": ~tr.state.done, "a_dense": jnp.asarray(tr.action, jnp.float32), "a_other": a_other,
         }  # fmt: skip
 
-    def one(state, key):
-        steps = env.cfg.eval_protocol.max_steps
-        return rollout(env, pol, state, pol.init(state), key, steps, record)[2]
-
-    keys = jax.random.split(jax.random.PRNGKey(0), first.done.shape[0])
-    r = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(first, keys))
+    r = common.first_episodes(env, pol, bank, record)
     live = r["live"]
     gap = np.abs(r["a_dense"] - r["a_other"])[live]  # [steps, 3]: |difference| of each command component
     q = lambda x: {f"p{k}": float(np.percentile(x, k)) for k in (50, 90, 99, 100)}

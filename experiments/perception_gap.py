@@ -38,7 +38,6 @@ from trackvla_jax import agent, polar_cot
 from trackvla_jax.configs import get_config
 from trackvla_jax.sim import evaluate, metrics
 from trackvla_jax.sim.env import EnvConfig, make_env
-from trackvla_jax.sim.rollout import rollout
 from trackvla_jax.train.loop import load_policy_params
 
 log = logging.getLogger("perception_gap")
@@ -76,7 +75,6 @@ def token_errors(env, policy, bank, polar) -> dict:
     """The policy's own Polar-CoT tokens against the labels of the states they were predicted in, over the
     first episode of every world of ``bank`` (steps before the episode ends). Angle errors are wrapped to
     (-180, 180] degrees."""
-    first = jax.tree.map(lambda b: b[:, 0], bank)
 
     def record(tr):  # next_carry.prev_token: the token predicted from tr.state's views
         return {
@@ -86,12 +84,7 @@ def token_errors(env, policy, bank, polar) -> dict:
             "dist": tr.state.info["target_rel"][1],
         }
 
-    def one(state, key):
-        steps = env.cfg.eval_protocol.max_steps
-        return rollout(env, policy, state, policy.init(state), key, steps, record)[2]
-
-    keys = jax.random.split(jax.random.PRNGKey(0), first.done.shape[0])
-    recs = jax.tree.map(np.asarray, jax.jit(jax.vmap(one))(first, keys))
+    recs = common.first_episodes(env, policy, bank, record)
     live = recs["live"]
     pa, pd, pv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["token"])))
     la, ld, lv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["label"])))
