@@ -113,3 +113,18 @@ def test_a_bad_flag_in_a_fresh_process_prints_no_traceback_and_no_import_noise()
     assert run.returncode == 2, run.stderr
     assert "Traceback" not in run.stderr and "--policy" in run.stderr
     assert "warp" not in run.stdout + run.stderr
+
+
+def test_a_checkpoint_loads_with_fp8_llm_kernels_and_nothing_else_of_its_model_changes():
+    import argparse
+
+    import jax.numpy as jnp
+
+    args = argparse.Namespace(checkpoint=CHECKPOINT, config=None, set=["model.llm.weight_format=fp8"])
+    cfg, params = cli._checkpoint(args)
+    assert cfg.name == "scratch64" and cfg.model.llm.weight_format == "fp8"
+    assert params["llm"]["layers"]["down_kernel"][...].dtype == jnp.float8_e4m3fn
+    assert params["llm"]["embed_tokens"][...].dtype == cfg.model.dtype
+    args.set = ["model.llm.attn_impl=cudnn"]
+    with pytest.raises(cli.UsageError, match=r"model\.llm\.weight_format may be overridden"):
+        cli._checkpoint(args)

@@ -60,9 +60,14 @@ def _trained_policy(args):
     return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
 
 
+# model fields that change how trained parameters are held for inference, not the parameters themselves
+INFERENCE_FIELDS = ("model.llm.weight_format",)
+
+
 def _checkpoint(args):
     """(run config, parameters) of ``--checkpoint``: the config it was trained with, ``--set`` on top
-    (non-model fields only), checked against ``--config`` when given."""
+    (non-model fields, and the model's inference-only `INFERENCE_FIELDS`), checked against ``--config``
+    when given."""
     from pathlib import Path
 
     from trackvla_jax.configs import override
@@ -80,10 +85,11 @@ def _checkpoint(args):
     for item in args.set:
         key = item.partition("=")[0].strip()
         changed = override(cfg, item)  # a key the config does not have is named here
-        if key.startswith("model."):
+        if key.startswith("model.") and key not in INFERENCE_FIELDS:
             raise UsageError(
                 f"--set {key}: the checkpoint's model is fixed by the config it was trained with "
-                f"({key} = {operator.attrgetter(key)(cfg)!r}); only non-model fields may be overridden here"
+                f"({key} = {operator.attrgetter(key)(cfg)!r}); only non-model fields and "
+                f"{', '.join(INFERENCE_FIELDS)} may be overridden here"
             )
         cfg = changed
     return cfg, load_policy_params(path, cfg)
