@@ -33,9 +33,11 @@ from trackvla_jax.compile_flags import use_fast_cpu_compiles
 from trackvla_jax.configs import get_config
 from trackvla_jax.sim import evaluate, metrics, policies
 from trackvla_jax.sim.env import make_env
+from trackvla_jax.train.dagger import fit_online
 from trackvla_jax.train.data import Dataset
-from trackvla_jax.train.loop import fit
-from trackvla_jax.train.record import generate
+from trackvla_jax.train.logs import read_jsonl
+from trackvla_jax.train.loop import fit, load_policy_params
+from trackvla_jax.train.record import generate_run
 
 log = logging.getLogger("demo_recipe")
 REFERENCE = ("expert", "color_servo")
@@ -51,8 +53,6 @@ def _variant(spec: str) -> tuple[str, tuple[str, ...]]:
 def _train(base, name: str, sets: tuple[str, ...], dataset, workdir: Path, online: bool) -> dict:
     """Train variant ``name`` (resumable): on the demo data, or ``online`` (`train.dagger.fit_online`, its
     own data); its config, wall seconds and last logged training metrics."""
-    from trackvla_jax.train.dagger import fit_online
-
     cfg = get_config("tiny", (*base, *sets))
     run = workdir / name
     done = run / "done.json"
@@ -61,7 +61,7 @@ def _train(base, name: str, sets: tuple[str, ...], dataset, workdir: Path, onlin
         return json.loads(done.read_text()) | _late_reasoning(run) | {"cfg": cfg}
     log.info("variant %s: training %d steps (%s)", name, cfg.train.steps, " ".join(sets) or "as configured")
     t0 = time.perf_counter()
-    state = fit_online(cfg, run / "train") if online else fit(cfg, dataset, run / "train")
+    fit_online(cfg, run / "train") if online else fit(cfg, dataset, run / "train")
     info = {
         "sets": list(sets),
         "online": online,
@@ -69,16 +69,13 @@ def _train(base, name: str, sets: tuple[str, ...], dataset, workdir: Path, onlin
         "steps": cfg.train.steps,
     }
     common.write_json(done, info)
-    del state
     return info | _late_reasoning(run) | {"cfg": cfg}
 
 
 def _late_reasoning(run: Path) -> dict:
     """Polar-CoT CE and exact-sector accuracy on the training batches, each averaged over the last quarter
     of the logged steps (one batch is too few to read)."""
-    logs = [
-        json.loads(x)["values"] for x in (run / "train" / "logs" / "metrics.jsonl").read_text().splitlines()
-    ]
+    logs = [r["values"] for r in read_jsonl(run / "train" / "logs")]
     late = [v for v in logs[-max(1, len(logs) // 4) :] if "loss/reason" in v]
     mean = lambda k: sum(v[k] for v in late) / len(late) if late else None
     return {
@@ -111,18 +108,13 @@ def main(argv=None) -> int:
     workdir = Path(args.workdir)
 
     t0 = time.perf_counter()
-    generate(
-        agent.env_config(cfg0), workdir / "data", cfg0.data.episodes, jax.random.PRNGKey(cfg0.data.seed),
-        num_worlds=cfg0.data.worlds, shard_episodes=cfg0.data.shard_episodes, steps=cfg0.data.steps,
-    )  # fmt: skip
+    generate_run(cfg0, workdir / "data")
     dataset = Dataset(workdir / "data")
     log.info("demo data: %d episodes (%.0f s)", dataset.num_episodes, time.perf_counter() - t0)
     trained = {n: _train(base, n, sets, dataset, workdir, on) for n, sets, on in variants}
 
     env = make_env(agent.env_config(cfg0, camera_jitter=False, appearances="all"))
     bank = evaluate.episode_bank(env, jax.random.PRNGKey(common.DEV_KEY), args.episodes, 1)
-    from trackvla_jax.train.loop import load_policy_params
-
     learned = [
         agent.sim_policy(load_policy_params(workdir / n / "train", t["cfg"]), t["cfg"].model, name=n)
         for n, t in trained.items()
@@ -145,10 +137,6 @@ def main(argv=None) -> int:
     common.write_json(Path(args.out) / f"demo_recipe_{tag}.json", report)
     print(common.write_table(args.out, f"demo_recipe_{tag}.md", _table(report)))
     return 0
-
-
-def _cell(s: dict) -> str:
-    return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
 
 
 def _table(r: dict) -> list[str]:
@@ -174,9 +162,8 @@ def _table(r: dict) -> list[str]:
             head = f"| {name} | {how} | {v['steps']} | {v['train_s']:.0f} | {late} |"
         else:
             head = f"| {name} | (reference) | | | |"
-        lines.append(
-            f"{head} {_cell(s['success'])} | {_cell(s['tracking_rate'])} | {_cell(s['collision'])} |"
-        )
+        cells = " | ".join(common.summary_cell(s[k]) for k in ("success", "tracking_rate", "collision"))
+        lines.append(f"{head} {cells} |")
     return lines
 
 

@@ -144,20 +144,13 @@ def _demo(args: argparse.Namespace) -> int:
 
 
 def _gen_data(args: argparse.Namespace) -> int:
-    import jax
-
-    from trackvla_jax import agent
     from trackvla_jax.configs import get_config
-    from trackvla_jax.train.record import generate
+    from trackvla_jax.train.record import generate_run
 
     _setup_logging()
     cfg = get_config(args.config, args.set)
-    d = cfg.data
-    manifest = generate(
-        agent.env_config(cfg), args.out, d.episodes, jax.random.PRNGKey(d.seed),
-        num_worlds=d.worlds, shard_episodes=d.shard_episodes, steps=d.steps,
-    )  # fmt: skip
-    print(f"{args.out}: {manifest.to_dict().get('num_episodes', d.episodes)} episodes")
+    manifest = generate_run(cfg, args.out)
+    print(f"{args.out}: {manifest.to_dict().get('num_episodes', cfg.data.episodes)} episodes")
     return 0
 
 

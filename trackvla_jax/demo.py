@@ -87,8 +87,9 @@ def run_demo(
     from trackvla_jax.sim import policies
     from trackvla_jax.sim.env import make_env
     from trackvla_jax.train.data import Dataset
+    from trackvla_jax.train.logs import read_jsonl
     from trackvla_jax.train.loop import fit
-    from trackvla_jax.train.record import generate
+    from trackvla_jax.train.record import generate_run
 
     cfg = get_config(config, (*overrides, f"train.seed={seed}", f"data.seed={seed}"))
     workdir, results = Path(workdir), Path(results)
@@ -101,10 +102,7 @@ def run_demo(
     log.info(
         "1/4 generating %d expert episodes of %s (%s)", cfg.data.episodes, cfg.data.split, workdir / "data"
     )
-    manifest = generate(
-        agent.env_config(cfg), workdir / "data", cfg.data.episodes, jax.random.PRNGKey(cfg.data.seed),
-        num_worlds=cfg.data.worlds, shard_episodes=cfg.data.shard_episodes, steps=cfg.data.steps,
-    )  # fmt: skip
+    manifest = generate_run(cfg, workdir / "data")
     dataset = Dataset(workdir / "data")
     timings["data_s"] = time.perf_counter() - t0
 
@@ -113,9 +111,7 @@ def run_demo(
     log.info("2/4 training %s for %d steps (%s)", cfg.name, cfg.train.steps, workdir / "train")
     state = fit(cfg, dataset, workdir / "train")
     timings["train_s"] = time.perf_counter() - t0
-    logs = [
-        json.loads(line) for line in (workdir / "train" / "logs" / "metrics.jsonl").read_text().splitlines()
-    ]
+    logs = read_jsonl(workdir / "train" / "logs")
 
     # 3. evaluation on fresh episodes (a different key from the training data), same bank for every row
     t0 = time.perf_counter()

@@ -31,7 +31,7 @@ from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import rollout
 from trackvla_jax.train.shards import NUM_WAYPOINTS, Manifest, new_manifest, open_store, write_shard
 
-__all__ = ["episode_keys", "future_waypoints", "generate"]
+__all__ = ["episode_keys", "future_waypoints", "generate", "generate_run"]
 
 logger = logging.getLogger(__name__)
 
@@ -195,6 +195,18 @@ def _batch_runner(env_cfg: EnvConfig, num_worlds: int, steps: int):
 
 # ----------------------------------------------------------------------------------------------------
 # Generation
+
+
+def generate_run(cfg, out_dir, progress: bool = True) -> Manifest:
+    """`generate` for run config ``cfg`` (a `configs.RunConfig`): ``cfg.data``'s episodes, seed, worlds, shard
+    size and steps in the run's environment (`agent.env_config`, camera randomisation as configured)."""
+    from trackvla_jax import agent
+
+    d = cfg.data
+    return generate(
+        agent.env_config(cfg), out_dir, d.episodes, jax.random.PRNGKey(d.seed), num_worlds=d.worlds,
+        shard_episodes=d.shard_episodes, steps=d.steps, progress=progress,
+    )  # fmt: skip
 
 
 def generate(
