@@ -65,13 +65,20 @@ INFERENCE_FIELDS = ("model.llm.weight_format",)
 
 
 def _checkpoint(args):
-    """(run config, parameters) of ``--checkpoint``: the config it was trained with, ``--set`` on top
-    (non-model fields, and the model's inference-only `INFERENCE_FIELDS`), checked against ``--config``
-    when given."""
+    """(run config, parameters) of ``--checkpoint`` (`_checkpoint_config`)."""
+    from trackvla_jax.train.loop import load_policy_params
+
+    cfg = _checkpoint_config(args)
+    return cfg, load_policy_params(args.checkpoint, cfg)
+
+
+def _checkpoint_config(args):
+    """The run config of ``--checkpoint``: the config it was trained with, ``--set`` on top (non-model
+    fields, and the model's inference-only `INFERENCE_FIELDS`), checked against ``--config`` when given."""
     from pathlib import Path
 
     from trackvla_jax.configs import override
-    from trackvla_jax.train.loop import load_policy_params, trained_config
+    from trackvla_jax.train.loop import trained_config
 
     path = Path(args.checkpoint)
     try:
@@ -92,7 +99,7 @@ def _checkpoint(args):
                 f"{', '.join(INFERENCE_FIELDS)} may be overridden here"
             )
         cfg = changed
-    return cfg, load_policy_params(path, cfg)
+    return cfg
 
 
 def _mesh(args):
@@ -134,13 +141,16 @@ def _demo(args: argparse.Namespace) -> int:
     compile_flags.use_fast_cpu_compiles()  # a short CPU job: compiling outweighs running
     from trackvla_jax.demo import run_demo
 
+    if args.checkpoint:
+        _checkpoint_config(args)  # a bad checkpoint, --config or --set is one line here, before any work
     _setup_logging()
+    episodes = args.episodes or (64 if args.checkpoint else 32)
     report = run_demo(
-        config=args.config, overrides=tuple(args.set), workdir=args.workdir, results=args.results,
-        eval_episodes=args.episodes, seed=args.seed, video=not args.no_video,
+        config=args.config or "tiny", overrides=tuple(args.set), workdir=args.workdir, results=args.results,
+        eval_episodes=episodes, seed=args.seed, video=not args.no_video, checkpoint=args.checkpoint,
     )  # fmt: skip
-    print((__import__("pathlib").Path(args.results) / "demo.md").read_text())
-    return 0 if report else 1
+    print(open(report["report"], encoding="utf-8").read())
+    return 0
 
 
 def _gen_data(args: argparse.Namespace) -> int:
@@ -294,8 +304,10 @@ def _add_env_args(p: argparse.ArgumentParser) -> None:
     _add_config_args(p, default=None)
 
 
-def _add_config_args(p: argparse.ArgumentParser, default: str | None = "tiny") -> None:
-    what = "default tiny" if default else "default: the checkpoint's"
+def _add_config_args(
+    p: argparse.ArgumentParser, default: str | None = "tiny", what: str | None = None
+) -> None:
+    what = what or ("default tiny" if default else "default: the checkpoint's")
     p.add_argument(
         "--config", default=default, help=f"named config: tiny, scratch64, small or paper-7b ({what})"
     )
@@ -334,14 +346,21 @@ def build_parser() -> argparse.ArgumentParser:
     de = sub.add_parser(
         "demo", help="the main job: generate data, train tiny, evaluate on STT, write results/demo.md"
     )
-    _add_config_args(de)
+    _add_config_args(de, default=None, what="default tiny; with --checkpoint, the checkpoint's")
+    de.add_argument(
+        "--checkpoint", default=None,
+        help="evaluate this trained export (a training workdir or its params folder) instead of training",
+    )  # fmt: skip
     de.add_argument(
         "--workdir", type=ty.out_dir, default="runs/demo", help="data and checkpoints (resumable)"
     )
     de.add_argument(
         "--results", type=ty.out_dir, default="results", help="where demo.md/json and the video go"
     )
-    de.add_argument("--episodes", type=ty.positive_int, default=32, help="evaluation episodes per policy")
+    de.add_argument(
+        "--episodes", type=ty.positive_int, default=None,
+        help="evaluation episodes per policy (default 32; 64 with --checkpoint)",
+    )  # fmt: skip
     de.add_argument("--seed", type=int, default=0, help="data, training and evaluation seed")
     de.add_argument("--no-video", action="store_true", help="skip the episode video")
     de.set_defaults(func=_demo)

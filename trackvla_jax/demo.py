@@ -1,6 +1,7 @@
 """The main job, end to end on a laptop CPU: data -> training -> evaluation -> report and video.
 
     trackvla-jax demo                 # defaults: the `tiny` config on STT, a few minutes on 2 CPU cores
+    trackvla-jax demo --checkpoint checkpoints/scratch64   # steps 1-2 replaced by a trained export
 
 1. generate expert episodes in MJX-EVT (camera randomisation on), with Polar-CoT labels and QA facts;
 2. train the `tiny` TrackVLA++ (Polar-CoT + TIM) on them, tracking and question-answer samples 1:1;
@@ -24,6 +25,7 @@ import jax
 import numpy as np
 
 from trackvla_jax.configs import get_config
+from trackvla_jax.train.atomic import atomic_write
 
 __all__ = ["paired_difference", "run_demo"]
 
@@ -41,8 +43,8 @@ def _row(name: str, summary: dict) -> str:
     return f"| {name} | {pct('success')} | {pct('tracking_rate')} | {pct('collision')} | {length:.0f} |"
 
 
-def _video(env, policy, cfg, seed: int, results: Path, start) -> Path:
-    """Episode ``start`` of ``policy`` with its Polar-CoT sector drawn, as ``results/demo_episode.mp4``."""
+def _video(env, policy, cfg, seed: int, path: Path, start) -> Path:
+    """Episode ``start`` of ``policy`` with its Polar-CoT sector drawn, written to ``path`` (.mp4 or .gif)."""
     from trackvla_jax.sim import video as video_lib
 
     log.info("4/4 recording an episode video")
@@ -50,7 +52,7 @@ def _video(env, policy, cfg, seed: int, results: Path, start) -> Path:
         env, policy, jax.random.PRNGKey(20_000 + seed), steps=min(cfg.data.steps, 200),
         token_fn=lambda carry: carry.prev_token, state=start,
     )  # fmt: skip
-    return video_lib.write_video(env, traj, results / "demo_episode.mp4", every=3)
+    return video_lib.write_video(env, traj, path, every=3)
 
 
 def _evaluate(env, pols, n: int, seed: int) -> tuple[dict, object]:
@@ -73,31 +75,13 @@ def _evaluate(env, pols, n: int, seed: int) -> tuple[dict, object]:
     return rows, bank
 
 
-def run_demo(
-    config: str = "tiny",
-    overrides: tuple[str, ...] = (),
-    workdir: str | os.PathLike = "runs/demo",
-    results: str | os.PathLike = "results",
-    eval_episodes: int = 32,
-    seed: int = 0,
-    video: bool = True,
-) -> dict:
-    """Run the whole demo; returns the report dict (also written to ``results/demo.json``)."""
-    from trackvla_jax import agent
-    from trackvla_jax.sim import policies
-    from trackvla_jax.sim.env import make_env
+def _train(cfg, workdir: Path, timings: dict) -> tuple[object, dict]:
+    """Steps 1-2: expert data, then `fit`; (trained parameters, the report's data/train entries)."""
     from trackvla_jax.train.data import Dataset
     from trackvla_jax.train.logs import read_jsonl
     from trackvla_jax.train.loop import fit
     from trackvla_jax.train.record import generate_run
 
-    cfg = get_config(config, (*overrides, f"train.seed={seed}", f"data.seed={seed}"))
-    workdir, results = Path(workdir), Path(results)
-    results.mkdir(parents=True, exist_ok=True)
-    timings: dict[str, float] = {}
-    t_all = time.perf_counter()
-
-    # 1. data
     t0 = time.perf_counter()
     log.info(
         "1/4 generating %d expert episodes of %s (%s)", cfg.data.episodes, cfg.data.split, workdir / "data"
@@ -106,19 +90,72 @@ def run_demo(
     dataset = Dataset(workdir / "data")
     timings["data_s"] = time.perf_counter() - t0
 
-    # 2. training
     t0 = time.perf_counter()
     log.info("2/4 training %s for %d steps (%s)", cfg.name, cfg.train.steps, workdir / "train")
     state = fit(cfg, dataset, workdir / "train")
     timings["train_s"] = time.perf_counter() - t0
     logs = read_jsonl(workdir / "train" / "logs")
+    return state.params, {
+        "data": {"episodes": dataset.num_episodes, "quality": manifest.quality(), "stats": dataset.stats()},
+        "train": {"steps": cfg.train.steps, "first": logs[0], "last": logs[-1]},
+    }
+
+
+def _shipped(checkpoint, overrides: tuple[str, ...]) -> tuple[object, object, dict]:
+    """(run config, inference parameters, the report's checkpoint entry) of a trained parameter export;
+    ``overrides`` go on top of the config it was trained with (callers keep its model fields fixed)."""
+    from trackvla_jax.configs import override
+    from trackvla_jax.train.loop import load_policy_params, trained_config
+
+    log.info("1/4 loading the trained parameters of %s (no data, no training)", checkpoint)
+    cfg = trained_config(checkpoint)
+    for item in overrides:
+        cfg = override(cfg, item)
+    t = cfg.train
+    record = {"path": str(checkpoint), "steps": t.steps, "batch_size": t.batch_size, "lr": t.lr}
+    return cfg, load_policy_params(checkpoint, cfg), record
+
+
+def run_demo(
+    config: str = "tiny",
+    overrides: tuple[str, ...] = (),
+    workdir: str | os.PathLike = "runs/demo",
+    results: str | os.PathLike = "results",
+    eval_episodes: int = 32,
+    seed: int = 0,
+    video: bool = True,
+    checkpoint: str | os.PathLike | None = None,
+) -> dict:
+    """Run the whole demo; returns the report dict (also written to ``results/demo.json``).
+
+    With ``checkpoint`` (a training workdir or its params folder) steps 1-2 give way to loading that
+    trained policy, evaluated beside the same baselines; the report is ``results/demo_<name>.md``/``.json``
+    and the video ``demo_<name>_episode``, ``<name>`` the checkpoint folder's name.
+    """
+    from trackvla_jax import agent
+    from trackvla_jax.sim import policies
+    from trackvla_jax.sim.env import make_env
+
+    workdir, results = Path(workdir), Path(results)
+    results.mkdir(parents=True, exist_ok=True)
+    timings: dict[str, float] = {}
+    t_all = time.perf_counter()
+    if checkpoint is None:
+        cfg = get_config(config, (*overrides, f"train.seed={seed}", f"data.seed={seed}"))
+        params, trained = _train(cfg, workdir, timings)
+        stem = "demo"
+    else:
+        t0 = time.perf_counter()
+        cfg, params, record = _shipped(checkpoint, overrides)
+        trained, stem = {"checkpoint": record}, f"demo_{Path(checkpoint).resolve().name}"
+        timings["load_s"] = time.perf_counter() - t0
 
     # 3. evaluation on fresh episodes (a different key from the training data), same bank for every row
     t0 = time.perf_counter()
     env = make_env(agent.env_config(cfg, camera_jitter=False, appearances="all"))
     n = eval_episodes
     log.info("3/4 evaluating on %d fresh %s episodes", n, cfg.data.split)
-    model_policy = agent.sim_policy(state.params, cfg.model, name="trackvla (tiny)")
+    model_policy = agent.sim_policy(params, cfg.model, name=f"trackvla ({cfg.name})")
     pols = policies.menu((model_policy, *(policies.POLICIES[b]() for b in _BASELINES)))  # one compile
     rows, bank = _evaluate(env, pols, n, seed)
     timings["eval_s"] = time.perf_counter() - t0
@@ -126,7 +163,9 @@ def run_demo(
     # 4. video + report
     t0 = time.perf_counter()
     first = jax.tree.map(lambda x: x[0, 0], bank)  # the first evaluation episode (its reset is compiled)
-    video_path = _video(env, model_policy, cfg, seed, results, first) if video else None
+    video_path = (
+        _video(env, model_policy, cfg, seed, results / f"{stem}_episode.mp4", first) if video else None
+    )
     timings["video_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_all
 
@@ -137,17 +176,17 @@ def run_demo(
         "machine": {
             "platform": jax.devices()[0].platform, "cpus": os.cpu_count(), "python": platform.python_version()
         },
-        "data": {"episodes": dataset.num_episodes, "quality": manifest.quality(), "stats": dataset.stats()},
-        "train": {"steps": cfg.train.steps, "first": logs[0], "last": logs[-1]},
+        **trained,
         "eval": {"episodes": n, "split": cfg.data.split, "rows": rows},
         "timings": timings,
         "video": str(video_path) if video_path else None,
+        "report": str(results / f"{stem}.md"),
     }  # fmt: skip
-    (results / "demo.json").write_text(json.dumps(report, indent=1, default=float))
-    (results / "demo.md").write_text(_markdown(report))
-    log.info(
-        "wrote %s and %s (%.0f s in all)", results / "demo.md", results / "demo.json", timings["total_s"]
-    )
+    out_json, out_md = results / f"{stem}.json", results / f"{stem}.md"
+    text = json.dumps(report, indent=1, default=float)
+    atomic_write(out_json, lambda f: f.write(text.encode()))
+    atomic_write(out_md, lambda f: f.write(_markdown(report).encode()))
+    log.info("wrote %s and %s (%.0f s in all)", out_md, out_json, timings["total_s"])
     return report
 
 
@@ -158,23 +197,49 @@ def paired_difference(a, b) -> dict:
     return {"mean": float(d.mean()), "lo": float(d.mean() - half), "hi": float(d.mean() + half), "n": len(d)}
 
 
+def _training_lines(r: dict) -> list[str]:
+    """The report's lines on where the evaluated parameters came from: this run's training or a checkpoint."""
+    if "checkpoint" in r:
+        c = r["checkpoint"]
+        return [
+            f"Parameters: the trained export `{c['path']}` (config `{r['config']}`, whose schedule is "
+            f"{c['steps']} steps at batch {c['batch_size']}, learning rate {c['lr']:g}; a time budget may "
+            "have ended its run sooner); this run generated no data and trained nothing.",
+            "",
+        ]
+    first, last = r["train"]["first"]["values"], r["train"]["last"]["values"]
+    text = (
+        f"Training: {r['train']['steps']} steps; total loss {first['loss/total']:.3f} -> "
+        f"{last['loss/total']:.3f}; trajectory {first['loss/traj']:.4f} -> {last['loss/traj']:.4f}"
+    )
+    if "loss/reason" in last:
+        text += (
+            f"; reasoning CE {first['loss/reason']:.2f} -> {last['loss/reason']:.2f} "
+            f"(accuracy {100 * last['acc/reason']:.0f}% on the last batch)"
+        )
+    if "loss/text" in last:
+        text += f"; text CE {first['loss/text']:.2f} -> {last['loss/text']:.2f}"
+    return [text + ".", "", f"Data: {json.dumps(r['data']['stats'])}", ""]
+
+
 def _markdown(r: dict) -> str:
-    rows = r["eval"]["rows"]
-    m = r["machine"]
-    first, last = r["train"]["first"], r["train"]["last"]
+    rows, m, t = r["eval"]["rows"], r["machine"], r["timings"]
     model_name = next(iter(rows))
+    sr = {k: v["summary"]["success"] for k, v in rows.items()}
 
     def gain(other):
         g = paired_difference(rows[model_name]["tracking_rate"], rows[other]["tracking_rate"])
         return f"{100 * g['mean']:+.1f} points [{100 * g['lo']:+.1f}, {100 * g['hi']:+.1f}]"
 
+    above = [b for b in _BASELINES[1:] if sr[model_name]["lo"] > sr[b]["hi"]]
+    parts = {"data_s": "data", "train_s": "training", "load_s": "loading", "eval_s": "evaluation"}
+    spent = ", ".join(f"{what} {t[k]:.0f} s" for k, what in {**parts, "video_s": "video"}.items() if k in t)
+    title = "a trained checkpoint" if "checkpoint" in r else f"`{r['config']}` trained on expert data"
     lines = [
-        "# Demo: train the tiny TrackVLA++ on MJX-EVT expert data and evaluate it on STT",
+        f"# Demo: {title}, evaluated on MJX-EVT {r['eval']['split']}",
         "",
         f"`trackvla-jax demo` (config `{r['config']}`, seed {r['seed']}) on {m['cpus']} CPU core(s) "
-        f"({m['platform']}, Python {m['python']}): {r['timings']['total_s']:.0f} s in all "
-        f"(data {r['timings']['data_s']:.0f} s, training {r['timings']['train_s']:.0f} s, "
-        f"evaluation {r['timings']['eval_s']:.0f} s, video {r['timings']['video_s']:.0f} s).",
+        f"({m['platform']}, Python {m['python']}): {t['total_s']:.0f} s in all ({spent}).",
         "",
         f"Evaluation: {r['eval']['episodes']} fresh {r['eval']['split']} episodes (not in the training "
         "data), the same banked episodes for every row, EVT-Bench protocol (300 steps), means with 95% "
@@ -186,26 +251,11 @@ def _markdown(r: dict) -> str:
         "",
         f"Tracking rate of the trained policy minus the stationary robot, paired over the same episodes: "
         f"{gain('stationary')}; minus random: {gain('random')} (95% intervals).",
+        f"Its SR interval lies wholly above that of: {', '.join(above) or 'none of the baselines'} "
+        f"(of {', '.join(_BASELINES[1:])}).",
         "",
-        f"Training: {r['train']['steps']} steps; total loss {first['values']['loss/total']:.3f} -> "
-        f"{last['values']['loss/total']:.3f}; trajectory {first['values']['loss/traj']:.4f} -> "
-        f"{last['values']['loss/traj']:.4f}"
-        + (
-            f"; reasoning CE {first['values']['loss/reason']:.2f} -> {last['values']['loss/reason']:.2f} "
-            f"(accuracy {100 * last['values']['acc/reason']:.0f}% on the last batch)"
-            if "loss/reason" in last["values"]
-            else ""
-        )
-        + (
-            f"; text CE {first['values']['loss/text']:.2f} -> {last['values']['loss/text']:.2f}"
-            if "loss/text" in last["values"]
-            else ""
-        )
-        + ".",
-        "",
-        f"Data: {json.dumps(r['data']['stats'])}",
-        "",
-    ]  # fmt: skip
+        *_training_lines(r),
+    ]
     if r.get("video"):
         lines += [
             f"Video of the first evaluation episode with the predicted Polar-CoT sector: "
