@@ -27,6 +27,7 @@ RESULTS = ROOT / "results"
         ("main_table.py", "report", "main_table.md", ("main_table_*.json",)),
         ("zero_shot.py", "report", "zero_shot.md", ("zero_shot_*.json",)),
         ("recognition.py", "report", "recognition.md", ("recognition_*.json",)),
+        ("memory_need.py", "report", "memory_need.md", ("memory_need_*.json",)),
     ],
 )
 def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, patterns):
