@@ -32,6 +32,7 @@ import common
 
 from trackvla_jax.configs import get_config
 from trackvla_jax.demo import paired_difference
+from trackvla_jax.sim import metrics
 from trackvla_jax.train import dagger
 
 log = logging.getLogger("ablation")
@@ -115,7 +116,7 @@ def report(args) -> str:
             if name == "full" or f"DT/{name}" not in rows:
                 continue
             d = {k: paired_difference(full[k], rows[f"DT/{name}"][k]) for k in ("success", "tracking_rate")}
-            cell = lambda x: f"{100 * x['mean']:+.1f} [{100 * x['lo']:+.1f}, {100 * x['hi']:+.1f}]"
+            cell = lambda x: metrics.percent_cell(x, signed=True)
             lines.append(f"| full - {name} | {cell(d['success'])} | {cell(d['tracking_rate'])} |")
         lines.append("")
     text = "\n".join(lines)

@@ -148,12 +148,7 @@ def rate_cell(records: dict, key: str, percent: bool = True) -> str:
     s = metrics.summarize(arrays)[key]
     if not percent:
         return f"{s['mean']:.0f} [{s['lo']:.0f}, {s['hi']:.0f}]"
-    return summary_cell(s)
-
-
-def summary_cell(s: dict) -> str:
-    """``"mean [lo, hi]"`` in percent to one decimal of one metric's `sim.metrics.summarize` entry."""
-    return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
+    return metrics.percent_cell(s)
 
 
 def trained_runs(specs) -> list:

@@ -162,7 +162,7 @@ def _table(r: dict) -> list[str]:
             head = f"| {name} | {how} | {v['steps']} | {v['train_s']:.0f} | {late} |"
         else:
             head = f"| {name} | (reference) | | | |"
-        cells = " | ".join(common.summary_cell(s[k]) for k in ("success", "tracking_rate", "collision"))
+        cells = " | ".join(metrics.percent_cell(s[k]) for k in ("success", "tracking_rate", "collision"))
         lines.append(f"{head} {cells} |")
     return lines
 

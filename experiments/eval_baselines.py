@@ -101,7 +101,7 @@ def main(argv=None):
                     **occlusion_runs(env, bank, env.cfg.eval_protocol.max_steps),
                 }
     rows = ["| split | policy | SR % | TR % | CR % | lost % |", "| --- | --- | --- | --- | --- | --- |"]
-    fmt = lambda m: f"{100 * m['mean']:.1f} [{100 * m['lo']:.1f}, {100 * m['hi']:.1f}]"
+    fmt = metrics.percent_cell
     for (split, name), s in table.items():
         rows.append(
             f"| {split} | {name} | {fmt(s['success'])} | {fmt(s['tracking_rate'])} | "

@@ -125,7 +125,7 @@ def main(argv=None) -> int:
 
 def _table(r: dict, dense: str, quant: str) -> list[str]:
     s, d = r["shadow"], r["sr_fp8_minus_dense"]
-    cell = common.summary_cell
+    cell = metrics.percent_cell
     lines = [
         f"# fp8 LLM kernels against {dense} (`{r['config']}`, {r['machine']}; {r['episodes']} {r['split']} "
         "episodes of the development bank)",

@@ -35,12 +35,10 @@ _BASELINES = ("expert", "color_servo", "random", "stationary")
 
 
 def _row(name: str, summary: dict) -> str:
-    def pct(k):
-        s = summary[k]
-        return f"{100 * s['mean']:.1f} [{100 * s['lo']:.1f}, {100 * s['hi']:.1f}]"
+    from trackvla_jax.sim.metrics import percent_cell
 
-    length = summary["length"]["mean"]
-    return f"| {name} | {pct('success')} | {pct('tracking_rate')} | {pct('collision')} | {length:.0f} |"
+    cells = " | ".join(percent_cell(summary[k]) for k in ("success", "tracking_rate", "collision"))
+    return f"| {name} | {cells} | {summary['length']['mean']:.0f} |"
 
 
 def _video(env, policy, cfg, seed: int, path: Path, start) -> Path:
@@ -228,8 +226,10 @@ def _markdown(r: dict) -> str:
     sr = {k: v["summary"]["success"] for k, v in rows.items()}
 
     def gain(other):
+        from trackvla_jax.sim.metrics import percent_cell
+
         g = paired_difference(rows[model_name]["tracking_rate"], rows[other]["tracking_rate"])
-        return f"{100 * g['mean']:+.1f} points [{100 * g['lo']:+.1f}, {100 * g['hi']:+.1f}]"
+        return percent_cell(g, signed=True).replace(" [", " points [", 1)
 
     above = [b for b in _BASELINES[1:] if sr[model_name]["lo"] > sr[b]["hi"]]
     parts = {"data_s": "data", "train_s": "training", "load_s": "loading", "eval_s": "evaluation"}

@@ -28,7 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-__all__ = ["EVT_BENCH", "UNREALCV", "Protocol", "Tracker", "init", "record", "summarize", "update"]
+__all__ = [
+    "EVT_BENCH", "UNREALCV", "Protocol", "Tracker", "init", "percent_cell", "record", "summarize", "update",
+]  # fmt: skip
 
 
 @dataclasses.dataclass(frozen=True)
@@ -178,3 +180,10 @@ def summarize(records: dict) -> dict[str, dict[str, float]]:
         half = 1.959964 * float(x.std(ddof=1)) / math.sqrt(n) if n > 1 else float("nan")
         out[key] = {"mean": mean, "lo": mean - half, "hi": mean + half, "n": n}
     return out
+
+
+def percent_cell(s: dict, signed: bool = False) -> str:
+    """``"mean [lo, hi]"`` in percent to one decimal of one `summarize` entry (or any dict with mean, lo and
+    hi as fractions); ``signed`` writes the signs, for a difference."""
+    f = "+.1f" if signed else ".1f"
+    return f"{100 * s['mean']:{f}} [{100 * s['lo']:{f}}, {100 * s['hi']:{f}}]"
