@@ -48,18 +48,16 @@ def evaluate_rows(args) -> dict:
     t0 = time.perf_counter()
     trained = common.trained_runs(args.trackvla)
     for views in args.views:
-        pols = [
-            (n, agent.sim_policy(p, c.model, name=n)) for n, c, p in trained if c.model.num_views == views
-        ]
-        pols += [(name, policies.POLICIES[name]()) for name in common.BASELINES]
-        pols = list(zip([n for n, _ in pols], policies.menu([p for _, p in pols])))  # one compile a split
+        pols = [agent.sim_policy(p, c.model, name=n) for n, c, p in trained if c.model.num_views == views]
+        pols = policies.menu(pols + [policies.POLICIES[name]() for name in common.BASELINES])  # one compile
         for i, split in enumerate(SPLITS):
             env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))
             worlds = min(args.worlds, args.episodes)
             bank = evaluate.episode_bank(
                 env, jax.random.PRNGKey(common.EVAL_KEY + i), worlds, -(-args.episodes // worlds)
             )
-            for name, pol in pols:
+            for pol in pols:
+                name = pol.name
                 recs, timing = evaluate.run_episodes(
                     env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, progress=False
                 )

@@ -60,15 +60,15 @@ def evaluate_rows(args) -> dict:
                 f"--trackvla {name}: the zero-shot table is single-view; {name} has {cfg.model.num_views}"
             )
         label = name if cfg.data.appearances == "seen" else f"{name} (saw held-out appearances)"
-        pols.append((label, agent.sim_policy(params, cfg.model, name=label)))
-    pols += [(name, policies.POLICIES[name]()) for name in common.BASELINES]
-    pols = list(zip([n for n, _ in pols], policies.menu([p for _, p in pols])))  # one compile a task
+        pols.append(agent.sim_policy(params, cfg.model, name=label))
+    pols = policies.menu(pols + [policies.POLICIES[name]() for name in common.BASELINES])  # one compile
     for i, task in enumerate(ZERO_SHOT_TASKS):
         env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
         worlds = min(args.worlds, args.episodes)
         key = jax.random.PRNGKey(common.EVAL_KEY + 10 + i)
         bank = evaluate.episode_bank(env, key, worlds, -(-args.episodes // worlds), reset_batch=256)
-        for name, pol in pols:
+        for pol in pols:
+            name = pol.name
             recs, timing = evaluate.run_episodes(
                 env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, progress=False
             )

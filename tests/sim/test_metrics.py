@@ -131,3 +131,10 @@ def test_protocol_rejects_bad_values():
         metrics.Protocol(lost_rule="sometimes")
     with pytest.raises(ValueError, match="max_steps"):
         metrics.Protocol(max_steps=0)
+
+
+def test_percent_cell_writes_the_interval_in_percent_and_signs_a_difference():
+    s = {"mean": 0.5, "lo": 0.25, "hi": 0.755}
+    assert metrics.percent_cell(s) == "50.0 [25.0, 75.5]"
+    d = {"mean": -0.016, "lo": -0.108, "hi": 0.077}
+    assert metrics.percent_cell(d, signed=True) == "-1.6 [-10.8, +7.7]"
