@@ -15,8 +15,12 @@ from trackvla_jax.configs import get_config
 from trackvla_jax.train.export import export_params
 from trackvla_jax.train.loop import config_json
 
-# a short episode keeps the five rows' evaluation quick; the model's fields are tiny's own
-CFG = get_config("tiny", ["data.steps=24", "train.steps=7"])
+# short episodes and a one-layer model keep the five rows' compile and evaluation quick
+CFG = get_config(
+    "tiny",
+    ["data.steps=24", "train.steps=7", "model.history=2", "model.llm.num_hidden_layers=1",
+     "model.siglip.num_hidden_layers=1", "model.dinov2.num_hidden_layers=1"],
+)  # fmt: skip
 
 
 def _export(path):
@@ -31,7 +35,11 @@ def test_demo_of_a_checkpoint_evaluates_it_beside_the_baselines_and_trains_nothi
     _export(tmp_path / "mine" / "params")
     workdir, results = tmp_path / "work", tmp_path / "results"
     report = demo.run_demo(
-        workdir=workdir, results=results, eval_episodes=3, video=False, checkpoint=tmp_path / "mine"
+        workdir=workdir,
+        results=results,
+        eval_episodes=3,
+        video=False,
+        checkpoint=tmp_path / "mine" / "params",
     )
     assert not workdir.exists()  # no data generated, nothing trained
     assert report["report"] == str(results / "demo_mine.md")

@@ -128,7 +128,7 @@ def run_demo(
 
     With ``checkpoint`` (a training workdir or its params folder) steps 1-2 give way to loading that
     trained policy, evaluated beside the same baselines; the report is ``results/demo_<name>.md``/``.json``
-    and the video ``demo_<name>_episode``, ``<name>`` the checkpoint folder's name.
+    and the video ``demo_<name>_episode``, ``<name>`` the run's folder name (the workdir of a params folder).
     """
     from trackvla_jax import agent
     from trackvla_jax.sim import policies
@@ -145,7 +145,11 @@ def run_demo(
     else:
         t0 = time.perf_counter()
         cfg, params, record = _shipped(checkpoint, overrides)
-        trained, stem = {"checkpoint": record}, f"demo_{Path(checkpoint).resolve().name}"
+        where = Path(checkpoint).resolve()
+        trained, stem = (
+            {"checkpoint": record},
+            f"demo_{(where.parent if where.name == 'params' else where).name}",
+        )
         timings["load_s"] = time.perf_counter() - t0
 
     # 3. evaluation on fresh episodes (a different key from the training data), same bank for every row
