@@ -4,12 +4,13 @@
 
 A policy whose history holds the last H frames has no frame of the target when it reappears after being
 unseen for >= H steps: only TIM (or its absence) can tell the target from anyone else then. This counts
-such gaps along the trajectories of the privileged expert and of the box servo (IBVS on the target's true
-mask), on STT / DT / AT episodes of development banks (``common.DEV_KEY``, so the finding may steer the
-ablation's design without touching its evaluation banks). "Unseen" is the Polar-CoT label's rule
-(`sim.env`: too few target pixels in every view, or beyond the polar grid's range). Per episode (alive
-steps only): the longest gap that ends with the target seen again, and whether a gap of >= H steps ends
-with another person in view at that step. H = 8 (`tiny`), 16 (`scratch64`) and 32 (`small`, `paper-7b`).
+such gaps along the trajectories of the privileged expert, of the box servo (IBVS on the target's true
+mask) and of any ``--trackvla NAME=WORKDIR`` policy, on STT / DT / AT episodes of development banks
+(``common.DEV_KEY``, so the finding may steer the ablation's design without touching its evaluation banks).
+"Unseen" is the Polar-CoT label's rule (`sim.env`: too few target pixels in every view, or beyond the polar
+grid's range). Per episode (alive steps only): the longest gap that ends with the target seen again, and
+whether a gap of >= H steps ends with another person in view at that step. H = 8 (`tiny`), 16
+(`scratch64`) and 32 (`small`, `paper-7b`).
 
 Writes ``memory_need_<card>.json`` (per-episode values) and ``memory_need.md``.
 """
@@ -89,8 +90,15 @@ def _record(tr):
 
 
 def evaluate_rows(args) -> dict:
+    from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
+
+    pols = [policies.POLICIES[name]() for name in POLICIES]
+    for name, cfg, params in common.trained_runs(args.trackvla):
+        if (cfg.model.num_views, cfg.model.image_size) != (1, args.image_size):
+            raise SystemExit(f"--trackvla {name}: expected a 1-view model at {args.image_size} px")
+        pols.append(agent.sim_policy(params, cfg.model, name=name))
 
     out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
     path = Path(args.out) / f"memory_need_{common.slug(common.card())}.json"
@@ -98,8 +106,9 @@ def evaluate_rows(args) -> dict:
     for i, split in enumerate(SPLITS):
         env = make_env(EnvConfig(split=split, num_views=1, image_size=args.image_size))
         bank = evaluate.episode_bank(env, jax.random.PRNGKey(common.DEV_KEY + 20 + i), args.episodes, 1)
-        for name in POLICIES:
-            rec = common.first_episodes(env, policies.POLICIES[name](), bank, _record)
+        for pol in pols:
+            name = pol.name
+            rec = common.first_episodes(env, pol, bank, _record)
             rows = episode_stats(rec["seen"], rec["others"], rec["alive"])
             rows["unseen_frac"] = (~rec["seen"] & rec["alive"]).sum(1) / np.maximum(rec["alive"].sum(1), 1)
             out["rows"][f"{split}/{name}"] = {k: np.asarray(v, float).tolist() for k, v in rows.items()}
@@ -144,7 +153,11 @@ def report(args) -> str:
 
 
 def main(argv=None) -> int:
-    p = common.table_parser(__doc__, "trained policies", episodes_help="episodes per split")
+    p = common.table_parser(
+        __doc__,
+        "trained 1-view policies whose own trajectories are counted too",
+        episodes_help="episodes per split",
+    )
     return common.run_modes(p.parse_args(argv), evaluate_rows, report)
 
 
