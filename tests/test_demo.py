@@ -63,3 +63,9 @@ def test_committed_demo_reports_rebuild_from_their_json(name):
     results = Path(__file__).resolve().parents[1] / "results"
     report = json.loads((results / f"{name}.json").read_text())
     assert demo._markdown(report) == (results / f"{name}.md").read_text()
+
+
+def test_demo_of_a_checkpoint_refuses_a_model_override_from_python_too():
+    ckpt = Path(__file__).resolve().parents[1] / "checkpoints" / "scratch64"
+    with pytest.raises(ValueError, match=r"model\.history: the checkpoint's model is fixed"):
+        demo.run_demo(checkpoint=ckpt, overrides=("model.history=2",), video=False)

@@ -7,7 +7,6 @@ exit with status 2; ``--debug`` (or ``TRACKVLA_DEBUG=1``) shows the traceback in
 from __future__ import annotations
 
 import argparse
-import operator
 import os
 import sys
 
@@ -60,10 +59,6 @@ def _trained_policy(args):
     return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
 
 
-# model fields that change how trained parameters are held for inference, not the parameters themselves
-INFERENCE_FIELDS = ("model.llm.weight_format",)
-
-
 def _checkpoint(args):
     """(run config, parameters) of ``--checkpoint`` (`_checkpoint_config`)."""
     from trackvla_jax.train.loop import load_policy_params
@@ -73,12 +68,11 @@ def _checkpoint(args):
 
 
 def _checkpoint_config(args):
-    """The run config of ``--checkpoint``: the config it was trained with, ``--set`` on top (non-model
-    fields, and the model's inference-only `INFERENCE_FIELDS`), checked against ``--config`` when given."""
+    """The run config of ``--checkpoint``: the config it was trained with, ``--set`` on top
+    (`train.loop.override_trained`), checked against ``--config`` when given."""
     from pathlib import Path
 
-    from trackvla_jax.configs import override
-    from trackvla_jax.train.loop import trained_config
+    from trackvla_jax.train.loop import override_trained, trained_config
 
     path = Path(args.checkpoint)
     try:
@@ -89,17 +83,10 @@ def _checkpoint_config(args):
         ) from None
     if args.config is not None and args.config != cfg.name:
         raise UsageError(f"--config: the checkpoint was trained with {cfg.name!r}, not {args.config!r}")
-    for item in args.set:
-        key = item.partition("=")[0].strip()
-        changed = override(cfg, item)  # a key the config does not have is named here
-        if key.startswith("model.") and key not in INFERENCE_FIELDS:
-            raise UsageError(
-                f"--set {key}: the checkpoint's model is fixed by the config it was trained with "
-                f"({key} = {operator.attrgetter(key)(cfg)!r}); only non-model fields and "
-                f"{', '.join(INFERENCE_FIELDS)} may be overridden here"
-            )
-        cfg = changed
-    return cfg
+    try:
+        return override_trained(cfg, args.set)
+    except ValueError as e:
+        raise UsageError(f"--set {e}") from None
 
 
 def _mesh(args):

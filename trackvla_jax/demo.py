@@ -101,14 +101,11 @@ def _train(cfg, workdir: Path, timings: dict) -> tuple[object, dict]:
 
 def _shipped(checkpoint, overrides: tuple[str, ...]) -> tuple[object, object, dict]:
     """(run config, inference parameters, the report's checkpoint entry) of a trained parameter export;
-    ``overrides`` go on top of the config it was trained with (callers keep its model fields fixed)."""
-    from trackvla_jax.configs import override
-    from trackvla_jax.train.loop import load_policy_params, trained_config
+    ``overrides`` go on top of the config it was trained with (`train.loop.override_trained`)."""
+    from trackvla_jax.train.loop import load_policy_params, override_trained, trained_config
 
     log.info("1/4 loading the trained parameters of %s (no data, no training)", checkpoint)
-    cfg = trained_config(checkpoint)
-    for item in overrides:
-        cfg = override(cfg, item)
+    cfg = override_trained(trained_config(checkpoint), overrides)
     t = cfg.train
     record = {"path": str(checkpoint), "steps": t.steps, "batch_size": t.batch_size, "lr": t.lr}
     return cfg, load_policy_params(checkpoint, cfg), record

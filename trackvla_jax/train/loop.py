@@ -28,7 +28,10 @@ from trackvla_jax.train.export import export_params, load_params
 from trackvla_jax.train.logs import MetricsLogger
 from trackvla_jax.train.step import TrainState, make_train_step
 
-__all__ = ["batch_for_step", "config_json", "export_dir", "fit", "load_policy_params", "trained_config"]
+__all__ = [
+    "INFERENCE_FIELDS", "batch_for_step", "config_json", "export_dir", "fit", "load_policy_params",
+    "override_trained", "trained_config",
+]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -194,6 +197,31 @@ def trained_config(workdir_or_params) -> RunConfig:
     from trackvla_jax.train.export import load_export_meta
 
     return from_json(load_export_meta(export_dir(workdir_or_params)).get("config"))
+
+
+# model fields that change how trained parameters are held for inference, not the parameters themselves
+INFERENCE_FIELDS = ("model.llm.weight_format",)
+
+
+def override_trained(cfg: RunConfig, overrides) -> RunConfig:
+    """``cfg`` (a trained run's config, `trained_config`) with dotted ``key=value`` overrides on top:
+    non-model fields and the model's inference-only `INFERENCE_FIELDS`. Any other model key raises a
+    ValueError naming it: the trained parameters fix the model."""
+    import operator
+
+    from trackvla_jax.configs import override
+
+    for item in overrides:
+        key = item.partition("=")[0].strip()
+        changed = override(cfg, item)  # a key the config does not have is named here
+        if key.startswith("model.") and key not in INFERENCE_FIELDS:
+            raise ValueError(
+                f"{key}: the checkpoint's model is fixed by the config it was trained with "
+                f"({key} = {operator.attrgetter(key)(cfg)!r}); only non-model fields and "
+                f"{', '.join(INFERENCE_FIELDS)} may be overridden here"
+            )
+        cfg = changed
+    return cfg
 
 
 def load_policy_params(workdir_or_params, cfg: RunConfig, masters: bool = False):
