@@ -10,7 +10,7 @@ import argparse
 import os
 import sys
 
-from trackvla_jax import cli_types as ty
+from trackvla_jax import cli_parser
 
 
 class UsageError(Exception):
@@ -100,20 +100,6 @@ def _mesh(args):
     if jax.device_count() == 1 and args.mesh_fsdp in (1, -1) and args.mesh_data in (1, -1):
         return None
     return sharding.make_mesh(data=args.mesh_data, fsdp=args.mesh_fsdp)
-
-
-def _add_mesh_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("devices and hosts")
-    g.add_argument("--mesh-data", type=int, default=-1, help="data-parallel axis size (-1: what is left)")
-    g.add_argument("--mesh-fsdp", type=int, default=1, help="FSDP axis size (parameters sharded over it)")
-    g.add_argument("--coordinator-address", default=None, help="host:port of process 0 (multi-host)")
-    g.add_argument("--num-processes", type=int, default=None, help="processes in the job (multi-host)")
-    g.add_argument("--process-id", type=int, default=None, help="this process's index (multi-host)")
-    g.add_argument(
-        "--auto-distributed",
-        action="store_true",
-        help="jax.distributed.initialize() from the cluster environment (SLURM, Kubernetes, MPI)",
-    )
 
 
 def _setup_logging() -> None:
@@ -206,9 +192,7 @@ def _eval(args: argparse.Namespace) -> int:
     print(f"({timing['world_steps'] / timing['wall_s']:,.0f} world-steps/s incl. compile; {tail})")
     if args.out:
         with open(args.out, "w") as f:
-            json.dump(
-                {"summary": summary, "timing": timing, "args": vars(args) | {"func": None}}, f, indent=1
-            )
+            json.dump({"summary": summary, "timing": timing, "args": vars(args)}, f, indent=1)
     return 0
 
 
@@ -261,152 +245,6 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_env_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--split", default="STT", choices=["STT", "DT", "AT"], help="MJX-EVT split (default STT)")
-    p.add_argument(
-        "--views",
-        type=int,
-        choices=(1, 4),
-        default=None,
-        help="cameras: 1 or 4 (default: the model's, else 1)",
-    )
-    p.add_argument(
-        "--image-size", type=ty.positive_int, default=None, help="pixels (default: the model's, else 64)"
-    )
-    p.add_argument(
-        "--protocol",
-        default="evt-bench",
-        choices=["evt-bench", "unrealcv"],
-        help="success rule (default EVT-Bench)",
-    )
-    p.add_argument(
-        "--policy", default="expert", help="expert, box_servo, color_servo, random, stationary or trackvla"
-    )
-    p.add_argument("--seed", type=int, default=0, help="episode keys (default 0)")
-    p.add_argument(
-        "--checkpoint",
-        default=None,
-        help="trackvla: a training workdir or its params folder (its config is used)",
-    )
-    _add_config_args(p, default=None)
-
-
-def _add_config_args(
-    p: argparse.ArgumentParser, default: str | None = "tiny", what: str | None = None
-) -> None:
-    what = what or ("default tiny" if default else "default: the checkpoint's")
-    p.add_argument(
-        "--config", default=default, help=f"named config: tiny, scratch64, small or paper-7b ({what})"
-    )
-    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                   help="overrides, e.g. train.steps=400 model.use_tim=false")  # fmt: skip
-
-
-def _add_serve_parser(sub) -> None:
-    se = sub.add_parser("serve", help="serve the policy over a websocket (openpi-compatible msgpack frames)")
-    _add_config_args(se, default=None)
-    se.add_argument(
-        "--checkpoint", default=None, help="a training workdir or its params folder (default: random weights)"
-    )
-    se.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
-    se.add_argument("--port", type=ty.port, default=8000, help="port (default 8000; 0 picks a free one)")
-    se.add_argument("--api-key", default=None, help="require the header Authorization: Api-Key KEY")
-    se.add_argument(
-        "--batch-sizes", type=ty.batch_sizes, default=(1, 2, 4, 8, 16),
-        help="batch buckets compiled at start-up (default 1,2,4,8,16)",
-    )  # fmt: skip
-    se.add_argument(
-        "--max-clients", type=ty.positive_int, default=64, help="connections served at once (default 64)"
-    )
-    se.set_defaults(func=_serve)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    common = argparse.ArgumentParser(add_help=False)
-    common.add_argument("--debug", action="store_true", help="show the traceback of an error")
-    parser = argparse.ArgumentParser(
-        prog="trackvla-jax", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    _add = sub.add_parser
-    sub.add_parser = lambda *a, **k: _add(*a, parents=[common], **k)
-    de = sub.add_parser(
-        "demo", help="the main job: generate data, train tiny, evaluate on STT, write results/demo.md"
-    )
-    _add_config_args(de, default=None, what="default tiny; with --checkpoint, the checkpoint's")
-    de.add_argument(
-        "--checkpoint", default=None,
-        help="evaluate this trained export (a training workdir or its params folder) instead of training",
-    )  # fmt: skip
-    de.add_argument(
-        "--workdir", type=ty.out_dir, default="runs/demo", help="data and checkpoints (resumable)"
-    )
-    de.add_argument(
-        "--results", type=ty.out_dir, default="results", help="where demo.md/json and the video go"
-    )
-    de.add_argument(
-        "--episodes", type=ty.positive_int, default=None,
-        help="evaluation episodes per policy (default 32; 64 with --checkpoint)",
-    )  # fmt: skip
-    de.add_argument("--seed", type=int, default=0, help="data, training and evaluation seed")
-    de.add_argument("--no-video", action="store_true", help="skip the episode video")
-    de.set_defaults(func=_demo)
-
-    gd = sub.add_parser("gen-data", help="write expert episodes (sharded, resumable) for training")
-    _add_config_args(gd)
-    gd.add_argument("--out", type=ty.out_dir, required=True, help="the dataset folder (resumable)")
-    gd.set_defaults(func=_gen_data)
-
-    tr = sub.add_parser(
-        "train",
-        help="train a config: online DAgger in MJX-EVT, or on generated data with --data (both resume)",
-    )
-    _add_config_args(tr)
-    tr.add_argument(
-        "--data", default=None, help="a gen-data folder (behaviour cloning); omit to train online"
-    )
-    tr.add_argument(
-        "--workdir", type=ty.out_dir, required=True, help="checkpoints, logs and params (resumable)"
-    )
-    tr.add_argument(
-        "--time-budget",
-        type=ty.positive_float,
-        default=None,
-        help="online: end on a round checkpoint within SECONDS",
-    )
-    _add_mesh_args(tr)
-    tr.set_defaults(func=_train)
-
-    ex = sub.add_parser("example", help="run Polar-CoT + TIM + grid pooling on a toy batch of episodes")
-    ex.add_argument("--steps", type=ty.positive_int, default=200, help="steps per episode (default 200)")
-    ex.add_argument(
-        "--robots",
-        type=ty.positive_int,
-        default=16,
-        help="episodes run in parallel with vmap (default 16)",
-    )
-    ex.add_argument("--seed", type=int, default=0, help="toy batch seed")
-    ex.set_defaults(func=_example)
-
-    ev = sub.add_parser("eval", help="evaluate a policy on an MJX-EVT split and print the metrics table")
-    _add_env_args(ev)
-    ev.add_argument("--episodes", type=ty.positive_int, default=64, help="episodes (default 64)")
-    ev.add_argument("--worlds", type=ty.positive_int, default=32, help="parallel worlds (vmap)")
-    ev.add_argument("--out", type=ty.out_file, default=None, help="write the summary as JSON here")
-    _add_mesh_args(ev)
-    ev.set_defaults(func=_eval)
-
-    vi = sub.add_parser("video", help="record one episode: camera views, top-down map and Polar-CoT sector")
-    _add_env_args(vi)
-    vi.add_argument("--steps", type=ty.positive_int, default=300, help="steps to record (default 300)")
-    vi.add_argument("--every", type=ty.positive_int, default=1, help="draw every k-th step")
-    vi.add_argument("--out", type=ty.out_file, default="episode.mp4", help="the video file (.mp4 or .gif)")
-    vi.set_defaults(func=_video)
-
-    _add_serve_parser(sub)
-    return parser
-
-
 def _expected(error: Exception) -> bool:
     """Errors that describe the user's input or a run that cannot go on (one line, not a traceback)."""
     step = sys.modules.get("trackvla_jax.train.step")
@@ -414,11 +252,21 @@ def _expected(error: Exception) -> bool:
     return diverged or isinstance(error, UsageError | ValueError | TypeError | OSError)
 
 
+COMMANDS = {
+    "demo": _demo, "gen-data": _gen_data, "train": _train, "example": _example, "eval": _eval,
+    "video": _video, "serve": _serve,
+}  # fmt: skip
+
+
+def build_parser() -> argparse.ArgumentParser:
+    return cli_parser.build_parser(__doc__)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     debug = args.debug or os.environ.get("TRACKVLA_DEBUG", "") not in ("", "0")
     try:
-        return args.func(args)
+        return COMMANDS[args.command](args)
     except Exception as e:
         if debug or not _expected(e):
             raise
