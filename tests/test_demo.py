@@ -28,7 +28,8 @@ def _export(path):
     leaves, tree = jax.tree.flatten(params)
     keys = jax.random.split(jax.random.PRNGKey(4), len(leaves))  # every leaf moved off its initial value
     leaves = [x + 0.02 * jax.random.normal(k, x.shape, x.dtype) for x, k in zip(leaves, keys)]
-    return export_params(path, jax.tree.unflatten(tree, leaves), {"config": config_json(CFG)})
+    meta = {"config": config_json(CFG), "step": 5}  # stopped short of its schedule's 7 steps
+    return export_params(path, jax.tree.unflatten(tree, leaves), meta)
 
 
 def test_demo_of_a_checkpoint_evaluates_it_beside_the_baselines_and_trains_nothing(tmp_path):
@@ -44,7 +45,8 @@ def test_demo_of_a_checkpoint_evaluates_it_beside_the_baselines_and_trains_nothi
     assert not workdir.exists()  # no data generated, nothing trained
     assert report["report"] == str(results / "demo_mine.md")
     assert sorted(p.name for p in results.iterdir()) == ["demo_mine.json", "demo_mine.md"]
-    assert report["checkpoint"]["steps"] == 7 and "train" not in report and "data" not in report
+    assert (report["checkpoint"]["steps"], report["checkpoint"]["trained_steps"]) == (7, 5)
+    assert "train" not in report and "data" not in report
     rows = report["eval"]["rows"]
     assert list(rows) == ["trackvla (tiny)", "expert", "color_servo", "random", "stationary"]
     for row in rows.values():
@@ -54,6 +56,7 @@ def test_demo_of_a_checkpoint_evaluates_it_beside_the_baselines_and_trains_nothi
     assert np.mean(rows["expert"]["tracking_rate"]) > np.mean(rows["stationary"]["tracking_rate"])
     text = (results / "demo_mine.md").read_text()
     assert "Parameters: the trained export" in text and "generated no data" in text
+    assert "trained for 5 of its schedule's 7 steps" in text
     assert "| trackvla (tiny) |" in text and "Its SR interval lies wholly above" in text
     assert json.loads((results / "demo_mine.json").read_text())["config"] == "tiny"
 

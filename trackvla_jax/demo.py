@@ -102,12 +102,16 @@ def _train(cfg, workdir: Path, timings: dict) -> tuple[object, dict]:
 def _shipped(checkpoint, overrides: tuple[str, ...]) -> tuple[object, object, dict]:
     """(run config, inference parameters, the report's checkpoint entry) of a trained parameter export;
     ``overrides`` go on top of the config it was trained with (`train.loop.override_trained`)."""
-    from trackvla_jax.train.loop import load_policy_params, override_trained, trained_config
+    from trackvla_jax.train.export import load_export_meta
+    from trackvla_jax.train.loop import export_dir, load_policy_params, override_trained, trained_config
 
     log.info("1/4 loading the trained parameters of %s (no data, no training)", checkpoint)
     cfg = override_trained(trained_config(checkpoint), overrides)
     t = cfg.train
     record = {"path": str(checkpoint), "steps": t.steps, "batch_size": t.batch_size, "lr": t.lr}
+    trained_steps = load_export_meta(export_dir(checkpoint)).get("step")  # exports since it was recorded
+    if trained_steps is not None:
+        record["trained_steps"] = int(trained_steps)
     return cfg, load_policy_params(checkpoint, cfg), record
 
 
@@ -200,10 +204,13 @@ def _training_lines(r: dict) -> list[str]:
     """The report's lines on where the evaluated parameters came from: this run's training or a checkpoint."""
     if "checkpoint" in r:
         c = r["checkpoint"]
+        if "trained_steps" in c:
+            done = f"trained for {c['trained_steps']} of its schedule's {c['steps']} steps"
+        else:  # an export that does not record its step: a time budget may have ended its run sooner
+            done = f"whose schedule is {c['steps']} steps; the export does not record where its run stopped"
         return [
-            f"Parameters: the trained export `{c['path']}` (config `{r['config']}`, whose schedule is "
-            f"{c['steps']} steps at batch {c['batch_size']}, learning rate {c['lr']:g}; a time budget may "
-            "have ended its run sooner); this run generated no data and trained nothing.",
+            f"Parameters: the trained export `{c['path']}` (config `{r['config']}`, {done}, at batch "
+            f"{c['batch_size']}, learning rate {c['lr']:g}); this run generated no data and trained nothing.",
             "",
         ]
     first, last = r["train"]["first"]["values"], r["train"]["last"]["values"]

@@ -17,6 +17,7 @@ from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
 from trackvla_jax.train import dagger
+from trackvla_jax.train.export import load_export_meta
 from trackvla_jax.train.loop import load_policy_params
 
 
@@ -77,6 +78,8 @@ def test_fit_online_resumes_to_the_same_parameters(tmp_path):
         "round-00000.npz", "round-00001.npz",
     ]  # fmt: skip
     exported = load_policy_params(tmp_path / "whole", CFG)
+    meta = load_export_meta(tmp_path / "whole" / "params")  # the export says where its run ended
+    assert (meta["step"], meta["round"]) == (CFG.train.steps, CFG.dagger.rounds - 1)
     np.testing.assert_array_equal(
         np.asarray(jax.tree.leaves(exported)[0]), np.asarray(jax.tree.leaves(whole.params)[0])
     )

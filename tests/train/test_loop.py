@@ -11,6 +11,7 @@ from synthetic import write_synthetic  # tests/train/synthetic.py
 
 from trackvla_jax import policy as policy_lib
 from trackvla_jax.configs import get_config, override
+from trackvla_jax.train.export import load_export_meta
 from trackvla_jax.train.logs import read_jsonl
 from trackvla_jax.train.loop import batch_for_step, check_resume_config, config_json, fit, load_policy_params
 
@@ -67,6 +68,7 @@ def test_killed_and_resumed_run_equals_uninterrupted(dataset, tmp_path):
 
     # the params-only export restores onto the model and drives the policy
     params = load_policy_params(tmp_path / "straight", CFG)
+    assert load_export_meta(tmp_path / "straight" / "params")["step"] == 4
     for a, b in zip(_leaves(straight.params), _leaves(params), strict=True):
         np.testing.assert_array_equal(a, b)
     _, out = jax.jit(policy_lib.policy_step)(

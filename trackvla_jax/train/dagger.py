@@ -356,7 +356,8 @@ def fit_online(
             done_round = r
     ckpt.close()
     if done_round == d.rounds - 1:
-        export_params(workdir / "params", state.params, meta, overwrite=True)
+        export = {**meta, "step": int(state.step), "round": done_round}
+        export_params(workdir / "params", state.params, export, overwrite=True)
     return state
 
 

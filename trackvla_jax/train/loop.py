@@ -180,7 +180,7 @@ def fit(
         bar.close()
     ckpt.close()
     if end == t.steps:
-        export_params(workdir / "params", state.params, meta, overwrite=True)
+        export_params(workdir / "params", state.params, {**meta, "step": int(state.step)}, overwrite=True)
     return state
 
 
