@@ -197,6 +197,28 @@ def test_walking_reaches_the_end_then_waits():
     assert set(np.asarray(parts.body).tolist()) == {1}
 
 
+def test_min_goals_lengthen_every_route():
+    """Gym-UnrealCV's 500-step episodes draw 4 goals per route (`sim.env.ROUTE_GOALS`): each route then
+    runs through 4 goals, longer than EVT-Bench's 1-3, so the target keeps walking."""
+    from trackvla_jax.sim.env import ROUTE_GOALS, zero_shot_config
+
+    assert (zero_shot_config("distractor").task.min_goals, zero_shot_config("distractor").task.max_goals) == (
+        ROUTE_GOALS["unrealcv"]
+    )
+    keys = jax.random.split(jax.random.PRNGKey(21), WORLDS)
+    scenes = jax.jit(jax.vmap(generate_scene))(keys)
+    lengths = {}
+    for goals in [(1, 3), (4, 4)]:
+        cfg = tasks.TaskConfig(split="DT", min_goals=goals[0], max_goals=goals[1], max_steps=500)
+        ep = jax.jit(jax.vmap(lambda k, s, c=cfg: tasks.sample_episode(k, s, c)))(keys, scenes)
+        lengths[goals] = np.asarray(ep.humans.cum[:, 0, -1])  # the target's route, metres
+        legs = np.asarray(ep.humans.route).shape[2] - 1
+        assert legs == goals[1] * cfg.points_per_leg
+    # the same keys draw the same first goals, so the 4-goal route extends the 1-3-goal one
+    assert np.all(lengths[(4, 4)] >= lengths[(1, 3)] - 1e-3), lengths
+    assert np.median(lengths[(4, 4)]) > 1.5 * np.median(lengths[(1, 3)]), lengths
+
+
 def test_task_config_errors():
     with pytest.raises(ValueError, match="split"):
         tasks.TaskConfig(split="easy")
@@ -204,3 +226,7 @@ def test_task_config_errors():
         tasks.TaskConfig(max_humans=12)
     with pytest.raises(ValueError, match="start_dist"):
         tasks.TaskConfig(start_dist=(0.2, 3.0))
+    with pytest.raises(ValueError, match="max_goals: expected 1..8"):
+        tasks.TaskConfig(max_goals=9)
+    with pytest.raises(ValueError, match="min_goals"):
+        tasks.TaskConfig(min_goals=4, max_goals=3)

@@ -49,6 +49,7 @@ from trackvla_jax.sim.scene import Scene, SceneConfig
 
 __all__ = [
     "LABEL_PIXEL_FRAC",
+    "ROUTE_GOALS",
     "ZERO_SHOT_TASKS",
     "Env",
     "EnvConfig",
@@ -60,6 +61,10 @@ __all__ = [
 
 # Paper: a target with fewer than 2,500 mask pixels over all views at 640x480 is <invalid>.
 LABEL_PIXEL_FRAC = 2500.0 / (640 * 480)
+# (min, max) goals of every route, by protocol: an EVT-Bench episode ends with its target's route of 1-3
+# goals; a Gym-UnrealCV one runs 500 steps, and with 4 goals its target walks all of them in ~95% of the
+# episodes (docs/design.md section 7)
+ROUTE_GOALS = {"evt-bench": (1, 3), "unrealcv": (4, 4)}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -114,6 +119,8 @@ class EnvConfig:
             max_humans=self.max_humans,
             min_others=self.min_others,
             max_steps=self.eval_protocol.max_steps,
+            min_goals=ROUTE_GOALS[self.protocol][0],
+            max_goals=ROUTE_GOALS[self.protocol][1],
             dt=self.robot.control_dt,
             appearances=self.appearances,
         )

@@ -40,6 +40,7 @@ __all__ = [
 ]
 
 SPLITS = ("STT", "DT", "AT")
+MAX_GOALS = 8  # goals per route at most (each leg a planned path of `TaskConfig.points_per_leg` cells)
 INSTRUCTION_LEN = 16
 _TOK = WordTokenizer()
 
@@ -51,6 +52,7 @@ class TaskConfig:
     split: str = "STT"
     max_humans: int = 8  # target + up to 7 others
     min_others: int = 1
+    min_goals: int = 1  # goals of a route drawn in min_goals..max_goals
     max_goals: int = 3
     human_speed: float = 0.7  # v: per-step speed drawn in [v/3, 1.2 v]
     wait_steps: tuple[int, int] = (5, 15)
@@ -69,8 +71,10 @@ class TaskConfig:
             raise ValueError(f"max_humans: expected 2..8 (target + 1-7 others), got {self.max_humans}")
         if not 1 <= self.min_others <= self.max_humans - 1:
             raise ValueError(f"min_others: expected 1..{self.max_humans - 1}, got {self.min_others}")
-        if not 1 <= self.max_goals <= 3:
-            raise ValueError(f"max_goals: expected 1..3, got {self.max_goals}")
+        if not 1 <= self.max_goals <= MAX_GOALS:
+            raise ValueError(f"max_goals: expected 1..{MAX_GOALS}, got {self.max_goals}")
+        if not 1 <= self.min_goals <= self.max_goals:
+            raise ValueError(f"min_goals: expected 1..max_goals ({self.max_goals}), got {self.min_goals}")
         if self.appearances not in holdout.APPEARANCE_MODES:
             raise ValueError(
                 f"appearances: expected one of {holdout.APPEARANCE_MODES}, got {self.appearances!r}"
@@ -275,13 +279,13 @@ def _route_heading(route, cum):
 
 
 def _target_route(keys, grid: hu.PlanGrid, cfg: TaskConfig):
-    """(start [2], route [P, 2], cum [P]) of the target: a spawn cell, then 1..max_goals goals, each at
-    least 3 m from the previous point where possible. Draws 2 + max_goals keys from ``keys``."""
+    """(start [2], route [P, 2], cum [P]) of the target: a spawn cell, then min_goals..max_goals goals, each
+    at least 3 m from the previous point where possible. Draws 2 + max_goals keys from ``keys``."""
     g = cfg.max_goals
     k_start, k_n = next(keys), next(keys)
     u = _uniforms(jnp.stack([k_start] + [next(keys) for _ in range(g)]), grid.spawn.shape)
     start = grid.to_world(hu.free_cell(u[0], grid.spawn))
-    n_goals = jax.random.randint(k_n, (), 1, g + 1)
+    n_goals = jax.random.randint(k_n, (), cfg.min_goals, g + 1)
     centres = grid.centres()
     goal_list, prev = [], start
     for i in range(g):
@@ -329,7 +333,7 @@ def _other_plan(k, slot, grid: hu.PlanGrid, spawn, avoid, route0, cum0, tailgate
     u = _uniforms(jnp.concatenate([k1[None], jax.random.split(k2, g)]), grid.spawn.shape)
     o_start = grid.to_world(hu.free_cell(u[0], spawn))
     o_goals = jax.vmap(lambda uu: grid.to_world(hu.free_cell(uu, grid.spawn)))(u[1:])
-    o_n = jax.random.randint(k3, (), 1, g + 1)
+    o_n = jax.random.randint(k3, (), cfg.min_goals, g + 1)
     trigger = jnp.float32(0.0)
     if cfg.split not in ("DT", "AT"):
         return o_start, o_goals, o_n, trigger
@@ -349,7 +353,7 @@ def _other_plan(k, slot, grid: hu.PlanGrid, spawn, avoid, route0, cum0, tailgate
     q0 = hu.route_position(route0, cum0, s0)
     q1 = hu.route_position(route0, cum0, s0 + cfg.tailgate_len)
     t_start = _nearest_spawn(grid, q0 + 1.5 * nrm, avoid)
-    t_goals = jnp.stack([q1] if g == 1 else [q0, q1, o_goals[0]][:g])
+    t_goals = jnp.stack([q1] if g == 1 else [q0, q1, *o_goals[: g - 2]])  # then on, as the others do
     cross, tail = slot == 1, (slot == 2) & tailgater
     pick = lambda a, b, c: jnp.where(cross, a, jnp.where(tail, b, c))
     return (
