@@ -33,7 +33,8 @@ import common
 log = logging.getLogger("zero_shot")
 INTRO = (
     "Gym-UnrealCV rules: 500 steps, lost after 50 steps with the target out of the front view; "
-    "EL = steps lasted, SR = episodes lasting all 500. Held out of training: the target's outfit "
+    "EL = steps lasted, SR = episodes lasting all 500. Every route has 4 goals (`sim.env.ROUTE_GOALS`), so "
+    "the target keeps walking for the whole episode. Held out of training: the target's outfit "
     "and height (`sim.holdout`), apartments of 14-17 m (training: 8-14 m) and, in Unseen Objects, "
     "mannequins. One bank per task (`EVAL_KEY` + 10 + task), every row on it; 95% intervals."
 )

@@ -62,8 +62,8 @@ __all__ = [
 # Paper: a target with fewer than 2,500 mask pixels over all views at 640x480 is <invalid>.
 LABEL_PIXEL_FRAC = 2500.0 / (640 * 480)
 # (min, max) goals of every route, by protocol: an EVT-Bench episode ends with its target's route of 1-3
-# goals; a Gym-UnrealCV one runs 500 steps, and with 4 goals its target walks all of them in ~95% of the
-# episodes (docs/design.md section 7)
+# goals; a Gym-UnrealCV one runs 500 steps, and with 4 goals its target walks to the end in ~95% of the
+# episodes (docs/design.md section 7; experiments/route_coverage.py)
 ROUTE_GOALS = {"evt-bench": (1, 3), "unrealcv": (4, 4)}
 
 

@@ -1,0 +1,85 @@
+"""How long the target walks in a zero-shot (Gym-UnrealCV, 500-step) episode: routes of EVT-Bench's 1-3 goals
+against the protocol's own (`sim.env.ROUTE_GOALS`).
+
+A target that reaches its last goal waits there, then stands. An EVT-Bench episode ends with the route, so
+that never shows; a Gym-UnrealCV episode runs 500 steps whatever the route. For each zero-shot task this
+draws ``--episodes`` episodes from `common.DEV_KEY` (scene and task keys as `Env.reset` splits them) under
+both goal settings and reports the share whose target is still walking or waiting at step 500 (its
+reference length, `sim.humans.reference_steps`, reaches 500) and the share of all steps it stands.
+
+    python experiments/route_coverage.py --episodes 512   # -> results/route_coverage.md / _<card>.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import common
+
+from trackvla_jax.sim import tasks
+from trackvla_jax.sim.apartment import generate_scene
+from trackvla_jax.sim.env import ROUTE_GOALS, ZERO_SHOT_TASKS, zero_shot_config
+
+
+def reference_lengths(task: str, goals: tuple[int, int], episodes: int) -> np.ndarray:
+    """int [episodes]: steps each target walks and waits (capped at 500) with ``goals`` = (min, max)."""
+    cfg = zero_shot_config(task)
+    task_cfg = dataclasses.replace(cfg.task, min_goals=goals[0], max_goals=goals[1])
+    keys = jax.random.split(jax.random.PRNGKey(common.DEV_KEY + 30), episodes)
+
+    def draw(key):
+        k_scene, k_task = jax.random.split(key)
+        return tasks.sample_episode(k_task, generate_scene(k_scene, cfg.scene), task_cfg).reference_len
+
+    return np.asarray(jax.jit(jax.vmap(draw))(keys))
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--episodes", type=int, default=512, help="episodes per task and setting (default 512)")
+    p.add_argument("--out", default="results", help="folder of route_coverage.md and the JSON")
+    args = p.parse_args(argv)
+    steps = zero_shot_config("single_target").eval_protocol.max_steps
+    settings = {"EVT-Bench routes": ROUTE_GOALS["evt-bench"], "zero-shot routes": ROUTE_GOALS["unrealcv"]}
+    t0, rows = time.perf_counter(), {}
+    for task in ZERO_SHOT_TASKS:
+        for name, goals in settings.items():
+            ref = reference_lengths(task, goals, args.episodes)
+            rows[f"{task}/{name}"] = {
+                "goals": list(goals),
+                "walks_to_the_end": float(np.mean(ref >= steps)),
+                "standing_steps": float(np.mean(np.maximum(steps - ref, 0)) / steps),
+                "median_reference_len": float(np.median(ref)),
+            }
+            print(task, name, rows[f"{task}/{name}"], flush=True)
+    out = {"card": common.card(), "episodes": args.episodes, "steps": steps, "rows": rows,
+           "wall_s": time.perf_counter() - t0}  # fmt: skip
+    common.write_json(Path(args.out) / f"route_coverage_{common.slug(common.card())}.json", out)
+    lines = ["# How long the zero-shot target walks (`experiments/route_coverage.py`)", "",
+             f"{args.episodes} episodes per row from `DEV_KEY` + 30 ({out['card']}); {steps}-step episodes; "
+             "'walks to the end': the target is still on its route (or waiting at its end) at the last step.",
+             "", "| task | routes (goals) | walks to the end % | steps standing % | median route steps |",
+             "|---|---|---|---|---|"]  # fmt: skip
+    for key, r in rows.items():
+        task, name = key.split("/")
+        lines.append(
+            f"| {task} | {name} ({r['goals'][0]}-{r['goals'][1]}) | {100 * r['walks_to_the_end']:.1f} | "
+            f"{100 * r['standing_steps']:.1f} | {r['median_reference_len']:.0f} |"
+        )
+    print(common.write_table(args.out, "route_coverage.md", lines))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
