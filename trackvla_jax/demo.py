@@ -109,7 +109,7 @@ def _shipped(checkpoint, overrides: tuple[str, ...]) -> tuple[object, object, di
     cfg = override_trained(trained_config(checkpoint), overrides)
     t = cfg.train
     record = {"path": str(checkpoint), "steps": t.steps, "batch_size": t.batch_size, "lr": t.lr}
-    trained_steps = load_export_meta(export_dir(checkpoint)).get("step")  # exports since it was recorded
+    trained_steps = load_export_meta(export_dir(checkpoint)).get("step")  # absent in older exports
     if trained_steps is not None:
         record["trained_steps"] = int(trained_steps)
     return cfg, load_policy_params(checkpoint, cfg), record

@@ -226,7 +226,7 @@ def test_task_config_errors():
         tasks.TaskConfig(max_humans=12)
     with pytest.raises(ValueError, match="start_dist"):
         tasks.TaskConfig(start_dist=(0.2, 3.0))
-    with pytest.raises(ValueError, match="max_goals: expected 1..8"):
+    with pytest.raises(ValueError, match=r"max_goals: expected 1\.\.8,"):
         tasks.TaskConfig(max_goals=9)
     with pytest.raises(ValueError, match="min_goals"):
         tasks.TaskConfig(min_goals=4, max_goals=3)
