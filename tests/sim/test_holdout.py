@@ -3,6 +3,7 @@
 import jax
 import numpy as np
 import pytest
+from pins import check_pinned
 
 from trackvla_jax import agent
 from trackvla_jax.configs import CONFIGS, DataConfig
@@ -94,5 +95,6 @@ def test_zero_shot_tasks_hold_out_layouts_and_objects_that_training_never_draws(
     novel = jax.jit(generate_scene, static_argnums=1)(key, zero_shot_config("unseen_objects").scene)
     plain = jax.jit(generate_scene, static_argnums=1)(key, zero_shot_config("single_target").scene)
     assert _mannequins(novel) >= 1 and _mannequins(plain) == 0
+    check_pinned("zero-shot/unseen_objects scene", novel)  # the objects no training scene has (`pins.py`)
     with pytest.raises(ValueError, match="task"):
         zero_shot_config("unseen_people")

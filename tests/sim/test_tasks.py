@@ -1,5 +1,6 @@
-"""Splits, instructions, routes and walking humans."""
+"""Splits, instructions, routes and walking humans; the benchmark's draws pinned (`pins.py`)."""
 
+import dataclasses
 import heapq
 import math
 
@@ -7,22 +8,44 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from pins import check_pinned, differing, fingerprint
 
 from trackvla_jax.sim import humans as hu
 from trackvla_jax.sim import tasks
-from trackvla_jax.sim.apartment import generate_scene
+from trackvla_jax.sim.env import ROUTE_GOALS, EnvConfig, make_env, zero_shot_config
 from trackvla_jax.tokenizer import COLOR_NAMES
 
 WORLDS = 8
 
 
+def _draw(env_cfg: EnvConfig):
+    """(scenes, episodes) [WORLDS] of ``env_cfg`` as its environment's reset draws them."""
+    env = make_env(env_cfg)
+    return jax.jit(jax.vmap(env.draw))(jax.random.split(jax.random.PRNGKey(21), WORLDS))
+
+
 @pytest.fixture(scope="module", params=tasks.SPLITS)
 def episodes(request):
-    cfg = tasks.TaskConfig(split=request.param)
-    keys = jax.random.split(jax.random.PRNGKey(21), WORLDS)
-    scenes = jax.jit(jax.vmap(generate_scene))(keys)
-    ep = jax.jit(jax.vmap(lambda k, s: tasks.sample_episode(k, s, cfg)))(keys, scenes)
-    return cfg, scenes, ep
+    env_cfg = EnvConfig(split=request.param)
+    scenes, ep = _draw(env_cfg)
+    return env_cfg.task, scenes, ep
+
+
+def test_evt_bench_draws_are_pinned(episodes):
+    cfg, scenes, ep = episodes
+    check_pinned(f"evt-bench/{cfg.split}", {"scene": scenes, "episode": ep})
+
+
+def test_pins_tolerate_rounding_and_catch_a_moved_point(episodes):
+    _, _, ep = episodes
+    route = np.asarray(ep.humans.route)
+    want = fingerprint({"route": route})
+    ulp = np.spacing(np.abs(route)) * np.sign(np.sin(np.arange(route.size))).reshape(route.shape)
+    assert differing(fingerprint({"route": route + 2 * ulp}), want) == []  # another build's rounding
+    moved = route.copy()
+    moved[0, 1, 40, 0] += 0.1  # one point of one route, 10 cm
+    assert differing(fingerprint({"route": moved}), want) == ["['route']"]
+    assert differing(fingerprint({"route": route.astype(np.int32)}), want) == ["['route']"]
 
 
 def _attrs(app, w):
@@ -200,23 +223,20 @@ def test_walking_reaches_the_end_then_waits():
 def test_min_goals_lengthen_every_route():
     """Gym-UnrealCV's 500-step episodes draw 4 goals per route (`sim.env.ROUTE_GOALS`): each route then
     runs through 4 goals, longer than EVT-Bench's 1-3, so the target keeps walking."""
-    from trackvla_jax.sim.env import ROUTE_GOALS, zero_shot_config
-
-    assert (zero_shot_config("distractor").task.min_goals, zero_shot_config("distractor").task.max_goals) == (
-        ROUTE_GOALS["unrealcv"]
-    )
-    keys = jax.random.split(jax.random.PRNGKey(21), WORLDS)
-    scenes = jax.jit(jax.vmap(generate_scene))(keys)
+    zero_shot = zero_shot_config("distractor")
+    assert (zero_shot.task.min_goals, zero_shot.task.max_goals) == ROUTE_GOALS["unrealcv"]
     lengths = {}
-    for goals in [(1, 3), (4, 4)]:
-        cfg = tasks.TaskConfig(split="DT", min_goals=goals[0], max_goals=goals[1], max_steps=500)
-        ep = jax.jit(jax.vmap(lambda k, s, c=cfg: tasks.sample_episode(k, s, c)))(keys, scenes)
-        lengths[goals] = np.asarray(ep.humans.cum[:, 0, -1])  # the target's route, metres
+    for protocol in ("evt-bench", "unrealcv"):  # the same zero-shot scenes, either protocol's routes
+        env_cfg = dataclasses.replace(zero_shot, protocol=protocol)
+        scenes, ep = _draw(env_cfg)
+        if protocol == "unrealcv":
+            check_pinned("zero-shot/distractor", {"scene": scenes, "episode": ep})
+        lengths[protocol] = np.asarray(ep.humans.cum[:, 0, -1])  # the target's route, metres
         legs = np.asarray(ep.humans.route).shape[2] - 1
-        assert legs == goals[1] * cfg.points_per_leg
+        assert legs == ROUTE_GOALS[protocol][1] * env_cfg.task.points_per_leg
     # the same keys draw the same first goals, so the 4-goal route extends the 1-3-goal one
-    assert np.all(lengths[(4, 4)] >= lengths[(1, 3)] - 1e-3), lengths
-    assert np.median(lengths[(4, 4)]) > 1.5 * np.median(lengths[(1, 3)]), lengths
+    assert np.all(lengths["unrealcv"] >= lengths["evt-bench"] - 1e-3), lengths
+    assert np.median(lengths["unrealcv"]) > 1.5 * np.median(lengths["evt-bench"]), lengths
 
 
 def test_task_config_errors():

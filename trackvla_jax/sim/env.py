@@ -211,17 +211,22 @@ class Env:
         return rgb, info
 
     # -- API ----------------------------------------------------------------------------------------
+    def draw(self, key) -> tuple[Scene, tasks.Episode]:
+        """The (scene, episode) of ``key``, as `reset` draws them: the benchmark's episodes, before any
+        physics or rendering (deterministic)."""
+        k_scene, k_task = jax.random.split(key)
+        scene = generate_scene(k_scene, self.cfg.scene)
+        return scene, tasks.sample_episode(k_task, scene, self._task)
+
     def reset(self, key) -> State:
         """A new episode: scene, humans, robot pose, instruction and (with `camera_jitter`) camera rig
         drawn from ``key`` (deterministic)."""
-        k_scene, k_task = jax.random.split(key)
         if self.cfg.camera_jitter is None:
             rig = camera.CameraParams.from_config(self._cam)
         else:
             # a key of its own: the scene and task draws are those of the jitter-off reset
             rig = camera.sample_camera_params(jax.random.fold_in(key, 7), self.cfg.camera_jitter)
-        scene = generate_scene(k_scene, self.cfg.scene)
-        ep = tasks.sample_episode(k_task, scene, self._task)
+        scene, ep = self.draw(key)
         model = physics.world_model(self.world, scene.prisms)
         data = physics.init_data(self.world, model, ep.robot_pose)
         sim = SimState(
