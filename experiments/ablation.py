@@ -58,12 +58,19 @@ def train(args) -> None:
             log.info("time budget spent before row %s; run again to continue", name)
             return
         cfg = row_config(name, args.config, args.set)
-        if (Path(args.workdir) / name / "params").is_dir():
+        if _finished(Path(args.workdir) / name, cfg):
             continue
         log.info("training row %s", name)
         dagger.fit_online(cfg, Path(args.workdir) / name, time_budget_s=left)
-        if not (Path(args.workdir) / name / "params").is_dir():
+        if not _finished(Path(args.workdir) / name, cfg):
             return  # stopped on the budget
+
+
+def _finished(workdir: Path, cfg) -> bool:
+    """Whether the row's run has exported its last step (a time budget exports the step it reached)."""
+    from trackvla_jax.train.loop import trained_step
+
+    return (workdir / "params").is_dir() and trained_step(workdir) == cfg.train.steps
 
 
 def evaluate_rows(args) -> dict:
@@ -84,6 +91,8 @@ def evaluate_rows(args) -> dict:
         pols = []
         for name in names:
             cfg = row_config(name, args.config, args.set)
+            if not _finished(Path(args.workdir) / name, cfg):
+                raise SystemExit(f"row {name}: its run has not finished; run `train` again to resume it")
             params = load_policy_params(Path(args.workdir) / name, cfg)
             pols.append(agent.sim_policy(params, cfg.model, name=name))
         for pol in policies.menu((*pols, policies.expert(), policies.color_servo())):  # one compile

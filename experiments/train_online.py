@@ -158,20 +158,13 @@ def evaluate_policy(
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, metrics, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
-    from trackvla_jax.train.loop import load_policy_params
+    from trackvla_jax.train.loop import load_policy_params, trained_step
 
     if workdir is None:
         params, source = None, "reference rows only"
-    elif (workdir / "params").is_dir():
-        params, source = load_policy_params(workdir, cfg), "params"
-    else:  # a run stopped on its time budget: the newest round checkpoint
-        from trackvla_jax.train.checkpoint import Checkpointer
-        from trackvla_jax.train.step import init_train_state
-
-        ckpt = Checkpointer(workdir / "checkpoints", save_every=1)
-        state, _ = ckpt.restore(target=init_train_state(cfg))
-        params, source = state.params, f"checkpoint at step {int(state.step)} of {cfg.train.steps}"
-        ckpt.close()
+    else:  # a run stopped on its time budget exported the step it reached
+        params = load_policy_params(workdir, cfg)
+        source = f"params at step {trained_step(workdir)} of {cfg.train.steps}"
     log.info("evaluating %s (%s)", cfg.name, source)
     rows = {}
     for i, split in enumerate(splits):

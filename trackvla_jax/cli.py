@@ -56,7 +56,16 @@ def _trained_policy(args):
         raise UsageError(
             f"--views/--image-size: the model expects {m.num_views} view(s) at {m.image_size} px"
         )
-    return agent.sim_policy(params, m, name=f"trackvla ({cfg.name})")
+    return agent.sim_policy(params, m, name=f"trackvla ({_trained_label(args.checkpoint, cfg)})")
+
+
+def _trained_label(checkpoint, cfg) -> str:
+    """The config's name, and the step reached when the export holds an unfinished run (a time budget)."""
+    from trackvla_jax.train.loop import trained_step
+
+    step = trained_step(checkpoint)
+    done = step is None or step >= cfg.train.steps
+    return cfg.name if done else f"{cfg.name}, step {step} of {cfg.train.steps}"
 
 
 def _checkpoint(args):

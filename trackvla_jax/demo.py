@@ -102,16 +102,15 @@ def _train(cfg, workdir: Path, timings: dict) -> tuple[object, dict]:
 def _shipped(checkpoint, overrides: tuple[str, ...]) -> tuple[object, object, dict]:
     """(run config, inference parameters, the report's checkpoint entry) of a trained parameter export;
     ``overrides`` go on top of the config it was trained with (`train.loop.override_trained`)."""
-    from trackvla_jax.train.export import load_export_meta
-    from trackvla_jax.train.loop import export_dir, load_policy_params, override_trained, trained_config
+    from trackvla_jax.train.loop import load_policy_params, override_trained, trained_config, trained_step
 
     log.info("1/4 loading the trained parameters of %s (no data, no training)", checkpoint)
     cfg = override_trained(trained_config(checkpoint), overrides)
     t = cfg.train
     record = {"path": str(checkpoint), "steps": t.steps, "batch_size": t.batch_size, "lr": t.lr}
-    trained_steps = load_export_meta(export_dir(checkpoint)).get("step")  # absent in older exports
+    trained_steps = trained_step(checkpoint)  # absent in older exports
     if trained_steps is not None:
-        record["trained_steps"] = int(trained_steps)
+        record["trained_steps"] = trained_steps
     return cfg, load_policy_params(checkpoint, cfg), record
 
 

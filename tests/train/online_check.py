@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from test_dagger import CFG, OVERRIDES
 
-from trackvla_jax import agent
+from trackvla_jax import agent, cli
 from trackvla_jax import model as model_lib
 from trackvla_jax.configs import get_config
 from trackvla_jax.sim import policies
@@ -70,6 +70,11 @@ def test_fit_online_resumes_to_the_same_parameters(tmp_path):
     whole = dagger.fit_online(CFG, tmp_path / "whole", progress=False)
     dagger.fit_online(CFG, tmp_path / "cut", progress=False, stop_at_round=1)  # "killed" after round 1
     assert not (tmp_path / "cut" / "params").exists()
+    # out of time before round 2: it stops on round 1's checkpoint and exports what it reached
+    dagger.fit_online(CFG, tmp_path / "cut", progress=False, time_budget_s=0.0)
+    meta = load_export_meta(tmp_path / "cut" / "params")
+    assert (meta["step"], meta["round"]) == (CFG.train.steps // CFG.dagger.rounds, 0)
+    assert cli._trained_label(tmp_path / "cut", CFG) == "tiny, step 2 of 4"  # what `eval` calls it
     resumed = dagger.fit_online(CFG, tmp_path / "cut", progress=False)
     assert int(resumed.step) == int(whole.step) == CFG.train.steps
     for a, b in zip(jax.tree.leaves(whole.params), jax.tree.leaves(resumed.params)):
@@ -77,6 +82,7 @@ def test_fit_online_resumes_to_the_same_parameters(tmp_path):
     assert sorted(p.name for p in (tmp_path / "cut" / "rounds").iterdir()) == [
         "round-00000.npz", "round-00001.npz",
     ]  # fmt: skip
+    assert cli._trained_label(tmp_path / "cut", CFG) == "tiny"  # the finished run's export replaced it
     exported = load_policy_params(tmp_path / "whole", CFG)
     meta = load_export_meta(tmp_path / "whole" / "params")  # the export says where its run ended
     assert (meta["step"], meta["round"]) == (CFG.train.steps, CFG.dagger.rounds - 1)

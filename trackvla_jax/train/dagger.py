@@ -293,12 +293,13 @@ def fit_online(
     """Train ``cfg`` online (module docstring) in ``workdir``; returns the final `train.step.TrainState`.
 
     ``workdir`` gets ``rounds/`` (the commands of every round), ``checkpoints/`` (one per round),
-    ``logs/`` (TensorBoard and ``metrics.jsonl``), ``config.json`` and, at the end, ``params/`` for
-    inference (`train.loop.load_policy_params`). ``stop_at_round`` ends after that many rounds, as a kill
-    would (for tests); ``time_budget_s`` stops after the last round that is expected to end within that
-    many seconds of the call, counted from its start (the buffer's re-simulation on resume included; each
-    round is assumed to take as long as this call's shortest so far, the first one compiling), so a run
-    split over several time-limited jobs ends each one on a checkpoint.
+    ``logs/`` (TensorBoard and ``metrics.jsonl``), ``config.json`` and ``params/`` for inference
+    (`train.loop.load_policy_params`; its meta records the step and round it holds). ``stop_at_round`` ends
+    after that many rounds, as a kill would (for tests: no export); ``time_budget_s`` stops after the last
+    round that is expected to end within that many seconds of the call, counted from its start (the
+    buffer's re-simulation on resume included; each round is assumed to take as long as this call's
+    shortest so far, the first one compiling), so a run split over several time-limited jobs ends each one
+    on a checkpoint, and exports the parameters it has reached.
     """
     from trackvla_jax.train.checkpoint import Checkpointer
     from trackvla_jax.train.export import export_params
@@ -322,13 +323,14 @@ def fit_online(
         rows, _, _ = _round_rows(cfg, state.params, round_dir, r)
         buffer = insert(cfg, buffer, rows, r)
     watch = FiniteWatch()
-    round_s, done_round = [], start - 1
+    round_s, done_round, out_of_time = [], start - 1, False
     resumed = int(state.step) + 1 if start else None
     with MetricsLogger(workdir / "logs", purge_step=resumed) as logger:
         for r in range(start, end):
             t0 = time.perf_counter()
             if time_budget_s is not None and t0 - t_call + min(round_s, default=0.0) > time_budget_s:
                 log.info("time budget reached after round %d; run again to resume", r)
+                out_of_time = True
                 break
             rows, episodes, replayed = _round_rows(cfg, state.params, round_dir, r)
             buffer = insert(cfg, buffer, rows, r)
@@ -355,7 +357,7 @@ def fit_online(
             round_s.append(time.perf_counter() - t0)
             done_round = r
     ckpt.close()
-    if done_round == d.rounds - 1:
+    if done_round == d.rounds - 1 or (out_of_time and done_round >= 0):
         export = {**meta, "step": int(state.step), "round": done_round}
         export_params(workdir / "params", state.params, export, overwrite=True)
     return state

@@ -30,7 +30,7 @@ from trackvla_jax.train.step import TrainState, make_train_step
 
 __all__ = [
     "INFERENCE_FIELDS", "batch_for_step", "config_json", "export_dir", "fit", "load_policy_params",
-    "override_trained", "trained_config",
+    "override_trained", "trained_config", "trained_step",
 ]  # fmt: skip
 
 log = logging.getLogger(__name__)
@@ -189,6 +189,14 @@ def export_dir(workdir_or_params) -> Path:
     path = Path(workdir_or_params)
     # an export holds the items params/, meta/ and layout/; a workdir holds the export as params/
     return path if (path / "layout").is_dir() else path / "params"
+
+
+def trained_step(workdir_or_params) -> int | None:
+    """The training step a parameter export holds (None for an export that does not record it)."""
+    from trackvla_jax.train.export import load_export_meta
+
+    step = load_export_meta(export_dir(workdir_or_params)).get("step")
+    return None if step is None else int(step)
 
 
 def trained_config(workdir_or_params) -> RunConfig:
