@@ -1,4 +1,4 @@
-"""torch-compatible bicubic resampling (vit.bicubic_resize / bicubic_matrix / interpolate_grid)."""
+"""torch-compatible bicubic resampling (nn.interpolate: bicubic_resize, bicubic_matrix, interpolate_grid)."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from trackvla_jax.nn import vit
+from trackvla_jax.nn import interpolate
 
 torch = pytest.importorskip("torch", reason="the bicubic reference is torch.nn.functional.interpolate")
 
@@ -26,10 +26,10 @@ def _ours(x: np.ndarray, size=None, scale_factor=None, antialias=False) -> np.nd
     shape; `test_jax_path_equals_matrices` ties the jitted path to this)."""
     sizes = size or (None, None)
     scales = scale_factor or (None, None)
-    mh = vit.bicubic_matrix(x.shape[0], sizes[0], scale_factor=scales[0], antialias=antialias).astype(
+    mh = interpolate.bicubic_matrix(x.shape[0], sizes[0], scale_factor=scales[0], antialias=antialias).astype(
         np.float32
     )
-    mw = vit.bicubic_matrix(x.shape[1], sizes[1], scale_factor=scales[1], antialias=antialias).astype(
+    mw = interpolate.bicubic_matrix(x.shape[1], sizes[1], scale_factor=scales[1], antialias=antialias).astype(
         np.float32
     )
     return np.einsum("pw,owc->opc", mw, np.einsum("oh,hwc->owc", mh, x))
@@ -70,21 +70,21 @@ def test_matches_torch_scale_factor(grid, antialias):
 @pytest.mark.parametrize("antialias", [False, True])
 def test_jax_path_equals_matrices(antialias):
     x = np.random.default_rng(7).standard_normal((2, 7, 5, 3)).astype(np.float32)  # a leading batch axis too
-    fn = jax.jit(lambda y: vit.bicubic_resize(y, (11, 3), antialias=antialias))
+    fn = jax.jit(lambda y: interpolate.bicubic_resize(y, (11, 3), antialias=antialias))
     got = np.asarray(fn(jnp.asarray(x)))
     assert got.shape == (2, 11, 3, 3)
     for b in range(2):
         np.testing.assert_allclose(got[b], _ours(x[b], (11, 3), antialias=antialias), atol=1e-6)
         np.testing.assert_allclose(got[b], _torch(x[b], antialias, size=(11, 3)), atol=ATOL)
-    half = np.asarray(vit.bicubic_resize(jnp.asarray(x, jnp.bfloat16), (11, 3), antialias=antialias))
+    half = np.asarray(interpolate.bicubic_resize(jnp.asarray(x, jnp.bfloat16), (11, 3), antialias=antialias))
     assert half.dtype == jnp.bfloat16
 
 
 def test_scale_factor_differs_from_size():
     """Same output length, different sampling step: torch (and we) give different values."""
     x = np.random.default_rng(0).standard_normal((16, 16, 2)).astype(np.float32)
-    by_scale = np.asarray(vit.bicubic_resize(jnp.asarray(x), scale_factor=(37.1 / 16, 37.1 / 16)))
-    by_size = np.asarray(vit.bicubic_resize(jnp.asarray(x), (37, 37)))
+    by_scale = np.asarray(interpolate.bicubic_resize(jnp.asarray(x), scale_factor=(37.1 / 16, 37.1 / 16)))
+    by_size = np.asarray(interpolate.bicubic_resize(jnp.asarray(x), (37, 37)))
     assert by_scale.shape == by_size.shape == (37, 37, 2)
     assert np.abs(by_scale - by_size).max() > 1e-2
     np.testing.assert_allclose(by_scale, _torch(x, False, scale_factor=(37.1 / 16, 37.1 / 16)), atol=ATOL)
@@ -97,7 +97,7 @@ def test_jax_image_resize_is_a_different_function(grid, size):
     x = np.random.default_rng(3).standard_normal((*grid, 4)).astype(np.float32)
     ref = _torch(x, False, size=size)
     theirs = np.asarray(jax.image.resize(jnp.asarray(x), (*size, 4), method="bicubic"))
-    ours = np.asarray(vit.bicubic_resize(jnp.asarray(x), size))
+    ours = np.asarray(interpolate.bicubic_resize(jnp.asarray(x), size))
     assert np.abs(theirs - ref).max() > 1e-2
     np.testing.assert_allclose(ours, ref, atol=ATOL)
 
@@ -105,7 +105,7 @@ def test_jax_image_resize_is_a_different_function(grid, size):
 def test_identity_and_partition_of_unity():
     for n, m in [(5, 5), (4, 11), (13, 3)]:
         for aa in (False, True):
-            w = vit.bicubic_matrix(n, m, antialias=aa)
+            w = interpolate.bicubic_matrix(n, m, antialias=aa)
             assert w.shape == (m, n)
             np.testing.assert_allclose(w.sum(1), 1.0, atol=1e-12)
             if n == m:
@@ -114,19 +114,19 @@ def test_identity_and_partition_of_unity():
 
 def test_interpolate_grid_native_is_identity_and_shapes():
     pos = jnp.arange(16 * 3, dtype=jnp.float32).reshape(16, 3)
-    assert vit.interpolate_grid(pos, (4, 4)) is pos
-    assert vit.interpolate_grid(pos, (2, 6)).shape == (12, 3)
+    assert interpolate.interpolate_grid(pos, (4, 4)) is pos
+    assert interpolate.interpolate_grid(pos, (2, 6)).shape == (12, 3)
     with pytest.raises(ValueError, match="pos"):
-        vit.interpolate_grid(jnp.zeros((15, 3)), (4, 4))
+        interpolate.interpolate_grid(jnp.zeros((15, 3)), (4, 4))
 
 
 def test_bad_arguments():
     x = jnp.zeros((4, 4, 1))
     with pytest.raises(ValueError, match="size/scale_factor"):
-        vit.bicubic_resize(x)
+        interpolate.bicubic_resize(x)
     with pytest.raises(ValueError, match="size/scale_factor"):
-        vit.bicubic_resize(x, (2, 2), scale_factor=(0.5, 0.5))
+        interpolate.bicubic_resize(x, (2, 2), scale_factor=(0.5, 0.5))
     with pytest.raises(ValueError, match="scale_factor"):
-        vit.bicubic_resize(x, scale_factor=(0.1, 1.0))
+        interpolate.bicubic_resize(x, scale_factor=(0.1, 1.0))
     with pytest.raises(ValueError, match="x"):
-        vit.bicubic_resize(jnp.zeros((4, 4)), (2, 2))
+        interpolate.bicubic_resize(jnp.zeros((4, 4)), (2, 2))

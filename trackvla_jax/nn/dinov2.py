@@ -26,6 +26,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from trackvla_jax.nn import vit
+from trackvla_jax.nn.interpolate import interpolate_grid
 from trackvla_jax.nn.loading import Rule, SafetensorsFolder, load_into, read_config, transpose
 
 __all__ = ["CONFIGS", "Dinov2", "Dinov2Config", "count_params", "from_pretrained"]
@@ -189,7 +190,7 @@ class Dinov2(nnx.Module):
                 )
             x = jnp.where(masked[..., None], self.mask_token[...].astype(x.dtype), x)
         pos = self.pos_embed[...]
-        patch_pos = vit.interpolate_grid(pos[1:], grid, antialias=cfg.interpolate_antialias)
+        patch_pos = interpolate_grid(pos[1:], grid, antialias=cfg.interpolate_antialias)
         cls = jnp.broadcast_to(self.cls_token[...] + pos[:1], (b, 1, d))
         parts = [cls.astype(x.dtype)]
         if self.registers is not None:

@@ -25,6 +25,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from trackvla_jax.nn import vit
+from trackvla_jax.nn.interpolate import interpolate_grid
 from trackvla_jax.nn.loading import Rule, SafetensorsFolder, load_into, read_config, transpose
 
 __all__ = ["CONFIGS", "SiglipOutput", "SiglipVision", "SiglipVisionConfig", "count_params", "from_pretrained"]
@@ -158,7 +159,7 @@ class SiglipVision(nnx.Module):
         """Patch tokens plus position embeddings, ``[B, P, D]``."""
         vit.check_images(images, self.cfg.num_channels, self.cfg.patch_size, self.cfg.image_size)
         x, grid = self.patch(images)
-        return x + vit.interpolate_grid(self.pos_embed[...], grid).astype(x.dtype)
+        return x + interpolate_grid(self.pos_embed[...], grid).astype(x.dtype)
 
     def __call__(self, images: jax.Array) -> jax.Array:
         x = vit.run_stacked(self.layers, self.embed(images), remat=self.remat)
