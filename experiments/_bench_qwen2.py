@@ -32,7 +32,8 @@ if __package__ in (None, ""):  # run as a script from anywhere: make the package
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from trackvla_jax import flops
-from trackvla_jax.nn.qwen2 import Qwen2, count_params, init_cache
+from trackvla_jax.nn.kv_cache import init_cache
+from trackvla_jax.nn.qwen2 import Qwen2, count_params
 from trackvla_jax.nn.qwen2_config import QWEN2_7B, Qwen2Config
 
 TINY = Qwen2Config(

@@ -51,7 +51,7 @@ def check_decode_equals_forward() -> float:
     ids = jax.random.randint(jax.random.key(2), (2, 24), 0, model.config.vocab_size)
     with jax.default_matmul_precision("highest"):
         full = model(ids)
-        cache = qwen2.init_cache(model.config, 2, 32)
+        cache = model.init_cache(2, 32)
         h, cache = model.forward_embeds(model.embed(ids[:, :16]), cache=cache)
         outs = [model.logits(h)]
         for t in range(16, 24):

@@ -24,7 +24,8 @@ from trackvla_jax.configs import ModelConfig
 from trackvla_jax.nn import fp8
 from trackvla_jax.nn.dinov2 import Dinov2
 from trackvla_jax.nn.heads import ActionHead, Projector, init_reasoning_rows
-from trackvla_jax.nn.qwen2 import KVCache, Qwen2
+from trackvla_jax.nn.kv_cache import KVCache
+from trackvla_jax.nn.qwen2 import Qwen2
 from trackvla_jax.nn.siglip import SiglipVision
 from trackvla_jax.polar_cot import decode
 from trackvla_jax.pooling import grid_pool, tokens_to_grid

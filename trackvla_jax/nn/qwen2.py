@@ -21,11 +21,9 @@ position. A left-padded prompt therefore gets the same positions as the unpadded
 HF ``generate`` does. Padded positions still produce finite outputs of no meaning; they never reach
 real positions.
 
-KV cache. `KVCache` holds keys and values of every layer in ``max_len`` slots, the validity of each
-slot (so the pads of a prefill stay masked while decoding) and the per-row next position. A call with
-T tokens writes slots [length, length + T) with ``dynamic_update_slice`` and attends over all slots,
-masked by validity and slot order. Shapes are static under ``jit``; see `Qwen2.forward_embeds` for
-what happens when the cache is full.
+KV cache (`nn.kv_cache`). A call with T tokens writes slots [length, length + T) of the cache with
+``dynamic_update_slice`` and attends over all slots, masked by validity and slot order. Shapes are static
+under ``jit``; see `Qwen2.forward_embeds` for what happens when the cache is full.
 """
 
 from __future__ import annotations
@@ -39,11 +37,12 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx, struct
+from flax import nnx
 
 from trackvla_jax._checks import check_axis, check_positive_int, check_rank, is_concrete
 from trackvla_jax.nn import fp8
 from trackvla_jax.nn.decoder import rms_norm, rope_tables, run_layers
+from trackvla_jax.nn.kv_cache import KVCache, check_cache, init_cache
 from trackvla_jax.nn.loading import (
     Rule,
     SafetensorsFolder,
@@ -56,62 +55,15 @@ from trackvla_jax.nn.qwen2_config import Qwen2Config
 
 __all__ = [
     "DecoderStack",
-    "KVCache",
     "Qwen2",
     "count_params",
     "from_pretrained",
     "hf_rules",
     "hf_state_dict",
-    "init_cache",
     "save_pretrained",
 ]
 
 _INIT_STD = 0.02  # std of freshly initialised kernels and embeddings (HF's initializer_range)
-
-
-# --------------------------------------------------------------------------------------------------
-# KV cache
-
-
-@struct.dataclass
-class KVCache:
-    """Keys and values of every layer for incremental decoding (a pytree; all shapes static).
-
-    Attributes:
-      k, v: [L, B, max_len, Kv, hd] keys (after RoPE) and values, slot-major.
-      valid: bool [B, max_len], True where a slot holds a real (unpadded) token.
-      length: int32 [], number of slots written so far (the same for every row).
-      next_pos: int32 [B], default RoPE position of each row's next real token.
-    """
-
-    k: jax.Array
-    v: jax.Array
-    valid: jax.Array
-    length: jax.Array
-    next_pos: jax.Array
-
-    @property
-    def batch(self) -> int:
-        return self.k.shape[1]
-
-    @property
-    def max_len(self) -> int:
-        return self.k.shape[2]
-
-
-def init_cache(config: Qwen2Config, batch: int, max_len: int, dtype=None) -> KVCache:
-    """An empty cache for ``batch`` rows of up to ``max_len`` tokens (``dtype``: default compute dtype)."""
-    check_positive_int("batch", batch)
-    check_positive_int("max_len", max_len)
-    shape = (config.num_hidden_layers, batch, max_len, config.num_key_value_heads, config.head_dim)
-    dtype = config.dtype if dtype is None else dtype
-    return KVCache(
-        k=jnp.zeros(shape, dtype),
-        v=jnp.zeros(shape, dtype),
-        valid=jnp.zeros((batch, max_len), bool),
-        length=jnp.zeros((), jnp.int32),
-        next_pos=jnp.zeros((batch,), jnp.int32),
-    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -190,21 +142,6 @@ def _token_mask(attention_mask, batch: int, length: int) -> jax.Array:
             f"got {np.shape(attention_mask)}"
         )
     return jnp.asarray(attention_mask) != 0
-
-
-def _check_cache(cache: KVCache, config: Qwen2Config, batch: int, length: int) -> None:
-    want = (config.num_hidden_layers, batch, config.num_key_value_heads, config.head_dim)
-    got = tuple(cache.k.shape[i] for i in (0, 1, 3, 4)) if cache.k.ndim == 5 else None
-    if got != want:
-        raise ValueError(
-            f"cache: expected k/v [L, B, max_len, Kv, hd] with (L, B, Kv, hd) = {want}, got {cache.k.shape}"
-        )
-    if length > cache.max_len:
-        raise ValueError(f"cache: {length} tokens do not fit a cache of max_len {cache.max_len}")
-    if is_concrete(cache.length) and int(cache.length) + length > cache.max_len:
-        raise ValueError(
-            f"cache: holds {int(cache.length)} of {cache.max_len} slots, no room for {length} more tokens"
-        )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -295,7 +232,7 @@ class Qwen2(nnx.Module):
         b, t, _ = inputs_embeds.shape
         mask = _token_mask(attention_mask, b, t)
         if cache is not None:
-            _check_cache(cache, cfg, b, t)
+            check_cache(cache, cfg, b, t)
         offset = jnp.zeros((b,), jnp.int32) if cache is None else cache.next_pos
         if positions is None:
             positions = jnp.maximum(offset[:, None] + jnp.cumsum(mask, axis=1, dtype=jnp.int32) - 1, 0)
