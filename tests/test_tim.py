@@ -8,6 +8,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from trackvla_jax import tim
+from trackvla_jax.polar_cot import PolarCoTConfig, decode, encode
 
 
 def reference_tim(candidates, confidences):
@@ -391,3 +392,65 @@ def test_step_reads_the_tokens_sector_and_respects_live():
     frozen = tim.step(state, fine, token, 0.8, polar, yaws, 1.2, offset, live=False)
     for a, b in zip(jax.tree.leaves(frozen), jax.tree.leaves(state), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
+def _window(batch: int, seed: int, k: int = 3, c: int = 16):
+    """Fine features [B, k, 1 view, 8, 8, c] of a window, and the config pieces `teacher_forced` takes."""
+    rng = np.random.default_rng(seed)
+    fine = jnp.asarray(rng.normal(size=(batch, k, 1, 8, 8, c)).astype(np.float32))
+    return fine, PolarCoTConfig(), 16
+
+
+def test_teacher_forced_is_step_frame_by_frame():
+    """Training-time TIM (teacher-forced over the window) is `tim.update` applied as the policy step does."""
+    fine, polar, n = _window(1, 3)
+    labels = np.array([[polar.invalid_id, 400, 1000]], np.int32)
+    hfov = np.full((1,), math.pi / 2, np.float32)
+    got = tim.teacher_forced(fine, labels, np.ones((1, 3), bool), polar, n, hfov)
+    state = tim.init(n, fine.shape[-1])
+    for j in range(3):
+        angle, _, valid = decode(polar, labels[0, j])
+        state = tim.update(state, tim.candidate(fine[0, j], angle, n), float(valid))
+    np.testing.assert_allclose(got.memory[0], state.memory, atol=1e-6)
+    assert int(got.count[0]) == 3 and bool(got.initialized[0])
+    # a slot before the episode start is skipped, not counted as a zero confidence
+    got2 = tim.teacher_forced(fine, labels, np.array([[False, True, True]]), polar, n, hfov)
+    assert int(got2.count[0]) == 2
+
+
+def test_teacher_forced_places_strips_by_each_samples_rig():
+    """With a recorded camera rig, each sample's hfov and offset place its TIM strips (`tim.candidate`)."""
+    fine, polar, n = _window(2, 4)
+    mask = np.ones((2, 3), bool)
+    # bearings well off the axis, where a 75 deg and a 105 deg camera put the target in different columns
+    labels = np.array([[int(encode(polar, math.radians(d), 2.0)) for d in (30.0, -35.0, 20.0)]] * 2, np.int32)
+    hfov = np.radians([75.0, 105.0]).astype(np.float32)
+
+    def by_hand(offset):
+        out = []
+        for i in range(2):
+            state = tim.init(n, fine.shape[-1])
+            for j in range(3):
+                angle, dist, _ = decode(polar, labels[i, j])
+                seen = angle if offset is None else tim.camera_bearing(angle, dist, offset[i])
+                state = tim.update(state, tim.candidate(fine[i, j], seen, n, None, hfov[i]), 1.0)
+            out.append(state.memory)
+        return np.stack(out)
+
+    got = tim.teacher_forced(fine, labels, mask, polar, n, hfov)
+    np.testing.assert_allclose(got.memory, by_hand(None), atol=1e-6)
+    nominal = tim.teacher_forced(fine, labels, mask, polar, n, np.full(2, math.pi / 2, np.float32))
+    assert float(jnp.max(jnp.abs(nominal.memory - got.memory))) > 1e-3  # the rig changes the strips
+    # a camera displaced from the robot centre sees the labelled sector at `tim.camera_bearing`
+    offset = np.float32([[0.3, 0.0], [0.0, -0.3]])
+    shifted = tim.teacher_forced(fine, labels, mask, polar, n, hfov, offset)
+    np.testing.assert_allclose(shifted.memory, by_hand(offset), atol=1e-6)
+    assert float(jnp.max(jnp.abs(shifted.memory - got.memory))) > 1e-3
+    zero = tim.teacher_forced(fine, labels, mask, polar, n, hfov, 0 * offset)
+    np.testing.assert_allclose(zero.memory, got.memory)
+    with pytest.raises(ValueError, match="hfov"):
+        tim.teacher_forced(fine, labels, mask, polar, n, hfov[:1])
+    with pytest.raises(ValueError, match="offset"):
+        tim.teacher_forced(fine, labels, mask, polar, n, hfov, offset[:, :1])
+    with pytest.raises(ValueError, match="labels"):
+        tim.teacher_forced(fine, labels[:, :2], mask, polar, n, hfov)

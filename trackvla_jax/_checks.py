@@ -31,6 +31,13 @@ def check_rank(name: str, x, rank: int | Sequence[int], what: str) -> None:
         raise ValueError(f"{name}: expected rank {want} ({what}), got shape {shape_of(x)}")
 
 
+def check_shape(name: str, x, shape: tuple[int, ...], what: str) -> None:
+    """Raise unless ``x`` is given and has exactly ``shape`` (None counts as missing)."""
+    if x is None or shape_of(x) != tuple(shape):
+        got = None if x is None else shape_of(x)
+        raise ValueError(f"{name}: expected shape {tuple(shape)} ({what}), got {got}")
+
+
 def check_min_rank(name: str, x, rank: int, what: str) -> None:
     if np.ndim(x) < rank:
         raise ValueError(f"{name}: expected at least rank {rank} ({what}), got shape {shape_of(x)}")

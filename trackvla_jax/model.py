@@ -19,7 +19,7 @@ import numpy as np
 from flax import nnx
 
 from trackvla_jax import tim
-from trackvla_jax._checks import check_rank, is_concrete
+from trackvla_jax._checks import check_rank, check_shape, is_concrete
 from trackvla_jax.configs import ModelConfig
 from trackvla_jax.nn import fp8
 from trackvla_jax.nn.dinov2 import Dinov2
@@ -27,7 +27,6 @@ from trackvla_jax.nn.heads import ActionHead, Projector, init_reasoning_rows
 from trackvla_jax.nn.kv_cache import KVCache
 from trackvla_jax.nn.qwen2 import Qwen2
 from trackvla_jax.nn.siglip import SiglipVision
-from trackvla_jax.polar_cot import decode
 from trackvla_jax.pooling import grid_pool, tokens_to_grid
 from trackvla_jax.tokenizer import PAD_ID, UNK_ID
 
@@ -150,21 +149,21 @@ class TrackVLA(nnx.Module):
         b = fine.shape[0]
         n, k, c, f = cfg.num_views, cfg.history, cfg.coarse_grid, cfg.fine_grid
         c_dim = cfg.feature_dim
-        _expect("fine", fine, (b, n, f, f, c_dim), "[B, N, 8, 8, C]")
-        _expect("view_mask", view_mask, (b, n), "bool [B, N]")
-        _expect("instruction", instruction, (b, cfg.instruction_len), "int [B, L]")
+        check_shape("fine", fine, (b, n, f, f, c_dim), "[B, N, 8, 8, C]")
+        check_shape("view_mask", view_mask, (b, n), "bool [B, N]")
+        check_shape("instruction", instruction, (b, cfg.instruction_len), "int [B, L]")
         instruction = _text_ids(instruction, cfg.llm.vocab_size)
         views = self.view_embed[...]
         ages = self.age_embed[...]
         parts, masks = [], []
         if cfg.use_tim:
-            _expect("tim_memory", tim_memory, (b, cfg.tim_tokens, c_dim), "[B, n_tim, C]")
-            _expect("tim_valid", tim_valid, (b,), "bool [B]")
+            check_shape("tim_memory", tim_memory, (b, cfg.tim_tokens, c_dim), "[B, n_tim, C]")
+            check_shape("tim_valid", tim_valid, (b,), "bool [B]")
             parts.append(self._project(tim_memory) + self.tim_embed[...])
             masks.append(jnp.broadcast_to(jnp.asarray(tim_valid, bool)[:, None], (b, cfg.tim_tokens)))
         if k:
-            _expect("history", history, (b, k, n, c, c, c_dim), "[B, k, N, c, c, C]")
-            _expect("history_mask", history_mask, (b, k), "bool [B, k]")
+            check_shape("history", history, (b, k, n, c, c, c_dim), "[B, k, N, c, c, C]")
+            check_shape("history_mask", history_mask, (b, k), "bool [B, k]")
             e = (
                 self._project(history)
                 + views[None, None, :, None, None]
@@ -215,9 +214,9 @@ class TrackVLA(nnx.Module):
             return None, self.action_head(h[:, -1])
         b, s = mask.shape
         token = jnp.asarray(token, jnp.int32)
-        _expect("token", token, (b,), "int [B] reasoning token ids")
+        check_shape("token", token, (b,), "int [B] reasoning token ids")
         if own_token is not None:
-            _expect("own_token", own_token, (b,), "bool [B]")
+            check_shape("own_token", own_token, (b,), "bool [B]")
             logits, cache = self.prefill(embeds, mask, self.llm.init_cache(b, s + 2))
             own = jax.lax.stop_gradient(jnp.argmax(logits, axis=-1)).astype(jnp.int32)
             return logits, self.act(cache, jnp.where(own_token, own, token))
@@ -246,55 +245,6 @@ class TrackVLA(nnx.Module):
     def init_cache(self, batch: int) -> KVCache:
         return self.llm.init_cache(batch, self.cfg.tokens_per_step)
 
-    # ---- teacher-forced TIM over a training window
-
-    def window_tim(
-        self,
-        fine: jax.Array,
-        labels: jax.Array,
-        frame_mask: jax.Array,
-        hfov: jax.Array | None = None,
-        offset: jax.Array | None = None,
-    ) -> tim.TIMState:
-        """TIM after the frames of a window, with their label tokens as the reasoning (teacher forcing).
-
-        Args:
-          fine: [B, k, N, 8, 8, C] fine features of the history frames, oldest first.
-          labels: int [B, k] their Polar-CoT labels; frame_mask: bool [B, k] (False = before the episode).
-          hfov: float [B] each sample's camera field of view in radians (an episode's rig is fixed, so one
-            value per window), e.g. from a dataset recorded with camera jitter; None = ``cfg.hfov``.
-          offset: float [B, 2] each sample's camera centre in the robot frame, (forward, left) metres; the
-            label's sector (relative to the robot centre) is then seen at `tim.camera_bearing`; None = 0.
-        Returns:
-          batched `tim.TIMState` ([B, n_tim, C] memory): `tim.step` frame by frame, the step
-          `policy.policy_step` takes at inference, with the label as the token and confidence 1 for a valid
-          label, 0 for ``<invalid>`` (the confidence of a one-hot label; Eq. 5).
-          Slots before the episode start are skipped, not folded in as zeros.
-        """
-        cfg = self.cfg
-        b = np.shape(labels)[0]
-        yaws = tim.default_view_yaws(cfg.num_views)
-        valid = decode(cfg.polar, labels)[2]
-        conf = (valid & frame_mask).astype(jnp.float32)
-        if hfov is None:
-            hfov = jnp.full((b,), cfg.hfov, jnp.float32)
-        else:
-            _expect("hfov", hfov, (b,), "float [B] radians, one field of view per sample")
-            hfov = jnp.asarray(hfov, jnp.float32)
-        if offset is not None:
-            _expect("offset", offset, (b, 2), "float [B, 2] (forward, left) metres, one per sample")
-            offset = jnp.asarray(offset, jnp.float32)
-
-        def one(fine_w, label_w, conf_w, live_w, hfov_w, offset_w):
-            def body(state, xs):
-                f, r, c_, live = xs
-                return tim.step(state, f, r, c_, cfg.polar, yaws, hfov_w, offset_w, live), None
-
-            state0 = tim.init(cfg.tim_tokens, cfg.feature_dim)
-            return jax.lax.scan(body, state0, (fine_w, label_w, conf_w, live_w))[0]
-
-        return jax.vmap(one)(fine, labels, conf, jnp.asarray(frame_mask, bool), hfov, offset)
-
     def forward_tracking(
         self,
         frames: jax.Array,
@@ -313,17 +263,17 @@ class TrackVLA(nnx.Module):
           frame_mask: bool [B, k + 1]; view_mask: bool [B, N]; labels: int [B, k + 1] Polar-CoT labels of the
             same frames (history labels drive the TIM, the last one is teacher-forced);
           instruction: int [B, L]; hfov: float [B] and offset: float [B, 2], each sample's camera rig for
-            placing the TIM candidates (see `window_tim`); None = ``cfg.hfov`` and no offset;
+            placing the TIM candidates (see `tim.teacher_forced`); None = ``cfg.hfov`` and no offset;
           own_token: bool [B] or None, see `forward`.
         """
         cfg = self.cfg
         k = cfg.history
         check_rank("frames", frames, 6, "uint8 [B, k + 1, N, H, W, 3]")
         b = frames.shape[0]
-        _expect("frames", frames, (b, k + 1, cfg.num_views, cfg.image_size, cfg.image_size, 3),
+        check_shape("frames", frames, (b, k + 1, cfg.num_views, cfg.image_size, cfg.image_size, 3),
                 "uint8 [B, k + 1, N, H, W, 3]")  # fmt: skip
-        _expect("labels", labels, (b, k + 1), "int [B, k + 1]")
-        _expect("frame_mask", frame_mask, (b, k + 1), "bool [B, k + 1]")
+        check_shape("labels", labels, (b, k + 1), "int [B, k + 1]")
+        check_shape("frame_mask", frame_mask, (b, k + 1), "bool [B, k + 1]")
         if cfg.history_grad or k == 0:
             fine, coarse = self.encode(frames)
         else:  # two tower calls, so that no backward pass runs over the history frames
@@ -333,7 +283,10 @@ class TrackVLA(nnx.Module):
         frame_mask = jnp.asarray(frame_mask, bool)
         memory = valid = None
         if cfg.use_tim:
-            state = self.window_tim(fine[:, :k], labels[:, :k], frame_mask[:, :k], hfov, offset)
+            hfov = jnp.full((b,), cfg.hfov, jnp.float32) if hfov is None else hfov
+            state = tim.teacher_forced(
+                fine[:, :k], labels[:, :k], frame_mask[:, :k], cfg.polar, cfg.tim_tokens, hfov, offset
+            )
             memory, valid = state.memory, state.initialized
         embeds, mask = self.prefix(
             memory, valid, coarse[:, :k], frame_mask[:, :k], fine[:, k], view_mask, instruction
@@ -351,7 +304,7 @@ class TrackVLA(nnx.Module):
         cfg = self.cfg
         check_rank("frames", frames, 5, "uint8 [B, N, H, W, 3]")
         b, n = frames.shape[:2]
-        _expect("view_mask", view_mask, (b, cfg.num_views), "bool [B, N]")
+        check_shape("view_mask", view_mask, (b, cfg.num_views), "bool [B, N]")
         fine, _ = self.encode(frames)
         f = cfg.fine_grid
         vis = self._project(fine) + self.view_embed[...][None, :, None, None] + self.age_embed[...][0]
@@ -376,12 +329,6 @@ def _text_ids(ids, vocab_size: int) -> jax.Array:
             )
     ids = jnp.asarray(ids, jnp.int32)
     return jnp.where((ids >= 0) & (ids < vocab_size), ids, UNK_ID)
-
-
-def _expect(name: str, x, shape: tuple[int, ...], what: str) -> None:
-    if x is None or tuple(np.shape(x)) != tuple(shape):
-        got = None if x is None else tuple(np.shape(x))
-        raise ValueError(f"{name}: expected shape {tuple(shape)} ({what}), got {got}")
 
 
 # ---- functional boundary: graphdef + params

@@ -22,7 +22,14 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from trackvla_jax._checks import check_axis, check_finite, check_positive_int, check_rank, is_concrete
+from trackvla_jax._checks import (
+    check_axis,
+    check_finite,
+    check_positive_int,
+    check_rank,
+    check_shape,
+    is_concrete,
+)
 from trackvla_jax.polar_cot import PolarCoTConfig, decode, wrap_angle
 
 __all__ = [
@@ -35,6 +42,7 @@ __all__ = [
     "init",
     "mean_confidence",
     "step",
+    "teacher_forced",
     "update",
 ]
 
@@ -287,3 +295,49 @@ def step(
         angle = camera_bearing(angle, dist, offset)
     new = update(state, candidate(fine, angle, state.memory.shape[0], view_yaws, hfov), confidence)
     return jax.tree.map(lambda n, o: jnp.where(live, n, o), new, state)
+
+
+def teacher_forced(
+    fine: jax.Array,
+    labels: jax.Array,
+    frame_mask: jax.Array,
+    polar: PolarCoTConfig,
+    n_tokens: int,
+    hfov: jax.Array,
+    offset: jax.Array | None = None,
+) -> TIMState:
+    """TIM after the frames of a training window, with their labels as the reasoning (teacher forcing).
+
+    Args:
+      fine: [B, k, N, 8, 8, C] fine features of the window's frames, oldest first.
+      labels: int [B, k] their Polar-CoT labels; frame_mask: bool [B, k] (False = before the episode).
+      polar: the token discretisation; n_tokens: the memory's size (`SUPPORTED_TOKENS`).
+      hfov: float [B] each sample's camera field of view in radians (an episode's rig is fixed, so one
+        value per window); the N views face `default_view_yaws`.
+      offset: float [B, 2] each sample's camera centre in the robot frame, (forward, left) metres, or None.
+    Returns:
+      batched `TIMState` ([B, n_tokens, C] memory): `step` frame by frame, the step inference takes, with
+      the label as the token and confidence 1 for a valid label, 0 for ``<invalid>`` (the confidence of a
+      one-hot label; Eq. 5). Slots before the episode start are skipped, not folded in as zeros.
+    """
+    check_rank("fine", fine, 6, "[B, k, N, 8, 8, C]")
+    b, k, n_views = np.shape(fine)[:3]
+    check_shape("labels", labels, (b, k), "int [B, k]")
+    check_shape("frame_mask", frame_mask, (b, k), "bool [B, k]")
+    check_shape("hfov", hfov, (b,), "float [B] radians, one field of view per sample")
+    if offset is not None:
+        check_shape("offset", offset, (b, 2), "float [B, 2] (forward, left) metres, one per sample")
+    yaws = default_view_yaws(n_views)
+    live = jnp.asarray(frame_mask, bool)
+    conf = (decode(polar, labels)[2] & live).astype(jnp.float32)
+    offset = None if offset is None else jnp.asarray(offset, jnp.float32)
+
+    def one(fine_w, label_w, conf_w, live_w, hfov_w, offset_w):
+        def body(state, xs):
+            f, r, c, alive = xs
+            return step(state, f, r, c, polar, yaws, hfov_w, offset_w, alive), None
+
+        state0 = init(n_tokens, np.shape(fine)[-1])
+        return jax.lax.scan(body, state0, (fine_w, label_w, conf_w, live_w))[0]
+
+    return jax.vmap(one)(fine, labels, conf, live, jnp.asarray(hfov, jnp.float32), offset)
