@@ -106,6 +106,7 @@ def test_every_flag_has_help():
     for name, sub in subs.choices.items():
         for action in sub._actions:
             assert action.help, f"{name} {action.option_strings} has no help text"
+    assert set(subs.choices) == set(cli.COMMANDS)  # every command the parser declares has its handler
 
 
 def test_a_bad_flag_in_a_fresh_process_prints_no_traceback_and_no_import_noise():
