@@ -5,7 +5,8 @@ A target that reaches its last goal waits there, then stands. An EVT-Bench episo
 that never shows; a Gym-UnrealCV episode runs 500 steps whatever the route. For each zero-shot task this
 draws ``--episodes`` episodes from `common.DEV_KEY` (scene and task keys as `Env.reset` splits them) under
 both goal settings and reports the share whose target is still walking or waiting at step 500 (its
-reference length, `sim.humans.reference_steps`, reaches 500) and the share of all steps it stands.
+reference length, `sim.humans.reference_steps`, reaches 500) and the share of all steps it stands; in the
+Distractor task also the share of the steps its crosser stands at the end of its own route.
 
     python experiments/route_coverage.py --episodes 512   # -> results/route_coverage.md / _<card>.json
 """
@@ -27,22 +28,33 @@ if __package__ in (None, ""):
 
 import common
 
+from trackvla_jax.sim import humans as hu
 from trackvla_jax.sim import tasks
 from trackvla_jax.sim.apartment import generate_scene
 from trackvla_jax.sim.env import ROUTE_GOALS, ZERO_SHOT_TASKS, zero_shot_config
 
 
-def reference_lengths(task: str, goals: tuple[int, int], episodes: int) -> np.ndarray:
-    """int [episodes]: steps each target walks and waits (capped at 500) with ``goals`` = (min, max)."""
+def coverage(task: str, goals: tuple[int, int], episodes: int) -> tuple[np.ndarray, np.ndarray]:
+    """(int [episodes] steps each target walks and waits, capped at 500; float [episodes] share of the 500
+    steps the crosser, slot 1 of a DT episode, spends at the end of its route) with ``goals`` = (min, max)."""
     cfg = zero_shot_config(task)
     task_cfg = dataclasses.replace(cfg.task, min_goals=goals[0], max_goals=goals[1])
     keys = jax.random.split(jax.random.PRNGKey(common.DEV_KEY + 30), episodes)
+    steps = cfg.eval_protocol.max_steps
 
     def draw(key):
         k_scene, k_task = jax.random.split(key)
-        return tasks.sample_episode(k_task, generate_scene(k_scene, cfg.scene), task_cfg).reference_len
+        ep = tasks.sample_episode(k_task, generate_scene(k_scene, cfg.scene), task_cfg)
 
-    return np.asarray(jax.jit(jax.vmap(draw))(keys))
+        def walk(h, _):  # the people walk on their own (they do not react to the robot)
+            h = hu.step_humans(h, cfg.robot.control_dt)
+            return h, h.s[1] >= h.length[1]
+
+        _, crosser_done = jax.lax.scan(walk, ep.humans, None, length=steps)
+        return ep.reference_len, crosser_done.mean()
+
+    ref, crosser = jax.jit(jax.vmap(draw))(keys)
+    return np.asarray(ref), np.asarray(crosser)
 
 
 def main(argv=None) -> int:
@@ -55,13 +67,15 @@ def main(argv=None) -> int:
     t0, rows = time.perf_counter(), {}
     for task in ZERO_SHOT_TASKS:
         for name, goals in settings.items():
-            ref = reference_lengths(task, goals, args.episodes)
+            ref, crosser = coverage(task, goals, args.episodes)
             rows[f"{task}/{name}"] = {
                 "goals": list(goals),
                 "walks_to_the_end": float(np.mean(ref >= steps)),
                 "standing_steps": float(np.mean(np.maximum(steps - ref, 0)) / steps),
                 "median_reference_len": float(np.median(ref)),
             }
+            if ZERO_SHOT_TASKS[task][0] == "DT":
+                rows[f"{task}/{name}"]["crosser_at_route_end"] = float(np.mean(crosser))
             print(task, name, rows[f"{task}/{name}"], flush=True)
     out = {"card": common.card(), "episodes": args.episodes, "steps": steps, "rows": rows,
            "wall_s": time.perf_counter() - t0}  # fmt: skip
@@ -69,13 +83,16 @@ def main(argv=None) -> int:
     lines = ["# How long the zero-shot target walks (`experiments/route_coverage.py`)", "",
              f"{args.episodes} episodes per row from `DEV_KEY` + 30 ({out['card']}); {steps}-step episodes; "
              "'walks to the end': the target is still on its route (or waiting at its end) at the last step.",
-             "", "| task | routes (goals) | walks to the end % | steps standing % | median route steps |",
-             "|---|---|---|---|---|"]  # fmt: skip
+             "'crosser at its route's end': the share of the steps the Distractor task's crosser (the "
+             "look-alike that walks across the target's route) has finished its own route and stands.",
+             "", "| task | routes (goals) | walks to the end % | steps standing % | median route steps | "
+             "crosser at its route's end % |", "|---|---|---|---|---|---|"]  # fmt: skip
     for key, r in rows.items():
         task, name = key.split("/")
+        crosser = f"{100 * r['crosser_at_route_end']:.1f}" if "crosser_at_route_end" in r else "-"
         lines.append(
             f"| {task} | {name} ({r['goals'][0]}-{r['goals'][1]}) | {100 * r['walks_to_the_end']:.1f} | "
-            f"{100 * r['standing_steps']:.1f} | {r['median_reference_len']:.0f} |"
+            f"{100 * r['standing_steps']:.1f} | {r['median_reference_len']:.0f} | {crosser} |"
         )
     print(common.write_table(args.out, "route_coverage.md", lines))
     return 0

@@ -10,6 +10,7 @@ IBVS), the colour servo, random, stationary; one bank per task from ``common.EVA
 (nothing trains or tunes on it), every row on the same episodes; 95% intervals.
 
     python experiments/zero_shot.py eval --episodes 1024 --trackvla run6=runs/s64r6
+    python experiments/zero_shot.py eval --tasks distractor    # re-measure one task, keep the others' rows
     python experiments/zero_shot.py report        # -> results/zero_shot.md from every zero_shot_*.json
 """
 
@@ -34,7 +35,8 @@ log = logging.getLogger("zero_shot")
 INTRO = (
     "Gym-UnrealCV rules: 500 steps, lost after 50 steps with the target out of the front view; "
     "EL = steps lasted, SR = episodes lasting all 500. Every route has 4 goals (`sim.env.ROUTE_GOALS`), so "
-    "the target keeps walking for the whole episode. Held out of training: the target's outfit "
+    "the target, and the Distractor task's crosser after crossing, keep walking for the whole episode. "
+    "Held out of training: the target's outfit "
     "and height (`sim.holdout`), apartments of 14-17 m (training: 8-14 m) and, in Unseen Objects, "
     "mannequins. One bank per task (`EVAL_KEY` + 10 + task), every row on it; 95% intervals."
 )
@@ -51,8 +53,18 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import ZERO_SHOT_TASKS, make_env, zero_shot_config
 
-    out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
+    out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {},
+           "task_wall_s": {}}  # fmt: skip
     path = Path(args.out) / f"zero_shot_{common.slug(common.card())}.json"
+    if args.tasks and path.exists():  # the other tasks' rows stay as measured
+        old = json.loads(path.read_text())
+        if (old["episodes"], old["image_size"]) != (args.episodes, args.image_size):
+            raise SystemExit(
+                f"--tasks: {path} holds {old['episodes']} episodes at {old['image_size']} px, not "
+                f"{args.episodes} at {args.image_size}; measure every task (leave out --tasks)"
+            )
+        out["rows"] = {k: v for k, v in old["rows"].items() if k.split("/", 1)[0] not in args.tasks}
+        out["task_wall_s"] = {k: v for k, v in old.get("task_wall_s", {}).items() if k not in args.tasks}
     t0 = time.perf_counter()
     pols = []
     for name, cfg, params in common.trained_runs(args.trackvla):
@@ -63,7 +75,10 @@ def evaluate_rows(args) -> dict:
         label = name if cfg.data.appearances == "seen" else f"{name} (saw held-out appearances)"
         pols.append(agent.sim_policy(params, cfg.model, name=label))
     pols = policies.menu(pols + [policies.POLICIES[name]() for name in common.BASELINES])  # one compile
-    for i, task in enumerate(ZERO_SHOT_TASKS):
+    for i, task in enumerate(ZERO_SHOT_TASKS):  # i: the task's bank, whichever tasks are measured
+        if args.tasks and task not in args.tasks:
+            continue
+        t_task = time.perf_counter()
         env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
         worlds = min(args.worlds, args.episodes)
         key = jax.random.PRNGKey(common.EVAL_KEY + 10 + i)
@@ -76,6 +91,7 @@ def evaluate_rows(args) -> dict:
             out["rows"][f"{task}/{name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
             log.info("%-14s %-12s EL %5.1f  SR %5.1f%%  (%.0f s)", task, name, np.mean(recs["length"]),
                      100 * np.mean(recs["success"]), timing["wall_s"])  # fmt: skip
+        out["task_wall_s"][task] = time.perf_counter() - t_task
         out["wall_s"] = time.perf_counter() - t0
         common.write_json(path, out)  # after every task: a run cut short keeps what it measured
     return out
@@ -107,6 +123,8 @@ def report(args) -> str:
 
 def main(argv=None) -> int:
     p = common.table_parser(__doc__, "trained 1-view policies", episodes_help="episodes per task")
+    p.add_argument("--tasks", nargs="+", choices=list(TITLES), default=None,
+                   help="eval: measure these tasks only; the JSON keeps the other tasks' rows")  # fmt: skip
     return common.run_modes(p.parse_args(argv), evaluate_rows, report)
 
 

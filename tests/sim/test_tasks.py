@@ -222,7 +222,7 @@ def test_walking_reaches_the_end_then_waits():
 
 def test_min_goals_lengthen_every_route():
     """Gym-UnrealCV's 500-step episodes draw 4 goals per route (`sim.env.ROUTE_GOALS`): each route then
-    runs through 4 goals, longer than EVT-Bench's 1-3, so the target keeps walking."""
+    runs through 4 goals, longer than EVT-Bench's 1-3, so the target and the crosser keep walking."""
     zero_shot = zero_shot_config("distractor")
     assert (zero_shot.task.min_goals, zero_shot.task.max_goals) == ROUTE_GOALS["unrealcv"]
     lengths = {}
@@ -231,12 +231,13 @@ def test_min_goals_lengthen_every_route():
         scenes, ep = _draw(env_cfg)
         if protocol == "unrealcv":
             check_pinned("zero-shot/distractor", {"scene": scenes, "episode": ep})
-        lengths[protocol] = np.asarray(ep.humans.cum[:, 0, -1])  # the target's route, metres
+        lengths[protocol] = np.asarray(ep.humans.cum[:, :2, -1])  # the target's and the crosser's routes, m
         legs = np.asarray(ep.humans.route).shape[2] - 1
         assert legs == ROUTE_GOALS[protocol][1] * env_cfg.task.points_per_leg
-    # the same keys draw the same first goals, so the 4-goal route extends the 1-3-goal one
+    # the same keys draw the same first goals, so the 4-goal route extends the 1-3-goal one; the crosser
+    # (slot 1) crosses the target's route, then walks on through 3 more goals instead of standing
     assert np.all(lengths["unrealcv"] >= lengths["evt-bench"] - 1e-3), lengths
-    assert np.median(lengths["unrealcv"]) > 1.5 * np.median(lengths["evt-bench"]), lengths
+    assert np.all(np.median(lengths["unrealcv"], 0) > 1.5 * np.median(lengths["evt-bench"], 0)), lengths
 
 
 def test_task_config_errors():

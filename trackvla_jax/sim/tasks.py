@@ -339,14 +339,15 @@ def _other_plan(k, slot, grid: hu.PlanGrid, spawn, avoid, route0, cum0, tailgate
         return o_start, o_goals, o_n, trigger
     length0 = cum0[-1]
     # slot 1: crosser -- waits 2.5 m to the side of a point 35-75% along the target's route and walks
-    # across to the other side once the target is 2 m before that point
+    # across to the other side once the target is 2 m before that point; with routes of min_goals > 1
+    # (Gym-UnrealCV's), it then walks on through the others' goals, so it does not stand for the rest
     frac = jax.random.uniform(k4, (), minval=0.35, maxval=0.75)
     sk = frac * length0
     p = hu.route_position(route0, cum0, sk)
     d = hu.route_position(route0, cum0, sk + 0.5) - p
     nrm = jnp.stack([-d[1], d[0]]) / (jnp.linalg.norm(d) + 1e-6)
     c_start = _nearest_spawn(grid, p + 2.5 * nrm, avoid)
-    c_goals = jnp.broadcast_to(_nearest_spawn(grid, p - 2.5 * nrm), (g, 2))
+    c_goals = jnp.concatenate([_nearest_spawn(grid, p - 2.5 * nrm)[None], o_goals[: g - 1]])
     # slot 2: tailgater -- steps onto the route at 25% of it, ~1 m behind the target (it starts when
     # the target is 0.5 m before that point, 1.5 m away, at the target's own speeds), walks 6 m of it
     s0 = 0.25 * length0
@@ -359,7 +360,7 @@ def _other_plan(k, slot, grid: hu.PlanGrid, spawn, avoid, route0, cum0, tailgate
     return (
         pick(c_start, t_start, o_start),
         pick(c_goals, t_goals, o_goals),
-        pick(1, g, o_n),
+        pick(cfg.min_goals, g, o_n),
         pick(jnp.maximum(sk - 2.0, 0.0), jnp.maximum(s0 - 0.5, 0.0), trigger),
     )
 
