@@ -29,6 +29,7 @@ if __package__ in (None, ""):
 import common
 
 from trackvla_jax.configs import get_config
+from trackvla_jax.train import buffer as buffer_lib
 from trackvla_jax.train import dagger
 
 log = logging.getLogger("train_online")
@@ -58,13 +59,13 @@ def bench(cfg, out_dir: Path) -> dict:
     t0 = time.perf_counter()
     rows, _, _ = jax.block_until_ready(dagger.collect(cfg, state.params, 1))
     t_round = time.perf_counter() - t0  # includes compiling, unless this process already collected
-    buffer = dagger.insert(cfg, dagger.init_buffer(cfg), rows, 0)
+    buffer = buffer_lib.insert(cfg, buffer_lib.init_buffer(cfg), rows, 0)
     m, t = cfg.model, cfg.train
     online = dagger.online_step(cfg)
     key = jax.random.PRNGKey(0)
     fixed = {
         "track": jax.device_put(
-            dagger.sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id)
+            buffer_lib.sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id)
         )
     }
     resident = jax.jit(step_fn(cfg), donate_argnums=0)

@@ -16,7 +16,7 @@ from trackvla_jax.sim import policies
 from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
-from trackvla_jax.train import dagger
+from trackvla_jax.train import buffer, dagger
 from trackvla_jax.train.export import load_export_meta
 from trackvla_jax.train.loop import load_policy_params
 
@@ -50,7 +50,7 @@ def test_collected_round_is_reproduced_from_its_commands(collected):
     assert rows.obs.shape == (2, 12, 1, 64, 64, 3) and actions.shape == (2, 12, 3)
     assert set(episodes) >= {"success", "tracking_rate"}
     again, actions2, _ = dagger.collect(CFG, None, 1, actions=np.asarray(actions))
-    for field in dataclasses.fields(dagger.Buffer):
+    for field in dataclasses.fields(buffer.Buffer):
         a, b = np.asarray(getattr(rows, field.name)), np.asarray(getattr(again, field.name))
         np.testing.assert_array_equal(a, b, err_msg=field.name)  # every frame byte for byte
     np.testing.assert_array_equal(np.asarray(actions), np.asarray(actions2))
@@ -60,7 +60,7 @@ def test_collected_round_is_reproduced_from_its_commands(collected):
 
 def test_insert_fills_the_ring_slot(collected):
     _, (rows, _, _) = collected
-    buf = dagger.insert(CFG, dagger.init_buffer(CFG), rows, 3)  # round 3 -> slot 1 of 2
+    buf = buffer.insert(CFG, buffer.init_buffer(CFG), rows, 3)  # round 3 -> slot 1 of 2
     length = np.asarray(buf.length)
     assert np.all(length[:2] == 0) and np.all(length[2:] == np.asarray(rows.length))
     np.testing.assert_array_equal(np.asarray(buf.obs)[2:], np.asarray(rows.obs))

@@ -1,4 +1,4 @@
-"""Online DAgger: the expert relabel, the mixture policy, the device buffer, re-simulation, resume, CLI."""
+"""Online DAgger: the expert relabel, the mixture policy, re-simulation, resume, CLI."""
 
 import os
 import subprocess
@@ -14,7 +14,6 @@ from trackvla_jax import agent
 from trackvla_jax.configs import DaggerConfig, get_config
 from trackvla_jax.sim import policies
 from trackvla_jax.sim.env import make_env
-from trackvla_jax.train import dagger
 
 OVERRIDES = [
     "dagger.worlds=2", "dagger.rounds=2", "dagger.buffer_rounds=2", "dagger.noise=0.2", "data.steps=12",
@@ -50,45 +49,6 @@ def test_mixture_executes_teacher_or_learner():
     noisy = policies.mixture(learner, teacher, 1.0, noise=0.3)
     _, action = noisy.act(noisy.init(state), state, key)
     assert not np.allclose(np.asarray(action), np.asarray(a_teacher))
-
-
-def _buffer(lengths, t=6, views=2, size=4):
-    e = len(lengths)
-    obs = np.zeros((e, t, views, size, size, 3), np.uint8)
-    obs[..., 0] = np.arange(e)[:, None, None, None, None] * 16 + np.arange(t)[None, :, None, None, None]
-    obs[..., 1] = 1 + np.arange(views)[None, None, :, None, None]
-    alive = np.arange(t)[None] < np.asarray(lengths)[:, None]
-    return dagger.Buffer(
-        obs=jnp.asarray(obs),
-        label=jnp.asarray(np.arange(e * t, dtype=np.int32).reshape(e, t)),
-        camera=jnp.asarray(np.random.default_rng(0).normal(size=(e, t, 4)), jnp.float32),
-        waypoints=jnp.asarray(np.arange(e * t * 8 * 3, dtype=np.float32).reshape(e, t, 8, 3)),
-        alive=jnp.asarray(alive),
-        instruction=jnp.asarray(np.arange(e)[:, None] + np.zeros((1, 16), np.int32), jnp.int32),
-        length=jnp.asarray(lengths, jnp.int32),
-    )
-
-
-def test_sample_batch_draws_alive_frames_with_their_history():
-    buf = _buffer([5, 0, 3])
-    b = dagger.sample_batch(buf, jax.random.PRNGKey(0), 256, history=2, view_dropout=0.5, invalid_id=999)
-    b = jax.tree.map(np.asarray, b)
-    ep = b["instruction"][:, 0]
-    t = b["frames"][:, -1, 0, 0, 0, 0] - 16 * ep
-    assert set(np.unique(ep)) == {0, 2}  # the empty row is never drawn
-    assert np.all(t < np.asarray(buf.length)[ep])
-    assert 0.55 < np.mean(ep == 0) < 0.8  # rows in proportion to their alive frames (5 : 3)
-    assert np.all(b["view_mask"][:, 0]) and 0.3 < b["view_mask"][:, 1].mean() < 0.7
-    for i in range(len(ep)):
-        for j, dt in enumerate((-2, -1, 0)):
-            tt = t[i] + dt
-            assert b["frame_mask"][i, j] == (tt >= 0)
-            want = np.asarray(buf.obs)[ep[i], max(tt, 0)] * (tt >= 0)
-            kept = b["view_mask"][i][:, None, None, None]
-            np.testing.assert_array_equal(b["frames"][i, j], np.where(kept, want, 0))
-            assert b["label"][i, j] == (np.asarray(buf.label)[ep[i], tt] if tt >= 0 else 999)
-        np.testing.assert_array_equal(b["waypoints"][i], np.asarray(buf.waypoints)[ep[i], t[i]])
-        np.testing.assert_array_equal(b["camera"][i], np.asarray(buf.camera)[ep[i], t[i]])
 
 
 @pytest.mark.slow

@@ -7,9 +7,10 @@ Round r (`configs.DaggerConfig`):
      the current parameters) and the privileged expert: one jitted `sim.rollout.rollout`, vmapped over
      worlds. Each step keeps the observation, the Polar-CoT label, the camera rig, the executed command
      and the expert's waypoints from that very state (`sim.rollout.plan_waypoints`, the DAgger relabel);
-  2. put the episodes into the device-resident ring `Buffer` of the newest ``buffer_rounds`` rounds;
+  2. put the episodes into the device-resident ring buffer of the newest ``buffer_rounds`` rounds
+     (`train.buffer`);
   3. run this round's share of ``train.steps`` updates; each draws its batch inside the jitted step
-     (`sample_batch`), so no batch is built on or copied from the host.
+     (`train.buffer.sample_batch`), so no batch is built on or copied from the host.
 
 Files: an episode is fully determined by its reset key (derived from the run's seed, the round and the
 world) and its executed commands, so ``rounds/round-00000.npz`` (commands [W, T, 3], 3.6 KB per
@@ -30,7 +31,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from trackvla_jax import agent
 from trackvla_jax import model as model_lib
@@ -38,40 +38,13 @@ from trackvla_jax.configs import RunConfig
 from trackvla_jax.sim import metrics, policies
 from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
+from trackvla_jax.train.buffer import Buffer, init_buffer, insert, sample_batch
 
-__all__ = [
-    "Buffer",
-    "collect",
-    "fit_online",
-    "init_buffer",
-    "insert",
-    "online_step",
-    "round_keys",
-    "sample_batch",
-]
+__all__ = ["collect", "fit_online", "online_step", "round_keys"]
 
 log = logging.getLogger(__name__)
 ROUND_FILE = "round-{:05d}.npz"
 _GAP_SALT = 1 << 30  # fold_in(act key, this) draws an episode's teacher gap; rollout steps use 0 .. T - 1
-
-
-@struct.dataclass
-class Buffer:
-    """Recorded episodes on the device (E = ``buffer_rounds * worlds`` rows, T = ``data.steps`` frames).
-
-    Frame t of a row is the state the command t was chosen in. obs uint8 [E, T, N, H, W, 3]; label int32
-    [E, T] (Polar-CoT token); camera float32 [E, T, 4] (the rig); waypoints float32 [E, T, M, 3] (the
-    expert's plan from that state); alive bool [E, T] (a prefix); instruction int32 [E, L]; length int32
-    [E] alive frames (0 = an empty row, never sampled).
-    """
-
-    obs: jax.Array
-    label: jax.Array
-    camera: jax.Array
-    waypoints: jax.Array
-    alive: jax.Array
-    instruction: jax.Array
-    length: jax.Array
 
 
 def round_keys(cfg: RunConfig, round_index: int):
@@ -80,21 +53,6 @@ def round_keys(cfg: RunConfig, round_index: int):
 
     base = jax.random.fold_in(jax.random.PRNGKey(cfg.data.seed), round_index)
     return episode_keys(base, np.arange(cfg.dagger.worlds))
-
-
-def init_buffer(cfg: RunConfig) -> Buffer:
-    """An empty buffer for ``cfg`` (zeros; every row's length 0)."""
-    m, d = cfg.model, cfg.data
-    e, t, s = cfg.dagger.buffer_rounds * cfg.dagger.worlds, d.steps, m.image_size
-    return Buffer(
-        obs=jnp.zeros((e, t, m.num_views, s, s, 3), jnp.uint8),
-        label=jnp.zeros((e, t), jnp.int32),
-        camera=jnp.zeros((e, t, 4), jnp.float32),
-        waypoints=jnp.zeros((e, t, m.num_waypoints, 3), jnp.float32),
-        alive=jnp.zeros((e, t), bool),
-        instruction=jnp.zeros((e, m.instruction_len), jnp.int32),
-        length=jnp.zeros((e,), jnp.int32),
-    )
 
 
 def _learner(params, cfg: RunConfig, actions, replay) -> policies.Policy:
@@ -183,51 +141,6 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None):
     # committed to one device, as a run's are: collecting and replaying share one compiled program
     params = jax.device_put(params, jax.local_devices()[0])
     return _collector(cfg)(params, reset_keys, act_keys, beta, noise, actions, jnp.asarray(replay))
-
-
-@functools.partial(jax.jit, donate_argnums=0, static_argnums=2)
-def _insert(buffer: Buffer, rows: Buffer, worlds: int, slot):
-    start = slot * worlds
-    return jax.tree.map(
-        lambda b, r: jax.lax.dynamic_update_slice_in_dim(b, r.astype(b.dtype), start, axis=0), buffer, rows
-    )
-
-
-def insert(cfg: RunConfig, buffer: Buffer, rows: Buffer, round_index: int) -> Buffer:
-    """``buffer`` with round ``round_index``'s rows in its ring slot (the buffer is donated)."""
-    slot = jnp.int32(round_index % cfg.dagger.buffer_rounds)
-    return _insert(buffer, rows, cfg.dagger.worlds, slot)
-
-
-def sample_batch(buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int) -> dict:
-    """A tracking batch drawn on the device (the layout of `train.data.Dataset.tracking_batch`).
-
-    Episodes are drawn in proportion to their alive frames and the frame uniformly among them (so every
-    alive frame is equally likely); frames before the episode start are masked and zero, dropped views
-    (view 0 always kept) zero. Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask, view_mask, label,
-    instruction, waypoints [B, M, 3] and camera [B, 4].
-    """
-    k_ep, k_t, k_view = jax.random.split(key, 3)
-    length = buffer.length.astype(jnp.float32)
-    ep = jax.random.categorical(k_ep, jnp.log(length), shape=(batch,))
-    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length[ep]).astype(jnp.int32)
-    t = jnp.clip(t, 0, buffer.length[ep] - 1)
-    tt = t[:, None] + jnp.arange(-history, 1)[None]
-    frame_mask = tt >= 0
-    tc = jnp.maximum(tt, 0)
-    n_views = buffer.obs.shape[2]
-    view_mask = jax.random.uniform(k_view, (batch, n_views)) >= view_dropout
-    view_mask = view_mask.at[:, 0].set(True)
-    keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(jnp.uint8)
-    return {
-        "frames": buffer.obs[ep[:, None], tc] * keep[..., None, None, None],
-        "frame_mask": frame_mask,
-        "view_mask": view_mask,
-        "label": jnp.where(frame_mask, buffer.label[ep[:, None], tc], invalid_id).astype(jnp.int32),
-        "instruction": buffer.instruction[ep],
-        "waypoints": buffer.waypoints[ep, t],
-        "camera": buffer.camera[ep, t],
-    }
 
 
 @functools.lru_cache(maxsize=8)

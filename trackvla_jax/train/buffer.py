@@ -1,0 +1,97 @@
+"""The device-resident ring buffer of online training (`train.dagger`): the newest rounds' episodes, and
+the tracking batches drawn from it inside the jitted step.
+
+A round's ``dagger.worlds`` episodes fill one slot of ``dagger.buffer_rounds``; round r goes to slot
+``r % buffer_rounds``, replacing the oldest. Nothing of a batch is built on or copied from the host.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from trackvla_jax.configs import RunConfig
+
+__all__ = ["Buffer", "init_buffer", "insert", "sample_batch"]
+
+
+@struct.dataclass
+class Buffer:
+    """Recorded episodes on the device (E = ``buffer_rounds * worlds`` rows, T = ``data.steps`` frames).
+
+    Frame t of a row is the state the command t was chosen in. obs uint8 [E, T, N, H, W, 3]; label int32
+    [E, T] (Polar-CoT token); camera float32 [E, T, 4] (the rig); waypoints float32 [E, T, M, 3] (the
+    expert's plan from that state); alive bool [E, T] (a prefix); instruction int32 [E, L]; length int32
+    [E] alive frames (0 = an empty row, never sampled).
+    """
+
+    obs: jax.Array
+    label: jax.Array
+    camera: jax.Array
+    waypoints: jax.Array
+    alive: jax.Array
+    instruction: jax.Array
+    length: jax.Array
+
+
+def init_buffer(cfg: RunConfig) -> Buffer:
+    """An empty buffer for ``cfg`` (zeros; every row's length 0)."""
+    m, d = cfg.model, cfg.data
+    e, t, s = cfg.dagger.buffer_rounds * cfg.dagger.worlds, d.steps, m.image_size
+    return Buffer(
+        obs=jnp.zeros((e, t, m.num_views, s, s, 3), jnp.uint8),
+        label=jnp.zeros((e, t), jnp.int32),
+        camera=jnp.zeros((e, t, 4), jnp.float32),
+        waypoints=jnp.zeros((e, t, m.num_waypoints, 3), jnp.float32),
+        alive=jnp.zeros((e, t), bool),
+        instruction=jnp.zeros((e, m.instruction_len), jnp.int32),
+        length=jnp.zeros((e,), jnp.int32),
+    )
+
+
+@functools.partial(jax.jit, donate_argnums=0, static_argnums=2)
+def _insert(buffer: Buffer, rows: Buffer, worlds: int, slot):
+    start = slot * worlds
+    return jax.tree.map(
+        lambda b, r: jax.lax.dynamic_update_slice_in_dim(b, r.astype(b.dtype), start, axis=0), buffer, rows
+    )
+
+
+def insert(cfg: RunConfig, buffer: Buffer, rows: Buffer, round_index: int) -> Buffer:
+    """``buffer`` with round ``round_index``'s rows in its ring slot (the buffer is donated)."""
+    slot = jnp.int32(round_index % cfg.dagger.buffer_rounds)
+    return _insert(buffer, rows, cfg.dagger.worlds, slot)
+
+
+def sample_batch(buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int) -> dict:
+    """A tracking batch drawn on the device (the layout of `train.data.Dataset.tracking_batch`).
+
+    Episodes are drawn in proportion to their alive frames and the frame uniformly among them (so every
+    alive frame is equally likely); frames before the episode start are masked and zero, dropped views
+    (view 0 always kept) zero. Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask, view_mask, label,
+    instruction, waypoints [B, M, 3] and camera [B, 4].
+    """
+    k_ep, k_t, k_view = jax.random.split(key, 3)
+    length = buffer.length.astype(jnp.float32)
+    ep = jax.random.categorical(k_ep, jnp.log(length), shape=(batch,))
+    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length[ep]).astype(jnp.int32)
+    t = jnp.clip(t, 0, buffer.length[ep] - 1)
+    tt = t[:, None] + jnp.arange(-history, 1)[None]
+    frame_mask = tt >= 0
+    tc = jnp.maximum(tt, 0)
+    n_views = buffer.obs.shape[2]
+    view_mask = jax.random.uniform(k_view, (batch, n_views)) >= view_dropout
+    view_mask = view_mask.at[:, 0].set(True)
+    keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(jnp.uint8)
+    return {
+        "frames": buffer.obs[ep[:, None], tc] * keep[..., None, None, None],
+        "frame_mask": frame_mask,
+        "view_mask": view_mask,
+        "label": jnp.where(frame_mask, buffer.label[ep[:, None], tc], invalid_id).astype(jnp.int32),
+        "instruction": buffer.instruction[ep],
+        "waypoints": buffer.waypoints[ep, t],
+        "camera": buffer.camera[ep, t],
+    }
