@@ -10,7 +10,8 @@ The memory starts null (M_1 = empty) and adopts the first candidate whose confid
 The candidate f is the strip of fine-grid features at the predicted sector (`candidate`).
 
 Everything here is pure and shape-static: `init` / `update` / `candidate` run under ``jit``, ``vmap``
-(many robots) and ``lax.scan`` (an episode).
+(many robots) and ``lax.scan`` (an episode); `step` is the one update both inference and training take
+(`teacher_forced` scans it over a training window).
 """
 
 from __future__ import annotations
