@@ -16,6 +16,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from trackvla_jax.train.atomic import atomic_write
+
 PINS = Path(__file__).with_name("benchmark_pins.json")
 
 
@@ -55,9 +57,8 @@ def check_pinned(name: str, tree) -> None:
     pins = json.loads(PINS.read_text()) if PINS.exists() else {}
     if os.environ.get("TRACKVLA_WRITE_PINS") == "1":
         pins[name] = got
-        tmp = PINS.with_suffix(".tmp")
-        tmp.write_text(json.dumps(pins, indent=1, sort_keys=True) + "\n")
-        tmp.replace(PINS)
+        text = json.dumps(pins, indent=1, sort_keys=True) + "\n"
+        atomic_write(PINS, lambda f: f.write(text.encode()))
         return
     assert name in pins, f"no pin {name!r} in {PINS.name}; record it (module docstring of tests/sim/pins.py)"
     bad = differing(got, pins[name])
