@@ -31,6 +31,14 @@ __all__ = [
 ]  # fmt: skip
 
 
+def _check_ints(cfg, section: str, names: tuple[str, ...], minimum: int) -> None:
+    """Raise a ValueError naming ``section.name`` unless each field is an int >= ``minimum``."""
+    for name in names:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int) or v < minimum:
+            raise ValueError(f"{section}.{name}: expected an int >= {minimum}, got {v!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class ModelConfig:
     """The TrackVLA++ model (paper, "Architecture"; docs/design.md, section 4).
@@ -80,12 +88,8 @@ class ModelConfig:
     compute_dtype: str = "float32"
 
     def __post_init__(self):
-        for name in ("num_views", "image_size", "num_waypoints", "instruction_len"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"model.{name}: expected an int >= 1, got {v!r}")
-        if isinstance(self.history, bool) or not isinstance(self.history, int) or self.history < 0:
-            raise ValueError(f"model.history: expected an int >= 0, got {self.history!r}")
+        _check_ints(self, "model", ("num_views", "image_size", "num_waypoints", "instruction_len"), 1)
+        _check_ints(self, "model", ("history",), 0)
         if self.fine_grid != 8:
             raise ValueError(f"model.fine_grid: the TIM candidate reads an 8x8 grid, got {self.fine_grid}")
         if self.coarse_grid < 1:
@@ -189,14 +193,8 @@ class TrainConfig:
     keep_checkpoints: int = 2
 
     def __post_init__(self):
-        for name in ("steps", "batch_size", "save_every", "log_every", "keep_checkpoints"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"train.{name}: expected an int >= 1, got {v!r}")
-        for name in ("qa_batch_size", "warmup_steps", "seed"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-                raise ValueError(f"train.{name}: expected an int >= 0, got {v!r}")
+        _check_ints(self, "train", ("steps", "batch_size", "save_every", "log_every", "keep_checkpoints"), 1)
+        _check_ints(self, "train", ("qa_batch_size", "warmup_steps", "seed"), 0)
         ranges = {  # name: (low, high, low inclusive, high inclusive)
             "lr": (0.0, 1.0, False, True),
             "end_lr_frac": (0.0, 1.0, True, True),
@@ -235,10 +233,7 @@ class DataConfig:
     appearances: str = "seen"
 
     def __post_init__(self):
-        for name in ("episodes", "worlds", "shard_episodes", "steps"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"data.{name}: expected an int >= 1, got {v!r}")
+        _check_ints(self, "data", ("episodes", "worlds", "shard_episodes", "steps"), 1)
         if self.appearances not in ("all", "seen"):
             raise ValueError(f"data.appearances: expected 'seen' or 'all', got {self.appearances!r}")
 
@@ -270,10 +265,7 @@ class DaggerConfig:
         ok = isinstance(g, tuple) and len(g) == 2 and all(number(x) for x in g)
         if not (ok and all(math.isfinite(x) for x in g) and 0.5 <= g[0] <= g[1]):
             raise ValueError(f"dagger.teacher_gap: expected (lo, hi) metres with 0.5 <= lo <= hi, got {g!r}")
-        for name in ("rounds", "worlds", "buffer_rounds"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"dagger.{name}: expected an int >= 1, got {v!r}")
+        _check_ints(self, "dagger", ("rounds", "worlds", "buffer_rounds"), 1)
         for name in ("beta_decay", "beta_min"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"dagger.{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
@@ -292,10 +284,6 @@ class RunConfig:
     train: TrainConfig = TrainConfig()
     data: DataConfig = DataConfig()
     dagger: DaggerConfig = DaggerConfig()
-
-
-def _text_llm(base: Qwen2Config, **kw) -> Qwen2Config:
-    return dataclasses.replace(base, **kw)
 
 
 _TINY = RunConfig(
@@ -349,7 +337,7 @@ _SMALL = RunConfig(
         siglip=SiglipVisionConfig(image_size=224, patch_size=16, use_head=False),  # SigLIP-B/16 sizes
         dinov2=DINOV2_CONFIGS["dinov2-small"],
         dinov2_input=224,
-        llm=_text_llm(QWEN2_0_5B, vocab_size=len(VOCAB)),
+        llm=dataclasses.replace(QWEN2_0_5B, vocab_size=len(VOCAB)),
         num_views=4, image_size=224, history=32, compute_dtype="bfloat16", remat=True,
     ),
     train=TrainConfig(

@@ -11,7 +11,7 @@ import pytest
 from pins import check_pinned, differing, fingerprint
 
 from trackvla_jax.sim import humans as hu
-from trackvla_jax.sim import tasks
+from trackvla_jax.sim import instructions, tasks
 from trackvla_jax.sim.env import ROUTE_GOALS, EnvConfig, make_env, zero_shot_config
 from trackvla_jax.tokenizer import COLOR_NAMES
 
@@ -80,7 +80,7 @@ def test_distractors_follow_the_split_rules(episodes):
 def test_instruction_describes_the_target(episodes):
     cfg, _, ep = episodes
     for w in range(WORLDS):
-        text = tasks.instruction_text(ep.instruction[w])
+        text = instructions.instruction_text(ep.instruction[w])
         if cfg.split == "AT":
             assert text == "follow the person in front of you"
             continue

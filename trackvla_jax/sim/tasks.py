@@ -10,8 +10,7 @@
 * ``AT`` (ambiguity tracking): the same crowd as DT, but the instruction only says "follow the person in
   front of you": the target is the one in front of the robot at the start, nobody else starts there.
 
-The instruction is generated from the target's attributes with the word-level tokenizer
-(`trackvla_jax.tokenizer`), as static-length ids, inside jit.
+The instruction is generated from the target's attributes (`trackvla_jax.sim.instructions`), inside jit.
 """
 
 from __future__ import annotations
@@ -21,28 +20,17 @@ import math
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import struct
 
 from trackvla_jax.sim import holdout
 from trackvla_jax.sim import humans as hu
+from trackvla_jax.sim.instructions import instruction_ids
 from trackvla_jax.sim.scene import Scene
-from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, WordTokenizer
 
-__all__ = [
-    "INSTRUCTION_LEN",
-    "SPLITS",
-    "Episode",
-    "TaskConfig",
-    "instruction_ids",
-    "instruction_text",
-    "sample_episode",
-]
+__all__ = ["SPLITS", "Episode", "TaskConfig", "sample_episode"]
 
 SPLITS = ("STT", "DT", "AT")
 MAX_GOALS = 8  # goals per route at most (each leg a planned path of `TaskConfig.points_per_leg` cells)
-INSTRUCTION_LEN = 16
-_TOK = WordTokenizer()
 
 
 @dataclasses.dataclass(frozen=True)
@@ -90,45 +78,13 @@ class Episode:
 
     humans: hu.Humans
     robot_pose: jax.Array  # float32 [3] (x, y, yaw): behind the target, facing it
-    instruction: jax.Array  # int32 [INSTRUCTION_LEN] word ids, right-padded with <pad>
+    instruction: jax.Array  # int32 [instructions.INSTRUCTION_LEN] word ids, right-padded with <pad>
     reference_len: jax.Array  # int32 []: steps of the target's route (walk + wait), capped at max_steps
     lookalikes: jax.Array  # int32 []: humans differing from the target in one attribute
     tailgater: jax.Array  # bool []: a look-alike walks right behind the target for a while
 
 
 # ----------------------------------------------------------------------------------------------------
-# Instructions
-
-
-def _w(word: str) -> int:
-    return _TOK.id(word)
-
-
-_COLOR_IDS = np.array([_w(c) for c in COLOR_NAMES], np.int32)
-_AMBIGUOUS = _TOK.encode("follow the person in front of you", INSTRUCTION_LEN)[0]
-
-
-def instruction_ids(app: hu.Appearance, index: int = 0, ambiguous=False) -> jax.Array:
-    """int32 [INSTRUCTION_LEN]: "follow the {tall|short} person in the {c} shirt and {c} pants
-    {with a {c} hat | without a hat}" for human ``index``, or the ambiguous AT sentence."""
-    colors = jnp.asarray(_COLOR_IDS)
-    height = jnp.where(app.tall[index], _w("tall"), _w("short"))
-    has_hat = app.hat[index] >= 0
-    words = [
-        _w("follow"), _w("the"), height, _w("person"), _w("in"), _w("the"), colors[app.shirt[index]],
-        _w("shirt"), _w("and"), colors[app.pants[index]], _w("pants"),
-        jnp.where(has_hat, _w("with"), _w("without")), _w("a"),
-        jnp.where(has_hat, colors[jnp.maximum(app.hat[index], 0)], _w("hat")),
-        jnp.where(has_hat, _w("hat"), PAD_ID), PAD_ID,
-    ]  # fmt: skip
-    ids = jnp.stack([jnp.asarray(x, jnp.int32) for x in words])
-    return jnp.where(jnp.asarray(ambiguous), jnp.asarray(_AMBIGUOUS), ids)
-
-
-def instruction_text(ids) -> str:
-    return _TOK.decode(ids)
-
-
 # ----------------------------------------------------------------------------------------------------
 # Appearance
 

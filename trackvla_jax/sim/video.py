@@ -75,7 +75,7 @@ def _frames(env: Env, traj: dict, every: int = 1):
     import matplotlib.pyplot as plt
     from matplotlib.patches import Wedge
 
-    from trackvla_jax.sim.tasks import instruction_text
+    from trackvla_jax.sim.instructions import instruction_text
 
     cfg = env.cfg
     n = cfg.num_views
