@@ -34,6 +34,7 @@ from trackvla_jax.configs import get_config
 from trackvla_jax.demo import paired_difference
 from trackvla_jax.sim import metrics
 from trackvla_jax.train import dagger
+from trackvla_jax.train.loop import finished
 
 log = logging.getLogger("ablation")
 ROWS = {
@@ -58,19 +59,12 @@ def train(args) -> None:
             log.info("time budget spent before row %s; run again to continue", name)
             return
         cfg = row_config(name, args.config, args.set)
-        if _finished(Path(args.workdir) / name, cfg):
+        if finished(Path(args.workdir) / name, cfg):
             continue
         log.info("training row %s", name)
         dagger.fit_online(cfg, Path(args.workdir) / name, time_budget_s=left)
-        if not _finished(Path(args.workdir) / name, cfg):
+        if not finished(Path(args.workdir) / name, cfg):
             return  # stopped on the budget
-
-
-def _finished(workdir: Path, cfg) -> bool:
-    """Whether the row's run has exported its last step (a time budget exports the step it reached)."""
-    from trackvla_jax.train.loop import trained_step
-
-    return (workdir / "params").is_dir() and trained_step(workdir) == cfg.train.steps
 
 
 def evaluate_rows(args) -> dict:
@@ -91,7 +85,7 @@ def evaluate_rows(args) -> dict:
         pols = []
         for name in names:
             cfg = row_config(name, args.config, args.set)
-            if not _finished(Path(args.workdir) / name, cfg):
+            if not finished(Path(args.workdir) / name, cfg):
                 raise SystemExit(f"row {name}: its run has not finished; run `train` again to resume it")
             params = load_policy_params(Path(args.workdir) / name, cfg)
             pols.append(agent.sim_policy(params, cfg.model, name=name))

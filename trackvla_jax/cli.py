@@ -61,11 +61,11 @@ def _trained_policy(args):
 
 def _trained_label(checkpoint, cfg) -> str:
     """The config's name, and the step reached when the export holds an unfinished run (a time budget)."""
-    from trackvla_jax.train.loop import trained_step
+    from trackvla_jax.train.loop import finished, trained_step
 
-    step = trained_step(checkpoint)
-    done = step is None or step >= cfg.train.steps
-    return cfg.name if done else f"{cfg.name}, step {step} of {cfg.train.steps}"
+    if finished(checkpoint, cfg):
+        return cfg.name
+    return f"{cfg.name}, step {trained_step(checkpoint)} of {cfg.train.steps}"
 
 
 def _checkpoint(args):

@@ -18,7 +18,7 @@ from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
 from trackvla_jax.train import buffer, dagger
 from trackvla_jax.train.export import load_export_meta
-from trackvla_jax.train.loop import load_policy_params
+from trackvla_jax.train.loop import finished, load_policy_params
 
 
 def test_relabel_equals_a_separate_expert_rollout():
@@ -69,12 +69,13 @@ def test_insert_fills_the_ring_slot(collected):
 def test_fit_online_resumes_to_the_same_parameters(tmp_path):
     whole = dagger.fit_online(CFG, tmp_path / "whole", progress=False)
     dagger.fit_online(CFG, tmp_path / "cut", progress=False, stop_at_round=1)  # "killed" after round 1
-    assert not (tmp_path / "cut" / "params").exists()
+    assert not (tmp_path / "cut" / "params").exists() and not finished(tmp_path / "cut", CFG)
     # out of time before round 2: it stops on round 1's checkpoint and exports what it reached
     dagger.fit_online(CFG, tmp_path / "cut", progress=False, time_budget_s=0.0)
     meta = load_export_meta(tmp_path / "cut" / "params")
     assert (meta["step"], meta["round"]) == (CFG.train.steps // CFG.dagger.rounds, 0)
     assert cli._trained_label(tmp_path / "cut", CFG) == "tiny, step 2 of 4"  # what `eval` calls it
+    assert not finished(tmp_path / "cut", CFG)  # what `ablation.py` reads: train it on, do not evaluate
     resumed = dagger.fit_online(CFG, tmp_path / "cut", progress=False)
     assert int(resumed.step) == int(whole.step) == CFG.train.steps
     for a, b in zip(jax.tree.leaves(whole.params), jax.tree.leaves(resumed.params)):
@@ -83,6 +84,7 @@ def test_fit_online_resumes_to_the_same_parameters(tmp_path):
         "round-00000.npz", "round-00001.npz",
     ]  # fmt: skip
     assert cli._trained_label(tmp_path / "cut", CFG) == "tiny"  # the finished run's export replaced it
+    assert finished(tmp_path / "cut", CFG) and finished(tmp_path / "cut" / "params", CFG)
     exported = load_policy_params(tmp_path / "whole", CFG)
     meta = load_export_meta(tmp_path / "whole" / "params")  # the export says where its run ended
     assert (meta["step"], meta["round"]) == (CFG.train.steps, CFG.dagger.rounds - 1)

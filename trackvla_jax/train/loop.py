@@ -29,8 +29,8 @@ from trackvla_jax.train.logs import MetricsLogger
 from trackvla_jax.train.step import TrainState, make_train_step
 
 __all__ = [
-    "INFERENCE_FIELDS", "batch_for_step", "config_json", "export_dir", "fit", "load_policy_params",
-    "override_trained", "trained_config", "trained_step",
+    "INFERENCE_FIELDS", "batch_for_step", "config_json", "export_dir", "finished", "fit",
+    "load_policy_params", "override_trained", "trained_config", "trained_step",
 ]  # fmt: skip
 
 log = logging.getLogger(__name__)
@@ -197,6 +197,17 @@ def trained_step(workdir_or_params) -> int | None:
 
     step = load_export_meta(export_dir(workdir_or_params)).get("step")
     return None if step is None else int(step)
+
+
+def finished(workdir_or_params, cfg: RunConfig) -> bool:
+    """Whether a parameter export exists and holds the end of ``cfg``'s schedule (``cfg.train.steps``).
+
+    A run stopped on a time budget exports the step it reached, which reads as unfinished; an export that
+    records no step predates the record and reads as finished (`fit` exported only at the end)."""
+    if not (export_dir(workdir_or_params) / "layout").is_dir():
+        return False
+    step = trained_step(workdir_or_params)
+    return step is None or step >= cfg.train.steps
 
 
 def trained_config(workdir_or_params) -> RunConfig:
