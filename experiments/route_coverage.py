@@ -3,7 +3,7 @@ against the protocol's own (`sim.env.ROUTE_GOALS`).
 
 A target that reaches its last goal waits there, then stands. An EVT-Bench episode ends with the route, so
 that never shows; a Gym-UnrealCV episode runs 500 steps whatever the route. For each zero-shot task this
-draws ``--episodes`` episodes from `common.DEV_KEY` (scene and task keys as `Env.reset` splits them) under
+draws ``--episodes`` episodes from `common.DEV_KEY` (`sim.env.draw_episode`, as `Env.reset` draws them) under
 both goal settings and reports the share whose target is still walking or waiting at step 500 (its
 reference length, `sim.humans.reference_steps`, reaches 500) and the share of all steps it stands; in the
 Distractor task also the share of the steps its crosser stands at the end of its own route.
@@ -29,9 +29,7 @@ if __package__ in (None, ""):
 import common
 
 from trackvla_jax.sim import humans as hu
-from trackvla_jax.sim import tasks
-from trackvla_jax.sim.apartment import generate_scene
-from trackvla_jax.sim.env import ROUTE_GOALS, ZERO_SHOT_TASKS, zero_shot_config
+from trackvla_jax.sim.env import ROUTE_GOALS, ZERO_SHOT_TASKS, draw_episode, zero_shot_config
 
 
 def coverage(task: str, goals: tuple[int, int], episodes: int) -> tuple[np.ndarray, np.ndarray]:
@@ -43,8 +41,7 @@ def coverage(task: str, goals: tuple[int, int], episodes: int) -> tuple[np.ndarr
     steps = cfg.eval_protocol.max_steps
 
     def draw(key):
-        k_scene, k_task = jax.random.split(key)
-        ep = tasks.sample_episode(k_task, generate_scene(k_scene, cfg.scene), task_cfg)
+        _, ep = draw_episode(key, cfg.scene, task_cfg)
 
         def walk(h, _):  # the people walk on their own (they do not react to the robot)
             h = hu.step_humans(h, cfg.robot.control_dt)

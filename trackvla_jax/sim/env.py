@@ -55,6 +55,7 @@ __all__ = [
     "EnvConfig",
     "SimState",
     "State",
+    "draw_episode",
     "make_env",
     "zero_shot_config",
 ]
@@ -214,9 +215,7 @@ class Env:
     def draw(self, key) -> tuple[Scene, tasks.Episode]:
         """The (scene, episode) of ``key``, as `reset` draws them: the benchmark's episodes, before any
         physics or rendering (deterministic)."""
-        k_scene, k_task = jax.random.split(key)
-        scene = generate_scene(k_scene, self.cfg.scene)
-        return scene, tasks.sample_episode(k_task, scene, self._task)
+        return draw_episode(key, self.cfg.scene, self._task)
 
     def reset(self, key) -> State:
         """A new episode: scene, humans, robot pose, instruction and (with `camera_jitter`) camera rig
@@ -274,6 +273,14 @@ class Env:
         )
         # a finished episode is frozen
         return jax.tree.map(lambda old, n: jnp.where(state.done, old, n), state, new)
+
+
+def draw_episode(key, scene_cfg: SceneConfig, task_cfg: tasks.TaskConfig) -> tuple[Scene, tasks.Episode]:
+    """The (scene, episode) ``key`` draws from a scene config and a task config (`Env.draw`, whose task
+    config follows its protocol; an analysis may pair a scene with another task config)."""
+    k_scene, k_task = jax.random.split(key)
+    scene = generate_scene(k_scene, scene_cfg)
+    return scene, tasks.sample_episode(k_task, scene, task_cfg)
 
 
 def make_env(cfg: EnvConfig | None = None) -> Env:
