@@ -193,6 +193,22 @@ def run_modes(args, evaluate_rows, report) -> int:
     return 0
 
 
+def partial_table(path: Path, args, flags: list[str]) -> dict:
+    """What an ``eval`` that measures part of a table keeps: the card's JSON at ``path``, when one of the
+    ``flags`` (e.g. ``["--tasks"]``) was given and the file exists, checked to hold the same episode count
+    and image size; else {} (a full eval writes the file afresh). Rows measured now replace theirs."""
+    given = [f for f in flags if getattr(args, f.lstrip("-").replace("-", "_")) is not None]
+    if not given or not path.exists():
+        return {}
+    old = json.loads(path.read_text())
+    if (old["episodes"], old["image_size"]) != (args.episodes, args.image_size):
+        raise SystemExit(
+            f"{'/'.join(given)}: {path} holds {old['episodes']} episodes at {old['image_size']} px, not "
+            f"{args.episodes} at {args.image_size}; measure the whole table (leave out {'/'.join(given)})"
+        )
+    return old
+
+
 def write_table(out_dir, name: str, lines: list[str]) -> str:
     """``lines`` joined into the markdown file ``out_dir/name`` (atomically); returns the text."""
     text = "\n".join(lines) + "\n"

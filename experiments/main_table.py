@@ -7,6 +7,7 @@ random and stationary. Every row of a split plays the same episodes, drawn from 
 no training round and no tuning draws from (so rows are paired); 95% intervals.
 
     python experiments/main_table.py eval --episodes 1024 --views 1 4 --trackvla full=runs/s64r3
+    python experiments/main_table.py eval --trackvla full=runs/s64r3 --splits STT --baselines   # one cell
     python experiments/main_table.py report        # -> results/main_table.md from every main_table_*.json
 """
 
@@ -45,12 +46,19 @@ def evaluate_rows(args) -> dict:
 
     out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
     path = Path(args.out) / f"main_table_{common.slug(common.card())}.json"
+    out["rows"] = common.partial_table(path, args, ["--splits", "--baselines"]).get("rows", {})
     t0 = time.perf_counter()
     trained = common.trained_runs(args.trackvla)
+    baselines = common.BASELINES if args.baselines is None else args.baselines
     for views in args.views:
         pols = [agent.sim_policy(p, c.model, name=n) for n, c, p in trained if c.model.num_views == views]
-        pols = policies.menu(pols + [policies.POLICIES[name]() for name in common.BASELINES])  # one compile
-        for i, split in enumerate(SPLITS):
+        pols += [policies.POLICIES[name]() for name in baselines]
+        if not pols:
+            continue
+        pols = policies.menu(pols)  # one compile
+        for i, split in enumerate(SPLITS):  # i: the split's bank, whichever splits are measured
+            if args.splits and split not in args.splits:
+                continue
             env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))
             worlds = min(args.worlds, args.episodes)
             bank = evaluate.episode_bank(
@@ -107,6 +115,10 @@ def main(argv=None) -> int:
         __doc__, "trained policies", episodes_help="episodes per split (>= 1,000 for the table)"
     )
     p.add_argument("--views", type=int, nargs="+", default=[1, 4], choices=[1, 4])
+    keeps = "; the JSON keeps the other rows"
+    p.add_argument("--splits", nargs="+", choices=SPLITS, default=None, help="eval: only these" + keeps)
+    p.add_argument("--baselines", nargs="*", choices=common.BASELINES, default=None,
+                   help="eval: these reference rows only (none when given bare)" + keeps)  # fmt: skip
     return common.run_modes(p.parse_args(argv), evaluate_rows, report)
 
 

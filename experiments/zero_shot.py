@@ -56,15 +56,8 @@ def evaluate_rows(args) -> dict:
     out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {},
            "task_wall_s": {}}  # fmt: skip
     path = Path(args.out) / f"zero_shot_{common.slug(common.card())}.json"
-    if args.tasks and path.exists():  # the other tasks' rows stay as measured
-        old = json.loads(path.read_text())
-        if (old["episodes"], old["image_size"]) != (args.episodes, args.image_size):
-            raise SystemExit(
-                f"--tasks: {path} holds {old['episodes']} episodes at {old['image_size']} px, not "
-                f"{args.episodes} at {args.image_size}; measure every task (leave out --tasks)"
-            )
-        out["rows"] = {k: v for k, v in old["rows"].items() if k.split("/", 1)[0] not in args.tasks}
-        out["task_wall_s"] = {k: v for k, v in old.get("task_wall_s", {}).items() if k not in args.tasks}
+    old = common.partial_table(path, args, ["--tasks"])  # the other tasks' rows stay as measured
+    out["rows"], out["task_wall_s"] = old.get("rows", {}), old.get("task_wall_s", {})
     t0 = time.perf_counter()
     pols = []
     for name, cfg, params in common.trained_runs(args.trackvla):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import shutil
 import subprocess
 import sys
@@ -41,3 +42,22 @@ def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, p
         cwd=ROOT,
     )
     assert (tmp_path / table).read_text() == (RESULTS / table).read_text()
+
+
+def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_sizes(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import common
+
+    path = tmp_path / "main_table_cpu.json"
+    args = argparse.Namespace(splits=["STT"], baselines=None, episodes=8, image_size=64)
+    assert common.partial_table(path, args, ["--splits", "--baselines"]) == {}  # no file yet
+    old = {"episodes": 8, "image_size": 64, "rows": {"1/DT/expert": {"success": [1.0]}}}
+    common.write_json(path, old)
+    assert common.partial_table(path, args, ["--splits", "--baselines"]) == old
+    full = argparse.Namespace(splits=None, baselines=None, episodes=8, image_size=64)
+    assert common.partial_table(path, full, ["--splits", "--baselines"]) == {}  # a whole table starts afresh
+    bare = argparse.Namespace(splits=None, baselines=[], episodes=8, image_size=64)  # `--baselines` alone
+    assert common.partial_table(path, bare, ["--splits", "--baselines"]) == old
+    other = argparse.Namespace(splits=["STT"], baselines=None, episodes=16, image_size=64)
+    with pytest.raises(SystemExit, match=r"--splits: .* holds 8 episodes at 64 px, not 16 at 64"):
+        common.partial_table(path, other, ["--splits", "--baselines"])
