@@ -67,7 +67,7 @@ def evaluate_rows(args) -> dict:
             for pol in pols:
                 name = pol.name
                 recs, timing = evaluate.run_episodes(
-                    env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, progress=False
+                    env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank
                 )
                 out["rows"][f"{views}/{split}/{name}"] = {
                     k: np.asarray(recs[k], float).tolist() for k in RECORDS

@@ -79,7 +79,7 @@ def evaluate_rows(args) -> dict:
         for pol in pols:
             name = pol.name
             recs, timing = evaluate.run_episodes(
-                env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, progress=False
+                env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank
             )
             out["rows"][f"{task}/{name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
             log.info("%-14s %-12s EL %5.1f  SR %5.1f%%  (%.0f s)", task, name, np.mean(recs["length"]),
