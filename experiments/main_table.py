@@ -46,7 +46,8 @@ def evaluate_rows(args) -> dict:
 
     out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
     path = Path(args.out) / f"main_table_{common.slug(common.card())}.json"
-    out["rows"] = common.partial_table(path, args, ["--splits", "--baselines"]).get("rows", {})
+    old = common.partial_table(path, args, ["--splits", "--baselines"])  # the other rows stay as measured
+    out["rows"], out["row_wall_s"] = old.get("rows", {}), old.get("row_wall_s", {})
     t0 = time.perf_counter()
     trained = common.trained_runs(args.trackvla)
     baselines = common.BASELINES if args.baselines is None else args.baselines
@@ -69,13 +70,13 @@ def evaluate_rows(args) -> dict:
                 recs, timing = evaluate.run_episodes(
                     env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank
                 )
-                out["rows"][f"{views}/{split}/{name}"] = {
-                    k: np.asarray(recs[k], float).tolist() for k in RECORDS
-                }
+                row = f"{views}/{split}/{name}"
+                out["rows"][row] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+                out["row_wall_s"][row] = timing["wall_s"]
                 sr, tr = (100 * np.mean(recs[k]) for k in ("success", "tracking_rate"))
                 log.info("%d view(s) %s %-12s SR %5.1f%%  TR %5.1f%%  (%.0f s)", views, split, name, sr, tr,
                          timing["wall_s"])  # fmt: skip
-            out["wall_s"] = time.perf_counter() - t0
+            out["wall_s"] = time.perf_counter() - t0  # this invocation's
             common.write_json(path, out)  # after every split: a run cut short keeps what it measured
     return out
 
