@@ -193,18 +193,30 @@ def run_modes(args, evaluate_rows, report) -> int:
     return 0
 
 
+def bank_of(args) -> dict:
+    """What decides a table's episodes besides its keys: the episode count, the worlds they are dealt to
+    (the bank is ``worlds x ceil(episodes / worlds)`` reset keys; policy keys go per world) and the image
+    size. A table's JSON records it, so rows measured apart are known to be paired."""
+    worlds = min(args.worlds, args.episodes)
+    return {"episodes": args.episodes, "worlds": worlds, "image_size": args.image_size}
+
+
 def partial_table(path: Path, args, flags: list[str]) -> dict:
     """What an ``eval`` that measures part of a table keeps: the card's JSON at ``path``, when one of the
-    ``flags`` (e.g. ``["--tasks"]``) was given and the file exists, checked to hold the same episode count
-    and image size; else {} (a full eval writes the file afresh). Rows measured now replace theirs."""
+    ``flags`` (e.g. ``["--tasks"]``) was given and the file exists, checked to hold the same `bank_of`
+    ``args``; else {} (a full eval writes the file afresh). Rows measured now replace theirs."""
     given = [f for f in flags if getattr(args, f.lstrip("-").replace("-", "_")) is not None]
     if not given or not path.exists():
         return {}
     old = json.loads(path.read_text())
-    if (old["episodes"], old["image_size"]) != (args.episodes, args.image_size):
+    want = bank_of(args)
+    have = {k: old.get(k, "unrecorded") for k in want}
+    if have != want:
+        held = ", ".join(f"{k} {v}" for k, v in have.items())
+        asked = ", ".join(f"{k} {v}" for k, v in want.items())
         raise SystemExit(
-            f"{'/'.join(given)}: {path} holds {old['episodes']} episodes at {old['image_size']} px, not "
-            f"{args.episodes} at {args.image_size}; measure the whole table (leave out {'/'.join(given)})"
+            f"{'/'.join(given)}: {path} holds {held}, not {asked}; its rows would not be paired with new "
+            f"ones: measure the whole table (leave out {'/'.join(given)}) or match it"
         )
     return old
 

@@ -44,7 +44,7 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
 
-    out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {}}
+    out = {"card": common.card(), **common.bank_of(args), "rows": {}}
     path = Path(args.out) / f"main_table_{common.slug(common.card())}.json"
     old = common.partial_table(path, args, ["--splits", "--baselines"])  # the other rows stay as measured
     out["rows"], out["row_wall_s"] = old.get("rows", {}), old.get("row_wall_s", {})
@@ -61,7 +61,7 @@ def evaluate_rows(args) -> dict:
             if args.splits and split not in args.splits:
                 continue
             env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))
-            worlds = min(args.worlds, args.episodes)
+            worlds = out["worlds"]
             bank = evaluate.episode_bank(
                 env, jax.random.PRNGKey(common.EVAL_KEY + i), worlds, -(-args.episodes // worlds)
             )

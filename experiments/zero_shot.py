@@ -53,8 +53,7 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import ZERO_SHOT_TASKS, make_env, zero_shot_config
 
-    out = {"card": common.card(), "episodes": args.episodes, "image_size": args.image_size, "rows": {},
-           "task_wall_s": {}}  # fmt: skip
+    out = {"card": common.card(), **common.bank_of(args), "rows": {}, "task_wall_s": {}}
     path = Path(args.out) / f"zero_shot_{common.slug(common.card())}.json"
     old = common.partial_table(path, args, ["--tasks"])  # the other tasks' rows stay as measured
     out["rows"], out["task_wall_s"] = old.get("rows", {}), old.get("task_wall_s", {})
@@ -73,7 +72,7 @@ def evaluate_rows(args) -> dict:
             continue
         t_task = time.perf_counter()
         env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
-        worlds = min(args.worlds, args.episodes)
+        worlds = out["worlds"]
         key = jax.random.PRNGKey(common.EVAL_KEY + 10 + i)
         bank = evaluate.episode_bank(env, key, worlds, -(-args.episodes // worlds), reset_batch=256)
         for pol in pols:

@@ -44,20 +44,26 @@ def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, p
     assert (tmp_path / table).read_text() == (RESULTS / table).read_text()
 
 
-def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_sizes(tmp_path, monkeypatch):
+def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_bank(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "experiments"))
     import common
 
+    flags = ["--splits", "--baselines"]
     path = tmp_path / "main_table_cpu.json"
-    args = argparse.Namespace(splits=["STT"], baselines=None, episodes=8, image_size=64)
-    assert common.partial_table(path, args, ["--splits", "--baselines"]) == {}  # no file yet
-    old = {"episodes": 8, "image_size": 64, "rows": {"1/DT/expert": {"success": [1.0]}}}
+    ns = lambda splits=("STT",), baselines=None, **kw: argparse.Namespace(
+        splits=splits, baselines=baselines, **{"episodes": 8, "worlds": 1024, "image_size": 64, **kw}
+    )
+    assert common.partial_table(path, ns(), flags) == {}  # no file yet
+    old = {"episodes": 8, "worlds": 8, "image_size": 64, "rows": {"1/DT/expert": {"success": [1.0]}}}
     common.write_json(path, old)
-    assert common.partial_table(path, args, ["--splits", "--baselines"]) == old
-    full = argparse.Namespace(splits=None, baselines=None, episodes=8, image_size=64)
-    assert common.partial_table(path, full, ["--splits", "--baselines"]) == {}  # a whole table starts afresh
-    bare = argparse.Namespace(splits=None, baselines=[], episodes=8, image_size=64)  # `--baselines` alone
-    assert common.partial_table(path, bare, ["--splits", "--baselines"]) == old
-    other = argparse.Namespace(splits=["STT"], baselines=None, episodes=16, image_size=64)
-    with pytest.raises(SystemExit, match=r"--splits: .* holds 8 episodes at 64 px, not 16 at 64"):
-        common.partial_table(path, other, ["--splits", "--baselines"])
+    assert common.partial_table(path, ns(), flags) == old  # --worlds 1024 deals 8 episodes to 8 worlds
+    assert common.partial_table(path, ns(worlds=8), flags) == old
+    assert common.partial_table(path, ns(splits=None), flags) == {}  # a whole table starts afresh
+    assert common.partial_table(path, ns(splits=None, baselines=[]), flags) == old  # `--baselines` alone
+    with pytest.raises(SystemExit, match=r"holds episodes 8, worlds 8, .* not episodes 16, worlds 16"):
+        common.partial_table(path, ns(episodes=16), flags)
+    with pytest.raises(SystemExit, match=r"holds episodes 8, worlds 8, .* not episodes 8, worlds 4"):
+        common.partial_table(path, ns(worlds=4), flags)  # 2 episodes a world: other policy keys
+    common.write_json(path, {k: v for k, v in old.items() if k != "worlds"})
+    with pytest.raises(SystemExit, match=r"--baselines: .* holds episodes 8, worlds unrecorded"):
+        common.partial_table(path, ns(splits=None, baselines=[]), flags)  # a file from before the field
