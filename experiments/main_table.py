@@ -4,7 +4,9 @@ Rows: trained TrackVLA++ policies (``--trackvla NAME=WORKDIR``, each on the view
 privileged expert, the IBVS row with a perfect detector (`box_servo`, tuned by `tune_box_servo.py` on
 development banks), the colour-mask servo (the same law on colour-matched pixels: an image-only detector),
 random and stationary. Every row of a split plays the same episodes, drawn from ``common.EVAL_KEY``, which
-no training round and no tuning draws from (so rows are paired); 95% intervals.
+no training round and no tuning draws from (so rows are paired); 95% intervals. An eval with ``--splits``
+or ``--baselines`` adds its rows to the card's JSON only where that file records the same bank (episodes,
+worlds, image size).
 
     python experiments/main_table.py eval --episodes 1024 --views 1 4 --trackvla full=runs/s64r3
     python experiments/main_table.py eval --trackvla full=runs/s64r3 --splits STT --baselines   # one cell
