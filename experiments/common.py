@@ -169,7 +169,8 @@ def trained_runs(specs) -> list:
 def table_parser(doc: str, trackvla_help="trained policies", episodes_help=None) -> argparse.ArgumentParser:
     """The command line of a table script: its modes (eval, report; run in the order given), ``--trackvla``
     (the trained runs, NAME=WORKDIR), ``--out`` and, with ``episodes_help``, ``--episodes`` (1,024),
-    ``--worlds`` (1,024) and ``--image-size`` (64); the script adds its own."""
+    ``--worlds`` (1,024), ``--image-size`` (64) and ``--baselines`` (the reference rows; `baselines`);
+    the script adds its own."""
     p = argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("modes", nargs="+", choices=["eval", "report"], help="run in this order")
     p.add_argument("--trackvla", nargs="*", default=[], metavar="NAME=WORKDIR", help=trackvla_help)
@@ -178,7 +179,15 @@ def table_parser(doc: str, trackvla_help="trained policies", episodes_help=None)
         p.add_argument("--episodes", type=int, default=1024, help=episodes_help)
         p.add_argument("--worlds", type=int, default=1024)
         p.add_argument("--image-size", type=int, default=64)
+        keeps = "; the JSON keeps the other rows"
+        p.add_argument("--baselines", nargs="*", choices=BASELINES, default=None,
+                       help="eval: these reference rows only (none when given bare)" + keeps)  # fmt: skip
     return p
+
+
+def baselines(args) -> tuple[str, ...]:
+    """The reference rows an ``eval`` measures: ``--baselines`` as given, all of `BASELINES` without it."""
+    return BASELINES if args.baselines is None else tuple(args.baselines)
 
 
 def run_modes(args, evaluate_rows, report) -> int:

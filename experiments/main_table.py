@@ -52,7 +52,7 @@ def evaluate_rows(args) -> dict:
     out["rows"], out["row_wall_s"] = old.get("rows", {}), old.get("row_wall_s", {})
     t0 = time.perf_counter()
     trained = common.trained_runs(args.trackvla)
-    baselines = common.BASELINES if args.baselines is None else args.baselines
+    baselines = common.baselines(args)
     for views in args.views:
         pols = [agent.sim_policy(p, c.model, name=n) for n, c, p in trained if c.model.num_views == views]
         pols += [policies.POLICIES[name]() for name in baselines]
@@ -118,10 +118,8 @@ def main(argv=None) -> int:
         __doc__, "trained policies", episodes_help="episodes per split (>= 1,000 for the table)"
     )
     p.add_argument("--views", type=int, nargs="+", default=[1, 4], choices=[1, 4])
-    keeps = "; the JSON keeps the other rows"
-    p.add_argument("--splits", nargs="+", choices=SPLITS, default=None, help="eval: only these" + keeps)
-    p.add_argument("--baselines", nargs="*", choices=common.BASELINES, default=None,
-                   help="eval: these reference rows only (none when given bare)" + keeps)  # fmt: skip
+    p.add_argument("--splits", nargs="+", choices=SPLITS, default=None,
+                   help="eval: only these; the JSON keeps the other rows")  # fmt: skip
     return common.run_modes(p.parse_args(argv), evaluate_rows, report)
 
 

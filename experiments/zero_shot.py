@@ -11,6 +11,7 @@ IBVS), the colour servo, random, stationary; one bank per task from ``common.EVA
 
     python experiments/zero_shot.py eval --episodes 1024 --trackvla run6=runs/s64r6
     python experiments/zero_shot.py eval --tasks distractor    # re-measure one task, keep the others' rows
+    python experiments/zero_shot.py eval --baselines --trackvla run6=runs/s64r6   # add a trained row
     python experiments/zero_shot.py report        # -> results/zero_shot.md from every zero_shot_*.json
 """
 
@@ -53,10 +54,10 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import ZERO_SHOT_TASKS, make_env, zero_shot_config
 
-    out = {"card": common.card(), **common.bank_of(args), "rows": {}, "task_wall_s": {}}
+    out = {"card": common.card(), **common.bank_of(args), "rows": {}}
     path = Path(args.out) / f"zero_shot_{common.slug(common.card())}.json"
-    old = common.partial_table(path, args, ["--tasks"])  # the other tasks' rows stay as measured
-    out["rows"], out["task_wall_s"] = old.get("rows", {}), old.get("task_wall_s", {})
+    old = common.partial_table(path, args, ["--tasks", "--baselines"])  # the other rows stay as measured
+    out["rows"], out["row_wall_s"] = old.get("rows", {}), old.get("row_wall_s", {})
     t0 = time.perf_counter()
     pols = []
     for name, cfg, params in common.trained_runs(args.trackvla):
@@ -66,11 +67,13 @@ def evaluate_rows(args) -> dict:
             )
         label = name if cfg.data.appearances == "seen" else f"{name} (saw held-out appearances)"
         pols.append(agent.sim_policy(params, cfg.model, name=label))
-    pols = policies.menu(pols + [policies.POLICIES[name]() for name in common.BASELINES])  # one compile
+    pols += [policies.POLICIES[name]() for name in common.baselines(args)]
+    if not pols:
+        raise SystemExit("--baselines given bare and no --trackvla: no row to measure")
+    pols = policies.menu(pols)  # one compile
     for i, task in enumerate(ZERO_SHOT_TASKS):  # i: the task's bank, whichever tasks are measured
         if args.tasks and task not in args.tasks:
             continue
-        t_task = time.perf_counter()
         env = make_env(zero_shot_config(task, num_views=1, image_size=args.image_size))
         worlds = out["worlds"]
         key = jax.random.PRNGKey(common.EVAL_KEY + 10 + i)
@@ -80,10 +83,11 @@ def evaluate_rows(args) -> dict:
             recs, timing = evaluate.run_episodes(
                 env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank
             )
-            out["rows"][f"{task}/{name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+            row = f"{task}/{name}"
+            out["rows"][row] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+            out["row_wall_s"][row] = timing["wall_s"]
             log.info("%-14s %-12s EL %5.1f  SR %5.1f%%  (%.0f s)", task, name, np.mean(recs["length"]),
                      100 * np.mean(recs["success"]), timing["wall_s"])  # fmt: skip
-        out["task_wall_s"][task] = time.perf_counter() - t_task
         out["wall_s"] = time.perf_counter() - t0
         common.write_json(path, out)  # after every task: a run cut short keeps what it measured
     return out
