@@ -8,7 +8,9 @@ policy acting on the true token (`agent.sim_policy(reasoning=agent.true_token)`)
 true token with Gaussian errors of known size added to its angle and distance (drawn afresh each step and
 re-encoded), which maps the size of a token error to the success rate it costs; and the policy's own token
 only where the target is in view (true elsewhere), then only where it is unseen, which splits the gap
-between the two kinds of step. ``--token-errors`` also
+between the two kinds of step; and the policy told another person's description (human 1's, a distractor:
+distinct from the target on STT, a look-alike on DT), which shows how much of its tracking rests on the
+description rather than on whom it starts behind. ``--token-errors`` also
 measures the policy's own tokens against the labels along its own trajectories: how often it says
 ``<invalid>`` wrongly or misses it, and the angle / distance error quantiles when both are valid.
 
@@ -18,6 +20,7 @@ Writes ``perception_gap_[<tag>_]<card>.json`` and logs each row as it ends.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import itertools
 import logging
 import sys
@@ -36,8 +39,10 @@ import common
 
 from trackvla_jax import agent, polar_cot
 from trackvla_jax.configs import get_config
+from trackvla_jax.demo import paired_difference
 from trackvla_jax.sim import evaluate, metrics
 from trackvla_jax.sim.env import EnvConfig, make_env
+from trackvla_jax.sim.instructions import instruction_ids
 from trackvla_jax.train.loop import load_policy_params
 
 log = logging.getLogger("perception_gap")
@@ -69,6 +74,27 @@ def own_token_where(cfg, label_valid: bool):
         return lambda own: jnp.where(own_here, own, label)
 
     return reasoning
+
+
+def paired_to_policy(rows: dict) -> dict:
+    """Each row's success minus the ``policy`` row's over the same episodes (mean and 95% interval), where
+    both were played; rows as `main` writes them (``{name: {"success": [0/1 per episode], ...}}``)."""
+    if "policy" not in rows:
+        return {}
+    own = rows["policy"]["success"]
+    return {n: paired_difference(r["success"], own) for n, r in rows.items() if n != "policy"}
+
+
+def told_of_another(policy, index: int = 1):
+    """``policy`` given the description of human ``index`` of the episode (slot 0 is the target) in place
+    of the target's, everything else as it is (privileged: the instruction is rebuilt from the scene)."""
+
+    def act(carry, state, key):
+        told = instruction_ids(state.sim.humans.appearance, index)
+        return policy.act(carry, state.replace(instruction=told), key)
+
+    name = f"{policy.name} told human {index}'s description"  # params as constants: no `bind`
+    return dataclasses.replace(policy, name=name, act=act, privileged=True, params=None, bind=None)
 
 
 def token_errors(env, policy, bank, polar) -> dict:
@@ -153,8 +179,10 @@ def main(argv=None) -> int:
     )
     n = args.episodes
     bank = evaluate.episode_bank(env, jax.random.PRNGKey(common.DEV_KEY), n, 1)
+    own = agent.sim_policy(params, cfg.model, "policy")
     pols = [
-        agent.sim_policy(params, cfg.model, "policy"),
+        own,
+        told_of_another(own),
         agent.sim_policy(params, cfg.model, "true token", reasoning=agent.true_token),
         *(
             agent.sim_policy(
@@ -188,7 +216,7 @@ def main(argv=None) -> int:
     res = {
         "config": cfg.name, "card": common.card(), "split": args.split, "episodes": n,
         "dev_key": common.DEV_KEY, "params": str(args.workdir), "noise": NOISE, "rows": rows,
-        "token_errors": errors,
+        "success_minus_policy": paired_to_policy(rows), "token_errors": errors,
     }  # fmt: skip
     common.write_json(
         Path(args.out)

@@ -67,3 +67,29 @@ def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_bank(tmp_path
     common.write_json(path, {k: v for k, v in old.items() if k != "worlds"})
     with pytest.raises(SystemExit, match=r"--baselines: .* holds episodes 8, worlds unrecorded"):
         common.partial_table(path, ns(splits=None, baselines=[]), flags)  # a file from before the field
+
+
+def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):
+    """perception_gap's description test: the wrapped policy sees human 1's description, not the target's,
+    and the paired difference is taken over the same episodes."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import jax
+    import jax.numpy as jnp
+    import perception_gap as pg
+
+    from trackvla_jax.sim.env import EnvConfig, make_env
+    from trackvla_jax.sim.instructions import instruction_ids, instruction_text
+    from trackvla_jax.sim.policies import Policy
+
+    env = make_env(EnvConfig(split="STT", num_views=1, image_size=32))  # the config of test_rollout's resets
+    state = jax.jit(env.reset)(jax.random.PRNGKey(3))
+    seen = Policy("seen", init=lambda s: s.instruction, act=lambda c, s, k: (s.instruction, jnp.zeros(3)))
+    told = pg.told_of_another(seen)
+    assert told.name == "seen told human 1's description" and told.privileged and told.bind is None
+    got, _ = told.act(told.init(state), state, jax.random.PRNGKey(0))
+    want = instruction_ids(state.sim.humans.appearance, 1)
+    assert instruction_text(got) == instruction_text(want) != instruction_text(state.instruction)  # distinct
+    rows = {"policy": {"success": [1, 1, 0, 0]}, "other": {"success": [0, 1, 0, 0]}}
+    d = pg.paired_to_policy(rows)["other"]
+    assert d["n"] == 4 and d["mean"] == -0.25 and d["lo"] < -0.25 < d["hi"]
+    assert pg.paired_to_policy({"other": rows["other"]}) == {}
