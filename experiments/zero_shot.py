@@ -81,7 +81,7 @@ def evaluate_rows(args) -> dict:
         for pol in pols:
             name = pol.name
             recs, timing = evaluate.run_episodes(
-                env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank
+                env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank, label=f"{name} on {task}"
             )
             row = f"{task}/{name}"
             out["rows"][row] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}

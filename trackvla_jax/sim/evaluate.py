@@ -116,6 +116,7 @@ def run_episodes(
     progress: bool = True,
     bank: State | None = None,
     place=None,
+    label: str | None = None,
 ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
     """Play ``num_episodes`` episodes of ``policy`` in ``env`` on ``num_worlds`` parallel worlds.
 
@@ -124,7 +125,8 @@ def run_episodes(
     (wall_s, world_steps, worlds). ``bank`` may be given to play the same episodes with several policies
     (as built by `episode_bank`; it is not consumed). ``place(bank) -> bank``, when given, puts the bank
     where it is to be played, e.g. its worlds sharded over devices (`trackvla_jax.sharding.worlds_sharding`;
-    ``num_worlds`` must then be a multiple of the device count).
+    ``num_worlds`` must then be a multiple of the device count). ``label`` names the progress bar
+    (default: "<policy> on <split>").
     """
     if num_episodes < 1 or num_worlds < 1:
         raise ValueError(f"num_episodes/num_worlds: expected >= 1, got {num_episodes}/{num_worlds}")
@@ -147,7 +149,7 @@ def run_episodes(
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=num_worlds * per_world, desc=f"{policy.name} on {env.cfg.split}", unit="ep")
+        bar = tqdm(total=num_worlds * per_world, desc=label or f"{policy.name} on {env.cfg.split}", unit="ep")
     steps = 0
     while steps < max_steps:
         state, carry, events = run(params, state, carry, keys, jnp.int32(steps))
