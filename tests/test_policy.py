@@ -25,18 +25,20 @@ def tiny():
     return cfg, model_lib.init_params(cfg, 0)
 
 
-def _in_view_reasoning(cfg, params, max_angle: float):
+def _in_view_reasoning(cfg, params, max_angle: float, sharpen: float = 1.0):
     """A copy of ``params`` whose reasoning logits can only pick sectors within +-max_angle of the front.
 
     The LM-head rows of every other reasoning token (and <invalid>) are zeroed, so their logits are 0 and
     the argmax falls on an in-view sector (a random model otherwise favours bearings behind a 1-view rig,
-    whose TIM strips clip to the image edge whatever the field of view).
+    whose TIM strips clip to the image edge whatever the field of view). The kept rows are scaled by
+    ``sharpen``: a confident head, whose confidence C = 1 - H / log K is not a difference of two numbers
+    near 1 (an untrained head's is, and two compiled graphs' orders of summing H then show in TIM's gate).
     """
     from trackvla_jax import polar_cot
 
     k = cfg.polar.vocab_size
     angle, _, valid = polar_cot.decode(cfg.polar, jnp.arange(k))
-    keep = (valid & (jnp.abs(angle) < max_angle)).astype(jnp.float32)[:, None]
+    keep = sharpen * (valid & (jnp.abs(angle) < max_angle)).astype(jnp.float32)[:, None]
     out = jax.tree.map(lambda x: x, params)
     head = out["llm"]["lm_head"]
     lo = cfg.reason_offset
@@ -49,7 +51,7 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
     from trackvla_jax.sim.camera import CameraJitter
 
     cfg, params = tiny
-    params = _in_view_reasoning(cfg, params, np.deg2rad(40.0))
+    params = _in_view_reasoning(cfg, params, np.deg2rad(40.0), sharpen=64.0)  # C ~0.7, not ~4e-4
     # fields of view far enough from the model's 90 deg that the TIM strips land in other columns
     jitter = CameraJitter(hfov_range=(np.deg2rad(55.0), np.deg2rad(65.0)))
     env = make_env(EnvConfig(split="STT", num_views=1, image_size=64, camera_jitter=jitter))
@@ -76,9 +78,7 @@ def test_rollout_under_scan_equals_step_by_step(tiny):
         assert bool(jnp.all(jnp.abs(out.angle) < np.deg2rad(40.0)))
     np.testing.assert_allclose(final.info["robot_pose"], s.info["robot_pose"], atol=1e-4)
     np.testing.assert_allclose(carries.history, carry.history, atol=1e-5)
-    # the gate weights come from C = 1 - H / log K of a near-uniform untrained head: a difference of two
-    # numbers near 1, so the two compiled graphs' orders of summing H show at ~1e-4 in the memory
-    np.testing.assert_allclose(carries.tim.memory, carry.tim.memory, atol=2e-4)
+    np.testing.assert_allclose(carries.tim.memory, carry.tim.memory, atol=1e-5)
     assert float(jnp.max(jnp.abs(carries.tim.memory))) > 0.1  # the memory did take candidates
     assert done.shape == (2, steps)
     assert int(carries.t[0]) == steps
