@@ -6,10 +6,11 @@
 
 Every row is trained online (`train.dagger.fit_online`) with the same recipe and budget, only the
 ablation switch differs (``ROWS``); ``train`` resumes the first unfinished row and may be run again until
-all are done. ``eval`` plays every row, the expert and the colour servo on one bank of DT episodes (and the
-full model on STT and AT), so the rows are paired episode by episode; ``report`` writes ``ablation.md``
-(from ``ablation_<card>.json``) with SR / TR / CR, 95% intervals and the paired differences full minus each
-ablation. The banks come from `common.EVAL_KEY`, which no training round draws from.
+all are done; ``--rows`` names a subset (the full model always among them). ``eval`` plays the rows,
+the expert and the colour servo on one bank of DT episodes (and the full model on STT and AT), so the
+rows are paired episode by episode; ``report`` writes ``ablation.md`` (from ``ablation_<card>.json``) with
+SR / TR / CR, 95% intervals and the paired differences full minus each ablation. The banks come from
+`common.EVAL_KEY`, which no training round draws from.
 """
 
 from __future__ import annotations
@@ -53,7 +54,7 @@ def row_config(name: str, base: str, overrides):
 
 def train(args) -> None:
     t0 = time.perf_counter()
-    for name in ROWS:
+    for name in args.rows:
         left = None if args.time_budget is None else args.time_budget - (time.perf_counter() - t0)
         if left is not None and left <= 0:
             log.info("time budget spent before row %s; run again to continue", name)
@@ -73,9 +74,10 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax.sim.env import EnvConfig, make_env
     from trackvla_jax.train.loop import load_policy_params
 
-    out = {"config": args.config, "card": common.card(), "episodes": args.episodes, "rows": {}}
+    out = {"config": args.config, "set": list(args.set), "card": common.card(), "episodes": args.episodes}
+    out["rows"] = {}
     for split in SPLITS:
-        names = list(ROWS) if split == "DT" else ["full"]
+        names = list(args.rows) if split == "DT" else ["full"]
         base = row_config("full", args.config, args.set).model
         env = make_env(EnvConfig(split=split, num_views=base.num_views, image_size=base.image_size))
         worlds = min(args.worlds, args.episodes)
@@ -110,6 +112,7 @@ def report(args) -> str:
         r = json.loads(f.read_text())
         rows = r["rows"]
         lines += [f"## {r['card']}, config `{r['config']}`, {r['episodes']} episodes per cell", "",
+                  f"Every row trained with `--set {' '.join(r.get('set', []))}` and its switch (`ROWS`).", "",
                   "| split / policy | SR % | TR % | CR % |", "|---|---|---|---|"]  # fmt: skip
         lines += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
         lines += ["", "Paired differences on DT, full minus each row (95% intervals, percentage points):", "",
@@ -137,7 +140,12 @@ def main(argv=None) -> int:
     p.add_argument("--time-budget", type=float, default=None)
     p.add_argument("--episodes", type=int, default=2048)
     p.add_argument("--worlds", type=int, default=1024)
+    p.add_argument(
+        "--rows", nargs="+", choices=list(ROWS), default=list(ROWS),
+        help="train / eval these rows only (eval: 'full' is always played, on every split)",
+    )  # fmt: skip
     args = p.parse_args(argv)
+    args.rows = ["full", *(r for r in dict.fromkeys(args.rows) if r != "full")]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
     logging.getLogger("absl").setLevel(logging.WARNING)
     for mode in args.modes:
