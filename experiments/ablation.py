@@ -115,11 +115,14 @@ def report(args) -> str:
                   f"Every row trained with `--set {' '.join(r.get('set', []))}` and its switch (`ROWS`).", "",
                   "| split / policy | SR % | TR % | CR % |", "|---|---|---|---|"]  # fmt: skip
         lines += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
-        lines += ["", "Paired differences on DT, full minus each row (95% intervals, percentage points):", "",
-                  "| row | SR | TR |", "|---|---|---|"]  # fmt: skip
-        full = rows["DT/full"]
+        full, missing = rows["DT/full"], [n for n in ROWS if f"DT/{n}" not in rows]
+        if missing:
+            lines += ["", f"Not trained and evaluated yet: {', '.join(missing)}."]
+        if len(missing) < len(ROWS) - 1:
+            lines += ["", "Paired differences on DT, full minus each row (95% intervals, percentage points):",
+                      "", "| row | SR | TR |", "|---|---|---|"]  # fmt: skip
         for name in ROWS:
-            if name == "full" or f"DT/{name}" not in rows:
+            if name == "full" or name in missing:
                 continue
             d = {k: paired_difference(full[k], rows[f"DT/{name}"][k]) for k in ("success", "tracking_rate")}
             cell = lambda x: metrics.percent_cell(x, signed=True)
@@ -146,8 +149,7 @@ def main(argv=None) -> int:
     )  # fmt: skip
     args = p.parse_args(argv)
     args.rows = ["full", *(r for r in dict.fromkeys(args.rows) if r != "full")]
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    logging.getLogger("absl").setLevel(logging.WARNING)
+    common.setup_logging()
     for mode in args.modes:
         if mode == "train":
             train(args)

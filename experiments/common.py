@@ -190,10 +190,19 @@ def baselines(args) -> tuple[str, ...]:
     return BASELINES if args.baselines is None else tuple(args.baselines)
 
 
+def setup_logging() -> None:
+    """INFO logs with times on stderr. ``force``: importing orbax already gave the root logger absl's
+    WARNING handler, which would make a plain ``basicConfig`` a no-op and silence every progress line."""
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True
+    )
+    logging.getLogger("absl").setLevel(logging.WARNING)
+
+
 def run_modes(args, evaluate_rows, report) -> int:
     """Run a table script's modes in order (eval prints its wall seconds, report its table), after logging
     is set up and the sizes checked."""
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    setup_logging()
     sizes = {k: getattr(args, k) for k in ("episodes", "worlds", "frames", "batch") if hasattr(args, k)}
     if any(v < 1 for v in sizes.values()):
         raise SystemExit(f"{'/'.join('--' + k for k in sizes)}: expected >= 1, got {sizes}")

@@ -97,7 +97,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="results")
     args = p.parse_args(argv)
     use_fast_cpu_compiles()  # the demo's own XLA:CPU flags (before the backend starts)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", force=True)
+    common.setup_logging()
     if args.episodes < 1:
         raise SystemExit(f"--episodes: expected >= 1, got {args.episodes}")
     variants = [(*_variant(s), False) for s in args.variant] + [(*_variant(s), True) for s in args.online]

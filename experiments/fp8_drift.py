@@ -93,7 +93,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=64)
     p.add_argument("--out", default="results")
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", force=True)
+    common.setup_logging()
     if args.episodes < 1:
         raise SystemExit(f"--episodes: expected >= 1, got {args.episodes}")
     cfg = override(trained_config(args.workdir), f"data.split={args.split}")

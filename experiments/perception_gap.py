@@ -169,9 +169,7 @@ def main(argv=None) -> int:
     p.add_argument("--only", default="", help="play only the rows whose name contains this")
     p.add_argument("--no-rows", action="store_true", help="leave out the success-rate rows")
     args = p.parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True
-    )
+    common.setup_logging()
     cfg = get_config(args.config)
     params = load_policy_params(args.workdir, cfg)
     env = make_env(

@@ -63,9 +63,7 @@ def main(argv=None) -> int:
     p.add_argument("--gaps", nargs="+", default=["2.0,2.0", "1.0,3.5"], metavar="LO,HI")
     p.add_argument("--out", default="results")
     args = p.parse_args(argv)
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True
-    )
+    common.setup_logging()
     params = load_policy_params(args.workdir, get_config(args.config))
     rows = {}
     for gap in args.gaps:

@@ -240,9 +240,8 @@ def main(argv=None) -> int:
         "--no-reference", action="store_true", help="eval: leave out the expert and colour-servo rows"
     )
     args = p.parse_args(argv)
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
-    for noisy in ("absl", "jax._src.xla_bridge"):
-        logging.getLogger(noisy).setLevel(logging.WARNING)
+    common.setup_logging()
+    logging.getLogger("jax._src.xla_bridge").setLevel(logging.WARNING)
     cfg = get_config(args.config, args.set)
     out = Path(args.out)
     for mode in args.modes:

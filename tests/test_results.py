@@ -29,6 +29,7 @@ RESULTS = ROOT / "results"
         ("zero_shot.py", "report", "zero_shot.md", ("zero_shot_*.json",)),
         ("recognition.py", "report", "recognition.md", ("recognition_*.json",)),
         ("memory_need.py", "report", "memory_need.md", ("memory_need_*.json",)),
+        ("ablation.py", "report", "ablation.md", ("ablation_*.json",)),
     ],
 )
 def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, patterns):
@@ -42,6 +43,17 @@ def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, p
         cwd=ROOT,
     )
     assert (tmp_path / table).read_text() == (RESULTS / table).read_text()
+
+
+def test_experiment_logs_show_after_orbax_took_the_root_logger():
+    """Importing orbax gives the root logger absl's WARNING handler; the scripts' progress lines must
+    still show (a run's log held none of its round lines before `common.setup_logging` forced it)."""
+    code = (
+        "import logging, sys; sys.path.insert(0, 'experiments'); import orbax.checkpoint, common; "
+        "common.setup_logging(); logging.getLogger('trackvla_jax.train.dagger').info('round 1/7 collected')"
+    )
+    r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
+    assert "trackvla_jax.train.dagger: round 1/7 collected" in r.stderr, r.stderr
 
 
 def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_bank(tmp_path, monkeypatch):

@@ -114,7 +114,10 @@ def _mesh(args):
 def _setup_logging() -> None:
     import logging
 
-    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    # force: importing orbax gives the root logger absl's WARNING handler first
+    logging.basicConfig(
+        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True
+    )
 
 
 def _demo(args: argparse.Namespace) -> int:
