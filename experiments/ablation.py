@@ -44,7 +44,7 @@ ROWS = {
     "no_cot_no_tim": ("model.use_tim=false", "model.use_cot=false"),
     "tim16": ("model.tim_tokens=16",),
 }
-SPLITS = ("STT", "DT", "AT")
+SPLITS = common.SPLITS
 RECORDS = ("success", "tracking_rate", "collision")
 
 
@@ -82,8 +82,7 @@ def evaluate_rows(args) -> dict:
         env = make_env(EnvConfig(split=split, num_views=base.num_views, image_size=base.image_size))
         worlds = min(args.worlds, args.episodes)
         per = -(-args.episodes // worlds)
-        key = jax.random.PRNGKey(common.EVAL_KEY + SPLITS.index(split))
-        bank = evaluate.episode_bank(env, key, worlds, per)
+        bank = evaluate.episode_bank(env, common.split_key(split), worlds, per)
         pols = []
         for name in names:
             cfg = row_config(name, args.config, args.set)

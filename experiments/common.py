@@ -22,10 +22,23 @@ from trackvla_jax.train.atomic import atomic_write
 
 SIM_STEPS = 20  # control steps per timed `random_rollout`
 
-# Episode banks. Evaluation rows: jax.random.PRNGKey(EVAL_KEY + split index); development work (tuning a
-# baseline, diagnostics): banks drawn from DEV_KEY. No training round draws from either.
+# Episode banks. Evaluation rows: `split_key`; development work (tuning a baseline, choosing a recipe,
+# diagnostics): banks drawn from DEV_KEY. No training round draws from either.
 EVAL_KEY = 424_242
 DEV_KEY = 515_151
+SPLITS = ("STT", "DT", "AT")  # a split's bank follows its index here, whichever splits a run measures
+
+
+def split_key(split: str, bank: str = "eval") -> jax.Array:
+    """The reset key of ``split``'s bank: ``EVAL_KEY + index`` for evaluation rows, ``DEV_KEY + 10 + index``
+    for development banks that choose between recipes (a choice never made on evaluation episodes)."""
+    if split not in SPLITS or bank not in ("eval", "dev"):
+        raise ValueError(
+            f"split_key: expected a split of {SPLITS} and bank 'eval' or 'dev', got {split!r}, {bank!r}"
+        )
+    return jax.random.PRNGKey((EVAL_KEY if bank == "eval" else DEV_KEY + 10) + SPLITS.index(split))
+
+
 DIST_BANDS = (0.6, 1.2, 2.0, 3.0, 5.0)  # band edges (m) of tables by the target's true distance
 # the reference rows of the tables, in their order (`trackvla_jax.sim.policies.POLICIES`)
 BASELINES = ("expert", "box_servo", "color_servo", "random", "stationary")

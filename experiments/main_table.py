@@ -31,7 +31,7 @@ if __package__ in (None, ""):
 import common
 
 log = logging.getLogger("main_table")
-SPLITS = ("STT", "DT", "AT")
+SPLITS = common.SPLITS
 RECORDS = ("success", "tracking_rate", "collision")
 # the paper's Table (EVT-Bench, Habitat): SR / TR / CR on STT, DT, AT; for reference, not comparable
 PAPER = {  # as printed
@@ -59,14 +59,12 @@ def evaluate_rows(args) -> dict:
         if not pols:
             continue
         pols = policies.menu(pols)  # one compile
-        for i, split in enumerate(SPLITS):  # i: the split's bank, whichever splits are measured
+        for split in SPLITS:
             if args.splits and split not in args.splits:
                 continue
             env = make_env(EnvConfig(split=split, num_views=views, image_size=args.image_size))
             worlds = out["worlds"]
-            bank = evaluate.episode_bank(
-                env, jax.random.PRNGKey(common.EVAL_KEY + i), worlds, -(-args.episodes // worlds)
-            )
+            bank = evaluate.episode_bank(env, common.split_key(split), worlds, -(-args.episodes // worlds))
             for pol in pols:
                 name = pol.name
                 recs, timing = evaluate.run_episodes(

@@ -149,13 +149,15 @@ def oracle(horizon: int):
 
 def evaluate_policy(
     cfg, workdir: Path | None, episodes: int, worlds: int, splits, out_dir: Path, horizons=(1,),
-    oracles=False, oracle_reasoning=False, tag=None, reference=True,
+    oracles=False, oracle_reasoning=False, tag=None, reference=True, bank="eval",
 ) -> dict:  # fmt: skip
     """The trained policy of ``workdir`` (None: the reference rows only) beside the expert and the colour
     servo on each split's bank; with ``oracles`` also the expert's plan through the waypoint controller,
     with ``oracle_reasoning`` also the trained policy acting on the true Polar-CoT token (perception
     vs action). ``tag`` names the output file (default: the config's name); ``reference=False`` leaves out
-    the expert and colour-servo rows (a bank's are the same for every run)."""
+    the expert and colour-servo rows (a bank's are the same for every run). ``bank="dev"`` draws the
+    episodes from `common.DEV_KEY` instead of `common.EVAL_KEY`: comparing recipes is a choice, made on
+    development episodes, and the chosen one is then measured once on the evaluation bank."""
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, metrics, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
@@ -168,11 +170,11 @@ def evaluate_policy(
         source = f"params at step {trained_step(workdir)} of {cfg.train.steps}"
     log.info("evaluating %s (%s)", cfg.name, source)
     rows = {}
-    for i, split in enumerate(splits):
+    for split in splits:
         env = make_env(EnvConfig(split=split, num_views=cfg.model.num_views, image_size=cfg.model.image_size))
         w = min(worlds, episodes)
         per = -(-episodes // w)
-        bank = evaluate.episode_bank(env, jax.random.PRNGKey(common.EVAL_KEY + i), w, per)
+        bank_eps = evaluate.episode_bank(env, common.split_key(split, bank), w, per)
         pols = [
             agent.sim_policy(params, cfg.model, name=f"{cfg.name}_h{h}", command_horizon=h)
             for h in (horizons if params is not None else ())
@@ -189,7 +191,7 @@ def evaluate_policy(
         for pol in pols:
             t0 = time.perf_counter()
             recs, _ = evaluate.run_episodes(
-                env, pol, jax.random.PRNGKey(0), episodes, w, bank=bank, progress=False
+                env, pol, jax.random.PRNGKey(0), episodes, w, bank=bank_eps, progress=False
             )
             s = metrics.summarize(recs)
             rows[f"{split}/{pol.name}"] = {
@@ -203,8 +205,9 @@ def evaluate_policy(
                 100 * s["success"]["hi"], 100 * s["tracking_rate"]["mean"], 100 * s["collision"]["mean"],
                 s["success"]["n"], time.perf_counter() - t0,
             )  # fmt: skip
-    res = {"config": cfg.name, "card": common.card(), "episodes": episodes, "params": source, "rows": rows}
-    tag = "reference" if params is None else (tag or cfg.name)
+    res = {"config": cfg.name, "card": common.card(), "episodes": episodes, "bank": bank, "params": source}
+    res["rows"] = rows
+    tag = ("reference" if params is None else (tag or cfg.name)) + ("_dev" if bank == "dev" else "")
     common.write_json(out_dir / f"online_eval_{tag}_{common.slug(common.card())}.json", res)
     return res
 
@@ -221,7 +224,7 @@ def main(argv=None) -> int:
     p.add_argument("--time-budget", type=float, default=None, help="train: stop on a checkpoint before this")
     p.add_argument("--episodes", type=int, default=2048)
     p.add_argument("--worlds", type=int, default=1024)
-    p.add_argument("--splits", nargs="*", default=["STT", "DT"])
+    p.add_argument("--splits", nargs="*", default=["STT", "DT"], choices=common.SPLITS)
     p.add_argument("--horizons", nargs="*", type=int, default=[1], help="eval: command horizons")
     p.add_argument("--oracles", action="store_true", help="eval: also the expert plan through the controller")
     p.add_argument(
@@ -235,6 +238,10 @@ def main(argv=None) -> int:
         metavar="KEY=VALUE,...",
         help="steptime: overrides of one variant, comma-separated (repeat; the first is the baseline)",
     )
+    p.add_argument(
+        "--bank", choices=["eval", "dev"], default="eval",
+        help="eval: the evaluation banks, or development banks (to choose between recipes)",
+    )  # fmt: skip
     p.add_argument("--reference-only", action="store_true", help="eval: no trained policy, reference rows")
     p.add_argument(
         "--no-reference", action="store_true", help="eval: leave out the expert and colour-servo rows"
@@ -252,7 +259,7 @@ def main(argv=None) -> int:
             evaluate_policy(
                 cfg, None if args.reference_only else Path(args.workdir), args.episodes, args.worlds,
                 args.splits, out, args.horizons, args.oracles, args.oracle_reasoning, args.tag,
-                not args.no_reference,
+                not args.no_reference, args.bank,
             )  # fmt: skip
         elif mode == "steptime":
             steptime(cfg, [[x for x in v.split(",") if x] for v in (args.variant or [""])], out)

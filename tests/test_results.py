@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import jax
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,6 +56,18 @@ def test_experiment_logs_show_after_orbax_took_the_root_logger():
     )
     r = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True)
     assert "trackvla_jax.train.dagger: round 1/7 collected" in r.stderr, r.stderr
+
+
+def test_a_splits_bank_follows_the_split_not_the_order_asked_and_dev_banks_are_apart():
+    sys.path.insert(0, str(ROOT / "experiments"))
+    import common
+
+    keys = {(s, b): tuple(np.asarray(common.split_key(s, b))) for s in common.SPLITS for b in ("eval", "dev")}
+    assert len(set(keys.values())) == 6  # every split and bank its own episodes
+    assert keys["DT", "eval"] == tuple(np.asarray(jax.random.PRNGKey(common.EVAL_KEY + 1)))  # run 3's DT bank
+    for bad in (("dt", "eval"), ("DT", "test")):
+        with pytest.raises(ValueError, match="split_key"):
+            common.split_key(*bad)
 
 
 def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_bank(tmp_path, monkeypatch):
