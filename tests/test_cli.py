@@ -119,6 +119,17 @@ def test_a_bad_flag_in_a_fresh_process_prints_no_traceback_and_no_import_noise()
     assert "warp" not in run.stdout + run.stderr
 
 
+def test_progress_lines_show_when_a_checkpoint_read_imported_orbax_first():
+    """`demo --checkpoint` reads the export (orbax, whose import installs absl's WARNING handler on the root
+    logger) before logging is set up; the run's INFO lines must still show."""
+    code = (
+        "import logging, orbax.checkpoint; from trackvla_jax import cli; cli._setup_logging(); "
+        "logging.getLogger('trackvla_jax.demo').info('training round 1')"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert "training round 1" in r.stderr, r.stderr
+
+
 def test_a_checkpoint_loads_with_fp8_llm_kernels_and_nothing_else_of_its_model_changes():
     import argparse
 

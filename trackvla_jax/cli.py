@@ -114,10 +114,10 @@ def _mesh(args):
 def _setup_logging() -> None:
     import logging
 
-    # force: importing orbax gives the root logger absl's WARNING handler first
-    logging.basicConfig(
-        level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S", force=True
-    )
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
+    # importing orbax (a --checkpoint read first) gives the root logger absl's handler, which makes the line
+    # above a no-op and leaves the level at WARNING: let INFO through whichever handler it has
+    logging.getLogger().setLevel(logging.INFO)
 
 
 def _demo(args: argparse.Namespace) -> int:
