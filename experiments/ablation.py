@@ -6,9 +6,9 @@
 
 Every row is trained online (`train.dagger.fit_online`) with the same recipe and budget, only the
 ablation switch differs (``ROWS``); ``train`` resumes the first unfinished row and may be run again until
-all are done; ``--rows`` names a subset (the full model always among them). ``eval`` plays the rows,
-the expert and the colour servo on one bank of DT episodes (and the full model on STT and AT), so the
-rows are paired episode by episode; ``report`` writes ``ablation.md`` (from ``ablation_<card>.json``) with
+all are done; ``--rows`` names a subset. ``eval`` plays the rows (and the full model, the reference of the
+pairs), the expert and the colour servo on one bank of DT episodes (and the full model on STT and AT), so
+the rows are paired episode by episode; ``report`` writes ``ablation.md`` (from ``ablation_<card>.json``) with
 SR / TR / CR, 95% intervals and the paired differences full minus each ablation. The banks come from
 `common.EVAL_KEY`, which no training round draws from.
 """
@@ -68,21 +68,48 @@ def train(args) -> None:
             return  # stopped on the budget
 
 
+def kept_rows(path: Path, out: dict) -> dict:
+    """The rows of the table at ``path`` that an ``eval --keep`` keeps: {} when there is no file; else its
+    rows, once its recipe and bank (config, set, episodes, worlds) are checked to be ``out``'s."""
+    if not path.exists():
+        return {}
+    old = json.loads(path.read_text())
+    fields = ("config", "set", "episodes", "worlds")
+    have, want = ({k: d.get(k, "unrecorded") for k in fields} for d in (old, out))
+    if have != want:
+        raise SystemExit(f"--keep: {path} holds {have}, not {want}; its rows would not pair with new ones")
+    return old["rows"]
+
+
+def _ordered(rows: dict) -> dict:
+    order = [f"{s}/{n}" for s in SPLITS for n in (*ROWS, "expert", "color_servo")]
+    return {k: rows[k] for k in sorted(rows, key=order.index)}
+
+
 def evaluate_rows(args) -> dict:
+    """Plays the rows (module docstring) and writes ``ablation_<card>.json``. With ``--keep`` the rows the
+    file already holds stay as measured and only the others are played, with the expert replayed on every
+    split played as a check of the bank (``bank_check``: episodes whose success differs from the file's)."""
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
     from trackvla_jax.train.loop import load_policy_params
 
+    path = Path(args.out) / f"ablation_{common.slug(common.card())}.json"
+    worlds = min(args.worlds, args.episodes)
     out = {"config": args.config, "set": list(args.set), "card": common.card(), "episodes": args.episodes}
-    out["rows"] = {}
-    for split in SPLITS:
-        names = list(args.rows) if split == "DT" else ["full"]
+    out.update(worlds=worlds, rows={}, bank_check={})
+    kept = kept_rows(path, out) if args.keep else {}
+    for split in args.splits:
+        asked = ["full", *(n for n in args.rows if n != "full")] if split == "DT" else ["full"]
+        names = [n for n in asked if f"{split}/{n}" not in kept]
+        servo = [] if f"{split}/color_servo" in kept else [policies.color_servo()]
+        if not names and not servo and f"{split}/expert" in kept:
+            log.info("%s: every row is kept; nothing to play", split)
+            continue
         base = row_config("full", args.config, args.set).model
         env = make_env(EnvConfig(split=split, num_views=base.num_views, image_size=base.image_size))
-        worlds = min(args.worlds, args.episodes)
-        per = -(-args.episodes // worlds)
-        bank = evaluate.episode_bank(env, common.split_key(split), worlds, per)
+        bank = evaluate.episode_bank(env, common.split_key(split), worlds, -(-args.episodes // worlds))
         pols = []
         for name in names:
             cfg = row_config(name, args.config, args.set)
@@ -90,11 +117,19 @@ def evaluate_rows(args) -> dict:
                 raise SystemExit(f"row {name}: its run has not finished; run `train` again to resume it")
             params = load_policy_params(Path(args.workdir) / name, cfg)
             pols.append(agent.sim_policy(params, cfg.model, name=name))
-        for pol in policies.menu((*pols, policies.expert(), policies.color_servo())):  # one compile
+        for pol in policies.menu((*pols, policies.expert(), *servo)):  # one compile; expert: bank check
             recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank)
-            out["rows"][f"{split}/{pol.name}"] = {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+            key, rec = f"{split}/{pol.name}", {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+            if key in kept:  # the expert replayed on a kept bank
+                out["bank_check"][split] = int(np.sum(np.asarray(rec["success"]) != kept[key]["success"]))
+                log.log(logging.WARNING if out["bank_check"][split] else logging.INFO,
+                        "%s: the expert's success differs from the kept file's in %d episodes",
+                        split, out["bank_check"][split])  # fmt: skip
+                rec = kept[key]
+            out["rows"][key] = rec
             log.info("%s %-14s SR %.1f%%", split, pol.name, 100 * np.mean(recs["success"]))
-    common.write_json(Path(args.out) / f"ablation_{common.slug(common.card())}.json", out)
+    out["rows"] = _ordered({**kept, **out["rows"]})
+    common.write_json(path, out)
     return out
 
 
@@ -142,12 +177,14 @@ def main(argv=None) -> int:
     p.add_argument("--time-budget", type=float, default=None)
     p.add_argument("--episodes", type=int, default=2048)
     p.add_argument("--worlds", type=int, default=1024)
+    p.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS), help="eval: these splits")
+    p.add_argument("--keep", action="store_true", help="eval: keep the card's file's rows")
     p.add_argument(
         "--rows", nargs="+", choices=list(ROWS), default=list(ROWS),
-        help="train / eval these rows only (eval: 'full' is always played, on every split)",
+        help="train / eval these rows only (eval: 'full' always, on every split)",
     )  # fmt: skip
     args = p.parse_args(argv)
-    args.rows = ["full", *(r for r in dict.fromkeys(args.rows) if r != "full")]
+    args.rows = list(dict.fromkeys(args.rows))
     common.setup_logging()
     for mode in args.modes:
         if mode == "train":

@@ -95,6 +95,28 @@ def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_bank(tmp_path
         common.partial_table(path, ns(splits=None, baselines=[]), flags)  # a file from before the field
 
 
+def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_bank(tmp_path, monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import ablation
+
+    path = tmp_path / "ablation_cpu.json"
+    out = {"config": "scratch64", "set": ["data.split=DT"], "card": "cpu", "episodes": 8, "worlds": 8}
+    assert ablation.kept_rows(path, out) == {}  # no file yet: every row is played
+    rows = {"DT/full": {"success": [1.0]}, "STT/full": {"success": [0.0]}}
+    ablation.common.write_json(path, {**out, "rows": rows})
+    assert ablation.kept_rows(path, out) == rows
+    for field, other in (("set", []), ("episodes", 16), ("worlds", 4), ("config", "tiny")):
+        with pytest.raises(SystemExit, match=f"--keep: .* holds .*'{field}'"):
+            ablation.kept_rows(path, {**out, field: other})
+    ablation.common.write_json(path, {k: v for k, v in out.items() if k != "worlds"} | {"rows": rows})
+    with pytest.raises(SystemExit, match="'worlds': 'unrecorded'"):
+        ablation.kept_rows(path, out)  # a file from before the field
+    keys = ["DT/expert", "STT/full", "DT/tim16", "AT/color_servo", "DT/full", "DT/no_tim"]
+    assert list(ablation._ordered(dict.fromkeys(keys))) == [
+        "STT/full", "DT/full", "DT/no_tim", "DT/tim16", "DT/expert", "AT/color_servo",
+    ]  # fmt: skip
+
+
 def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):
     """perception_gap's description test: the wrapped policy sees human 1's description, not the target's,
     and the paired difference is taken over the same episodes."""
