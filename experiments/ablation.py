@@ -68,17 +68,23 @@ def train(args) -> None:
             return  # stopped on the budget
 
 
-def kept_rows(path: Path, out: dict) -> dict:
-    """The rows of the table at ``path`` that an ``eval --keep`` keeps: {} when there is no file; else its
-    rows, once its recipe and bank (config, set, episodes, worlds) are checked to be ``out``'s."""
+def kept_table(path: Path, out: dict, keep: bool) -> dict:
+    """What an ``eval`` keeps of the table at ``path``: with ``keep``, the file (or {} when there is none),
+    once its recipe and bank (config, set, episodes, worlds) are checked to be ``out``'s; without, {}, and
+    a file with rows of splits that ``out`` does not measure is refused (they would be lost)."""
     if not path.exists():
         return {}
     old = json.loads(path.read_text())
+    if not keep:
+        lost = ", ".join(sorted({k.split("/")[0] for k in old.get("rows", {})} - set(out["splits"])))
+        if lost:
+            raise SystemExit(f"--splits: {path} holds {lost} rows this eval would lose; add --keep")
+        return {}
     fields = ("config", "set", "episodes", "worlds")
     have, want = ({k: d.get(k, "unrecorded") for k in fields} for d in (old, out))
     if have != want:
         raise SystemExit(f"--keep: {path} holds {have}, not {want}; its rows would not pair with new ones")
-    return old["rows"]
+    return old
 
 
 def _ordered(rows: dict) -> dict:
@@ -98,8 +104,9 @@ def evaluate_rows(args) -> dict:
     path = Path(args.out) / f"ablation_{common.slug(common.card())}.json"
     worlds = min(args.worlds, args.episodes)
     out = {"config": args.config, "set": list(args.set), "card": common.card(), "episodes": args.episodes}
-    out.update(worlds=worlds, rows={}, bank_check={})
-    kept = kept_rows(path, out) if args.keep else {}
+    out.update(worlds=worlds, splits=list(args.splits))
+    old = kept_table(path, out, args.keep)
+    kept, out["rows"], out["bank_check"] = old.get("rows", {}), {}, dict(old.get("bank_check", {}))
     for split in args.splits:
         asked = ["full", *(n for n in args.rows if n != "full")] if split == "DT" else ["full"]
         names = [n for n in asked if f"{split}/{n}" not in kept]
@@ -129,6 +136,7 @@ def evaluate_rows(args) -> dict:
             out["rows"][key] = rec
             log.info("%s %-14s SR %.1f%%", split, pol.name, 100 * np.mean(recs["success"]))
     out["rows"] = _ordered({**kept, **out["rows"]})
+    out["splits"] = [s for s in SPLITS if any(k.startswith(f"{s}/") for k in out["rows"])]
     common.write_json(path, out)
     return out
 
