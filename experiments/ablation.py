@@ -68,23 +68,17 @@ def train(args) -> None:
             return  # stopped on the budget
 
 
-def kept_table(path: Path, out: dict, keep: bool) -> dict:
-    """What an ``eval`` keeps of the table at ``path``: with ``keep``, the file (or {} when there is none),
-    once its recipe and bank (config, set, episodes, worlds) are checked to be ``out``'s; without, {}, and
-    a file with rows of splits that ``out`` does not measure is refused (they would be lost)."""
-    if not path.exists():
-        return {}
-    old = json.loads(path.read_text())
-    if not keep:
-        lost = ", ".join(sorted({k.split("/")[0] for k in old.get("rows", {})} - set(out["splits"])))
-        if lost:
-            raise SystemExit(f"--splits: {path} holds {lost} rows this eval would lose; add --keep")
-        return {}
-    fields = ("config", "set", "episodes", "worlds")
-    have, want = ({k: d.get(k, "unrecorded") for k in fields} for d in (old, out))
-    if have != want:
-        raise SystemExit(f"--keep: {path} holds {have}, not {want}; its rows would not pair with new ones")
-    return old
+def kept_table(path: Path, out: dict, splits: list[str], keep: bool) -> dict:
+    """What an ``eval`` of ``splits`` keeps of the table at ``path``: with ``keep``, the file (or {}),
+    checked by `common.held_table` to hold ``out``'s recipe and bank (config, set, episodes, worlds);
+    without, {}, and a file with rows of other splits is refused (they would be lost)."""
+    if keep:
+        return common.held_table(path, {k: out[k] for k in ("config", "set", "episodes", "worlds")}, "--keep")
+    old = json.loads(path.read_text()) if path.exists() else {}
+    lost = ", ".join(sorted({k.split("/")[0] for k in old.get("rows", {})} - set(splits)))
+    if lost:
+        raise SystemExit(f"--splits: {path} holds {lost} rows this eval would lose; add --keep")
+    return {}
 
 
 def _ordered(rows: dict) -> dict:
@@ -104,8 +98,8 @@ def evaluate_rows(args) -> dict:
     path = Path(args.out) / f"ablation_{common.slug(common.card())}.json"
     worlds = min(args.worlds, args.episodes)
     out = {"config": args.config, "set": list(args.set), "card": common.card(), "episodes": args.episodes}
-    out.update(worlds=worlds, splits=list(args.splits))
-    old = kept_table(path, out, args.keep)
+    out["worlds"] = worlds
+    old = kept_table(path, out, args.splits, args.keep)
     kept, out["rows"], out["bank_check"] = old.get("rows", {}), {}, dict(old.get("bank_check", {}))
     for split in args.splits:
         asked = ["full", *(n for n in args.rows if n != "full")] if split == "DT" else ["full"]

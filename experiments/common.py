@@ -232,24 +232,30 @@ def bank_of(args) -> dict:
     return {"episodes": args.episodes, "worlds": worlds, "image_size": args.image_size}
 
 
-def partial_table(path: Path, args, flags: list[str]) -> dict:
-    """What an ``eval`` that measures part of a table keeps: the card's JSON at ``path``, when one of the
-    ``flags`` (e.g. ``["--tasks"]``) was given and the file exists, checked to hold the same `bank_of`
-    ``args``; else {} (a full eval writes the file afresh). Rows measured now replace theirs."""
-    given = [f for f in flags if getattr(args, f.lstrip("-").replace("-", "_")) is not None]
-    if not given or not path.exists():
+def held_table(path: Path, want: dict, flag: str) -> dict:
+    """The JSON at ``path`` (or {} when there is none), checked to record ``want``'s fields as ``want``
+    has them, so that rows kept from it pair with rows measured now; ``flag`` (what asked to keep it)
+    names the refusal."""
+    if not path.exists():
         return {}
     old = json.loads(path.read_text())
-    want = bank_of(args)
     have = {k: old.get(k, "unrecorded") for k in want}
     if have != want:
         held = ", ".join(f"{k} {v}" for k, v in have.items())
         asked = ", ".join(f"{k} {v}" for k, v in want.items())
         raise SystemExit(
-            f"{'/'.join(given)}: {path} holds {held}, not {asked}; its rows would not be paired with new "
-            f"ones: measure the whole table (leave out {'/'.join(given)}) or match it"
+            f"{flag}: {path} holds {held}, not {asked}; its rows would not be paired with new "
+            f"ones: measure the whole table (leave out {flag}) or match it"
         )
     return old
+
+
+def partial_table(path: Path, args, flags: list[str]) -> dict:
+    """What an ``eval`` that measures part of a table keeps: the card's JSON at ``path``, when one of the
+    ``flags`` (e.g. ``["--tasks"]``) was given, checked by `held_table` to hold the same `bank_of`
+    ``args``; else {} (a full eval writes the file afresh). Rows measured now replace theirs."""
+    given = [f for f in flags if getattr(args, f.lstrip("-").replace("-", "_")) is not None]
+    return held_table(path, bank_of(args), "/".join(given)) if given else {}
 
 
 def write_table(out_dir, name: str, lines: list[str]) -> str:

@@ -101,20 +101,19 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
 
     path = tmp_path / "ablation_cpu.json"
     out = {"config": "scratch64", "set": ["data.split=DT"], "card": "cpu", "episodes": 8, "worlds": 8}
-    out["splits"] = ["DT"]
-    assert ablation.kept_table(path, out, keep=True) == {}  # no file yet: every row is played
+    assert ablation.kept_table(path, out, ["DT"], keep=True) == {}  # no file yet: every row is played
     old = {**out, "rows": {"DT/full": {"success": [1.0]}, "STT/full": {"success": [0.0]}}}
     ablation.common.write_json(path, old)
-    assert ablation.kept_table(path, out, keep=True) == old
+    assert ablation.kept_table(path, out, ["DT"], keep=True) == old
     with pytest.raises(SystemExit, match="holds STT rows this eval would lose; add --keep"):
-        ablation.kept_table(path, out, keep=False)  # a DT-only eval would drop the STT row
-    assert ablation.kept_table(path, {**out, "splits": list(ablation.SPLITS)}, keep=False) == {}  # afresh
+        ablation.kept_table(path, out, ["DT"], keep=False)  # a DT-only eval would drop the STT row
+    assert ablation.kept_table(path, out, list(ablation.SPLITS), keep=False) == {}  # afresh
     for field, other in (("set", []), ("episodes", 16), ("worlds", 4), ("config", "tiny")):
-        with pytest.raises(SystemExit, match=f"--keep: .* holds .*'{field}'"):
-            ablation.kept_table(path, {**out, field: other}, keep=True)
+        with pytest.raises(SystemExit, match=f"--keep: .* holds .*{field} "):
+            ablation.kept_table(path, {**out, field: other}, ["DT"], keep=True)
     ablation.common.write_json(path, {k: v for k, v in old.items() if k != "worlds"})
-    with pytest.raises(SystemExit, match="'worlds': 'unrecorded'"):
-        ablation.kept_table(path, out, keep=True)  # a file from before the field
+    with pytest.raises(SystemExit, match="worlds unrecorded"):
+        ablation.kept_table(path, out, ["DT"], keep=True)  # a file from before the field
     keys = ["DT/expert", "STT/full", "DT/tim16", "AT/color_servo", "DT/full", "DT/no_tim"]
     assert list(ablation._ordered(dict.fromkeys(keys))) == [
         "STT/full", "DT/full", "DT/no_tim", "DT/tim16", "DT/expert", "AT/color_servo",
