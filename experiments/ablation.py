@@ -16,6 +16,7 @@ SR / TR / CR, 95% intervals and the paired differences full minus each ablation.
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import logging
 import sys
@@ -135,6 +136,23 @@ def evaluate_rows(args) -> dict:
     return out
 
 
+ORDER = ("full", "no_tim", "no_cot_no_tim")  # the paper's ordering on DT SR: full > w/o TIM > w/o both
+
+
+def ordering_lines(rows: dict) -> list[str]:
+    """The report's plain statement of whether the DT rows show the paper's ordering (``ORDER``), each
+    step a paired SR difference: above 0 (its interval excludes 0), unresolved, or reversed."""
+    have = [n for n in ORDER if f"DT/{n}" in rows]
+    if len(have) < 2:
+        return []
+    out = ["", "The paper's ordering on DT SR, full > w/o TIM > w/o Polar-CoT and TIM, step by step:", ""]
+    for a, b in itertools.pairwise(have):
+        d = paired_difference(rows[f"DT/{a}"]["success"], rows[f"DT/{b}"]["success"])
+        verdict = "holds" if d["lo"] > 0 else "reversed" if d["hi"] < 0 else "not resolved by the interval"
+        out.append(f"- {a} - {b}: {metrics.percent_cell(d, signed=True)} points: {verdict}")
+    return out
+
+
 def _pct(x) -> str:
     return " | ".join(common.rate_cell(x, k) for k in RECORDS)
 
@@ -163,7 +181,7 @@ def report(args) -> str:
             d = {k: paired_difference(full[k], rows[f"DT/{name}"][k]) for k in ("success", "tracking_rate")}
             cell = lambda x: metrics.percent_cell(x, signed=True)
             lines.append(f"| full - {name} | {cell(d['success'])} | {cell(d['tracking_rate'])} |")
-        lines.append("")
+        lines += [*ordering_lines(rows), ""]
     text = "\n".join(lines)
     common.write_text(Path(args.out) / "ablation.md", text)
     return text

@@ -10,7 +10,11 @@ re-encoded), which maps the size of a token error to the success rate it costs; 
 only where the target is in view (true elsewhere), then only where it is unseen, which splits the gap
 between the two kinds of step; and the policy told another person's description (human 1's, a distractor:
 distinct from the target on STT, a look-alike on DT), which shows how much of its tracking rests on the
-description rather than on whom it starts behind. ``--token-errors`` also
+description rather than on whom it starts behind; and, for a model with TIM, the policy with its TIM kept
+empty (every confidence handed to the next TIM step set to 0, so the memory never adopts a candidate and
+stays masked) and with its TIM fed the true tokens (the label and confidence 1, or 0 for ``<invalid>``, the
+TIM input training gives it, `tim.teacher_forced`) while it acts on its own, which tells what the memory
+does at run time from what the policy's own tokens do to the memory. ``--token-errors`` also
 measures the policy's own tokens against the labels along its own trajectories: how often it says
 ``<invalid>`` wrongly or misses it, and the angle / distance error quantiles when both are valid.
 
@@ -97,6 +101,25 @@ def told_of_another(policy, index: int = 1):
     return dataclasses.replace(policy, name=name, act=act, privileged=True, params=None, bind=None)
 
 
+def tim_fed(policy, polar, how: str):
+    """``policy`` with what its next TIM step reads replaced after every step (privileged): ``how`` is
+    "empty" (confidence 0: the memory never adopts a candidate) or "true" (the state's label as the token,
+    confidence 1 for a sector and 0 for ``<invalid>``, as `tim.teacher_forced` gives it in training)."""
+    if how not in ("empty", "true"):
+        raise ValueError(f"how: expected 'empty' or 'true', got {how!r}")
+
+    def act(carry, state, key):
+        carry, command = policy.act(carry, state, key)
+        label = state.info["label"]
+        if how == "empty":
+            return carry.replace(prev_confidence=jnp.zeros_like(carry.prev_confidence)), command
+        conf = (label != polar.invalid_id).astype(carry.prev_confidence.dtype)
+        return carry.replace(prev_token=label.astype(carry.prev_token.dtype), prev_confidence=conf), command
+
+    name = {"empty": "TIM kept empty", "true": "TIM fed the true tokens, acting on its own"}[how]
+    return dataclasses.replace(policy, name=name, act=act, privileged=True, params=None, bind=None)
+
+
 def token_errors(env, policy, bank, polar) -> dict:
     """The policy's own Polar-CoT tokens against the labels of the states they were predicted in, over the
     first episode of every world of ``bank`` (steps before the episode ends). Angle errors are wrapped to
@@ -160,17 +183,23 @@ def _by_distance(true_dist, labelled, said_valid, dist_err, edges=common.DIST_BA
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--config", default="scratch64")
+    p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE", help="the run's config overrides")
     p.add_argument("--workdir", default="checkpoints/scratch64", help="a training workdir or its params")
     p.add_argument("--split", default="STT", choices=["STT", "DT", "AT"])
     p.add_argument("--episodes", type=int, default=32)
     p.add_argument("--out", default="results")
     p.add_argument("--token-errors", action="store_true", help="also the own token's errors (docstring)")
     p.add_argument("--tag", default=None, help="the output file's name part (default: none)")
-    p.add_argument("--only", default="", help="play only the rows whose name contains this")
+    p.add_argument(
+        "--only",
+        nargs="*",
+        default=[""],
+        help="play only the policy row (the pairs' reference) and those whose name contains one of these",
+    )
     p.add_argument("--no-rows", action="store_true", help="leave out the success-rate rows")
     args = p.parse_args(argv)
     common.setup_logging()
-    cfg = get_config(args.config)
+    cfg = get_config(args.config, args.set)
     params = load_policy_params(args.workdir, cfg)
     env = make_env(
         EnvConfig(split=args.split, num_views=cfg.model.num_views, image_size=cfg.model.image_size)
@@ -195,13 +224,14 @@ def main(argv=None) -> int:
                          reasoning=own_token_where(cfg.model, True)),
         agent.sim_policy(params, cfg.model, "own token where the target is unseen, else true",
                          reasoning=own_token_where(cfg.model, False)),
+        *(tim_fed(own, cfg.model.polar, how) for how in ("empty", "true") if cfg.model.use_tim),
     ]  # fmt: skip
     rows, errors = {}, None
     if args.token_errors:
         t0 = time.perf_counter()
         errors = token_errors(env, pols[0], bank, cfg.model.polar)
         log.info("own-token errors (%.0f s): %s", time.perf_counter() - t0, errors)
-    for pol in [] if args.no_rows else [q for q in pols if args.only in q.name]:
+    for pol in [] if args.no_rows else [own, *(q for q in pols[1:] if any(o in q.name for o in args.only))]:
         t0 = time.perf_counter()
         recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), n, n, bank=bank, progress=False)
         s = metrics.summarize(recs)

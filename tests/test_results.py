@@ -6,6 +6,7 @@ import argparse
 import shutil
 import subprocess
 import sys
+import types
 from pathlib import Path
 
 import jax
@@ -118,6 +119,12 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     assert list(ablation._ordered(dict.fromkeys(keys))) == [
         "STT/full", "DT/full", "DT/no_tim", "DT/tim16", "DT/expert", "AT/color_servo",
     ]  # fmt: skip
+    ones, zeros = {"success": [1.0] * 40}, {"success": [0.0] * 40}
+    assert ablation.ordering_lines({"DT/full": ones}) == []  # one row: no ordering to state
+    lines = ablation.ordering_lines({"DT/full": zeros, "DT/no_tim": ones, "DT/no_cot_no_tim": ones})
+    assert lines[-2] == "- full - no_tim: -100.0 [-100.0, -100.0] points: reversed"
+    assert lines[-1] == "- no_tim - no_cot_no_tim: +0.0 [+0.0, +0.0] points: not resolved by the interval"
+    assert ablation.ordering_lines({"DT/full": ones, "DT/no_cot_no_tim": zeros})[-1].endswith("holds")
 
 
 def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):
@@ -144,3 +151,39 @@ def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeyp
     d = pg.paired_to_policy(rows)["other"]
     assert d["n"] == 4 and d["mean"] == -0.25 and d["lo"] < -0.25 < d["hi"]
     assert pg.paired_to_policy({"other": rows["other"]}) == {}
+
+
+def test_a_policy_with_its_tim_fed_reads_only_the_replaced_token_and_confidence(monkeypatch):
+    """perception_gap's TIM rows: after each step the next TIM update reads confidence 0 ("empty": the memory
+    never adopts a candidate) or the state's label with confidence 1 / 0 for <invalid> ("true")."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import jax.numpy as jnp
+    import perception_gap as pg
+
+    from trackvla_jax import policy as policy_lib
+    from trackvla_jax.configs import get_config
+    from trackvla_jax.sim.policies import Policy
+
+    cfg = get_config("tiny").model
+    inv = cfg.polar.invalid_id
+
+    def act(carry, state, key):  # the model's step: a token and a confidence of its own
+        return carry.replace(
+            prev_token=jnp.int32(7), prev_confidence=jnp.float32(0.9), t=carry.t + 1
+        ), jnp.zeros(3)
+
+    own = Policy("policy", init=lambda s: policy_lib.init_carry(cfg), act=act)
+    with pytest.raises(ValueError, match="how: expected 'empty' or 'true'"):
+        pg.tim_fed(own, cfg.polar, "half")
+    for label in (3, inv):
+        state = types.SimpleNamespace(info={"label": jnp.int32(label)})
+        carry, _ = pg.tim_fed(own, cfg.polar, "true").act(own.init(state), state, None)
+        assert int(carry.prev_token) == label and float(carry.prev_confidence) == float(label != inv)
+        empty = pg.tim_fed(own, cfg.polar, "empty")
+        assert empty.privileged and empty.bind is None
+        carry, _ = empty.act(own.init(state), state, None)
+        assert int(carry.prev_token) == 7 and float(carry.prev_confidence) == 0.0
+        carry = carry.replace(prev_fine=jnp.ones_like(carry.prev_fine))
+        assert not bool(policy_lib._tim_step(cfg, carry).initialized)  # confidence 0: the memory stays null
+        carry = carry.replace(prev_confidence=jnp.float32(0.9))
+        assert bool(policy_lib._tim_step(cfg, carry).initialized)  # the model's own would have been adopted
