@@ -161,7 +161,8 @@ def report(args) -> str:
     files = sorted(Path(args.out).glob("ablation_*.json"))
     if not files:
         raise SystemExit(f"--out: no ablation_*.json in {args.out}; run eval first")
-    lines = ["# Ablation on MJX-EVT (`experiments/ablation.py`)", ""]
+    why = 'What was measured to explain the rows: `online.md`, section "The ablation rows".'
+    lines = ["# Ablation on MJX-EVT (`experiments/ablation.py`)", "", why, ""]
     for f in files:
         r = json.loads(f.read_text())
         rows = r["rows"]

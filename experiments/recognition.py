@@ -11,7 +11,10 @@ any model sees them. Answers:
   * text head: "which one matches the description of ... ?" (`train.qa`'s match question) through
     `model.TrackVLA.text_logits`, "left" against "right" at the answer position (chance for a run that never
     trained on questions: online runs do not).
-FPS: one frame at a time (batch 1, jitted, median of repeated calls) on this machine's first device.
+A model trained without Polar-CoT (``model.use_cot=false``) has no token to answer with: its Polar-CoT cells
+read "-", and its policy-step FPS is its one forward pass to the action head.
+FPS: one frame at a time (batch 1, jitted, median of repeated calls) on this machine's first device; the
+policy step's (`policy.policy_step`, the Polar-CoT answer's) and the text head's.
 
     python experiments/recognition.py eval report --frames 1024 --trackvla run3=checkpoints/scratch64
 """
@@ -39,7 +42,9 @@ INTRO = (
     "Two people side by side 2-3 m in front of the robot; the described one wears a held-out appearance "
     "(`sim.holdout`), the other is a look-alike (one attribute differs) or distinct (shirt and pants "
     'differ). Polar-CoT: the person nearer the first step\'s reasoning token; text head: "left" against '
-    '"right" for the match question. FPS: one frame at a time; 95% intervals.'
+    '"right" for the match question (a model without Polar-CoT answers through the text head only). FPS: one '
+    "frame at a time, of the policy step (Polar-CoT prefill and decode; without it, one forward pass) and of "
+    "the text head; 95% intervals."
 )
 KINDS = {"look-alike": "DT", "distinct": "STT"}
 PAPER = {"TrackVLA++ (front view)": ("87.5", "4.8"), "TrackVLA++ w/o Polar-CoT": ("83.0", "5.2")}
@@ -190,7 +195,7 @@ def evaluate_rows(args) -> dict:
             out["true_token"][f"{views}/{label}"] = {"right": right.tolist(), "valid": valid.tolist()}
             for name, cfg, params in runs:
                 row = evaluate(f"{views} view(s) {label} {name}", params, cfg, frames, args.batch)
-                row["alpha_reason"] = cfg.train.alpha_reason
+                row["alpha_reason"], row["use_cot"] = cfg.train.alpha_reason, cfg.model.use_cot
                 out["rows"][f"{views}/{label}/{name}"] = {k: np.asarray(v).tolist() for k, v in row.items()}
             out["wall_s"] = time.perf_counter() - t0
             common.write_json(Path(args.out) / f"recognition_{tag}.json", out)
@@ -203,7 +208,7 @@ def report(args) -> str:
         raise SystemExit(f"--out: no recognition_*.json in {args.out}; run eval first")
     head = (
         "| views | other person | model (Polar-CoT loss weight) | Polar-CoT ACC % | valid token % "
-        "| text ACC % | FPS Polar-CoT | FPS text |"
+        "| text ACC % | FPS policy step | FPS text |"
     )
     lines = ["# Recognition on MJX-EVT (`experiments/recognition.py`)", "", INTRO, ""]
     for f in files:
@@ -219,10 +224,14 @@ def report(args) -> str:
             )
         for key, row in r["rows"].items():
             views, kind, name = key.split("/", 2)
+            cot = row.get("use_cot", True)  # without Polar-CoT there is no token to answer with
+            acc, valid = (
+                (_cell(row["polar_cot"]), f"{100 * np.mean(row['valid']):.1f}") if cot else ("-", "-")
+            )
+            weight = row["alpha_reason"] if cot else "no Polar-CoT"
             lines.append(
-                f"| {views} | {kind} | {name} ({row['alpha_reason']}) | {_cell(row['polar_cot'])} | "
-                f"{100 * np.mean(row['valid']):.1f} | {_cell(row['text'])} | {row['fps_polar_cot']:.1f} | "
-                f"{row['fps_text']:.1f} |"
+                f"| {views} | {kind} | {name} ({weight}) | {acc} | {valid} | {_cell(row['text'])} | "
+                f"{row['fps_polar_cot']:.1f} | {row['fps_text']:.1f} |"
             )
         lines.append("")
     lines += ["The paper's rows (SYNTH-PEDES pairs, another task and machine; for reference only):", "",
