@@ -12,9 +12,11 @@ any model sees them. Answers:
     `model.TrackVLA.text_logits`, "left" against "right" at the answer position (chance for a run that never
     trained on questions: online runs do not).
 A model trained without Polar-CoT (``model.use_cot=false``) has no token to answer with: its Polar-CoT cells
-read "-", and its policy-step FPS is its one forward pass to the action head.
-FPS: one frame at a time (batch 1, jitted, median of repeated calls) on this machine's first device; the
-policy step's (`policy.policy_step`, the Polar-CoT answer's) and the text head's.
+read "-".
+FPS: one frame at a time (batch 1, jitted, median of repeated calls) on this machine's first device, of three
+programs: the Polar-CoT answer (the step up to the reasoning token: XLA drops what the token does not need),
+the whole policy step (`policy.policy_step` to its waypoints: the paper's FPS; without Polar-CoT one forward
+pass to the action head) and the text head.
 
     python experiments/recognition.py eval report --frames 1024 --trackvla run3=checkpoints/scratch64
 """
@@ -43,8 +45,9 @@ INTRO = (
     "(`sim.holdout`), the other is a look-alike (one attribute differs) or distinct (shirt and pants "
     'differ). Polar-CoT: the person nearer the first step\'s reasoning token; text head: "left" against '
     '"right" for the match question (a model without Polar-CoT answers through the text head only). FPS: one '
-    "frame at a time, of the policy step (Polar-CoT prefill and decode; without it, one forward pass) and of "
-    "the text head; 95% intervals."
+    "frame at a time, of the step up to the reasoning token, of the whole policy step to its waypoints "
+    '(without Polar-CoT one forward pass; "-": not measured in that file) and of the text head; 95% '
+    "intervals."
 )
 KINDS = {"look-alike": "DT", "distinct": "STT"}
 PAPER = {"TrackVLA++ (front view)": ("87.5", "4.8"), "TrackVLA++ w/o Polar-CoT": ("83.0", "5.2")}
@@ -122,10 +125,13 @@ def _question(app_row) -> np.ndarray:
 
 
 def answer_fns(params, cfg):
-    """(Polar-CoT, text head) of the model ``cfg`` (a `ModelConfig`): jitted functions of a frame batch.
+    """(Polar-CoT, policy step, text head) of the model ``cfg`` (a `ModelConfig`): jitted functions of a
+    frame batch.
 
     Polar-CoT: (obs, instructions, bearings [B, 2] target first) -> (the token points nearer the target,
-    token valid) bool [B]; text head: (obs, questions) -> answered "left" bool [B]."""
+    token valid) bool [B] (XLA computes only what the token needs: the step up to the reasoning token);
+    policy step: (obs, instructions) -> waypoints [B, M, 3]; text head: (obs, questions) -> answered "left"
+    bool [B]."""
     from flax import nnx
 
     from trackvla_jax import model as model_lib
@@ -140,6 +146,9 @@ def answer_fns(params, cfg):
         near_target = jnp.abs(out.angle - bearing[:, 0]) < jnp.abs(out.angle - bearing[:, 1])
         return near_target, out.valid
 
+    def step(obs, instruction):  # the whole control step, to its waypoints
+        return jax.vmap(lambda o, i: policy.policy_step(params, carry0, o, i)[1].waypoints)(obs, instruction)
+
     def by_text(obs, questions):
         model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
         logits = model.text_logits(obs, jnp.ones(obs.shape[:2], bool), questions)
@@ -147,11 +156,11 @@ def answer_fns(params, cfg):
         at = jnp.take_along_axis(logits, last[:, None, None], axis=1)[:, 0]
         return at[:, left_id] > at[:, right_id]
 
-    return jax.jit(by_cot), jax.jit(by_text)
+    return jax.jit(by_cot), jax.jit(step), jax.jit(by_text)
 
 
 def evaluate(name, params, cfg, frames: dict, batch: int) -> dict:
-    cot, text = answer_fns(params, cfg.model)
+    cot, step, text = answer_fns(params, cfg.model)
     questions = np.stack([_question(a[0]) for a in frames["app"]])
     right_cot, valid, right_text = [], [], []
     for s in range(0, len(frames["left"]), batch):
@@ -164,14 +173,32 @@ def evaluate(name, params, cfg, frames: dict, batch: int) -> dict:
         valid.append(ok)
         right_text.append(said_left == frames["left"][sl])
     one = {k: v[:1] for k, v in frames.items()}
-    fps_cot = 1.0 / common.median_time(cot, one["obs"], one["instruction"], one["bearing"])
+    fps_cot = (
+        1.0 / common.median_time(cot, one["obs"], one["instruction"], one["bearing"])
+        if cfg.model.use_cot
+        else None
+    )
+    fps_step = 1.0 / common.median_time(step, one["obs"], one["instruction"])
     fps_text = 1.0 / common.median_time(text, one["obs"], questions[:1])
     row = {"polar_cot": np.concatenate(right_cot), "valid": np.concatenate(valid),
-           "text": np.concatenate(right_text), "fps_polar_cot": fps_cot, "fps_text": fps_text}  # fmt: skip
+           "text": np.concatenate(right_text), "fps_polar_cot": fps_cot, "fps_step": fps_step,
+           "fps_text": fps_text}  # fmt: skip
     acc = {k: 100 * np.mean(row[k]) for k in ("polar_cot", "valid", "text")}
-    log.info("%s: Polar-CoT %.1f%% (valid %.1f%%), text %.1f%%, %.1f / %.1f FPS", name, acc["polar_cot"],
-             acc["valid"], acc["text"], fps_cot, fps_text)  # fmt: skip
+    log.info(
+        "%s: Polar-CoT %.1f%% (valid %.1f%%), text %.1f%%, FPS to the token %s, step %.1f, text %.1f",
+        name,
+        acc["polar_cot"],
+        acc["valid"],
+        acc["text"],
+        _fps(fps_cot),
+        fps_step,
+        fps_text,
+    )
     return row
+
+
+def _fps(x) -> str:
+    return "-" if x is None else f"{x:.1f}"  # None: not measured (a file from before the field) or no token
 
 
 def _cell(right) -> str:
@@ -208,19 +235,19 @@ def report(args) -> str:
         raise SystemExit(f"--out: no recognition_*.json in {args.out}; run eval first")
     head = (
         "| views | other person | model (Polar-CoT loss weight) | Polar-CoT ACC % | valid token % "
-        "| text ACC % | FPS policy step | FPS text |"
+        "| text ACC % | FPS to the token | FPS policy step | FPS text |"
     )
     lines = ["# Recognition on MJX-EVT (`experiments/recognition.py`)", "", INTRO, ""]
     for f in files:
         r = json.loads(f.read_text())
         lines += [f"## {r['card']}: {r['frames']} frames per kind, held-out descriptions", "", head,
-                  "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+                  "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for key, t in r["true_token"].items():
             views, kind = key.split("/")
             valid = 100 * np.mean(t["valid"])
             lines.append(
                 f"| {views} | {kind} | the true token (privileged) | {_cell(t['right'])} | {valid:.1f} "
-                "| - | - | - |"
+                "| - | - | - | - |"
             )
         for key, row in r["rows"].items():
             views, kind, name = key.split("/", 2)
@@ -231,7 +258,8 @@ def report(args) -> str:
             weight = row["alpha_reason"] if cot else "no Polar-CoT"
             lines.append(
                 f"| {views} | {kind} | {name} ({weight}) | {acc} | {valid} | {_cell(row['text'])} | "
-                f"{row['fps_polar_cot']:.1f} | {row['fps_text']:.1f} |"
+                f"{_fps(row['fps_polar_cot'] if cot else None)} | {_fps(row.get('fps_step'))} | "
+                f"{row['fps_text']:.1f} |"
             )
         lines.append("")
     lines += ["The paper's rows (SYNTH-PEDES pairs, another task and machine; for reference only):", "",
