@@ -97,7 +97,12 @@ def told_of_another(policy, index: int = 1):
         told = instruction_ids(state.sim.humans.appearance, index)
         return policy.act(carry, state.replace(instruction=told), key)
 
-    name = f"{policy.name} told human {index}'s description"  # params as constants: no `bind`
+    return _privileged(policy, f"{policy.name} told human {index}'s description", act)
+
+
+def _privileged(policy, name: str, act):
+    """``policy`` acting through ``act`` under ``name``, marked privileged; its params are constants of
+    ``act`` now, so it has no `bind`."""
     return dataclasses.replace(policy, name=name, act=act, privileged=True, params=None, bind=None)
 
 
@@ -117,7 +122,7 @@ def tim_fed(policy, polar, how: str):
         return carry.replace(prev_token=label.astype(carry.prev_token.dtype), prev_confidence=conf), command
 
     name = {"empty": "TIM kept empty", "true": "TIM fed the true tokens, acting on its own"}[how]
-    return dataclasses.replace(policy, name=name, act=act, privileged=True, params=None, bind=None)
+    return _privileged(policy, name, act)
 
 
 def token_errors(env, policy, bank, polar) -> dict:

@@ -141,13 +141,16 @@ def answer_fns(params, cfg):
     carry0 = policy.init_carry(cfg)
     left_id, right_id = WordTokenizer().id("left"), WordTokenizer().id("right")
 
+    def outputs(obs, instruction):  # the first policy step of each frame
+        return jax.vmap(lambda o, i: policy.policy_step(params, carry0, o, i)[1])(obs, instruction)
+
     def by_cot(obs, instruction, bearing):
-        out = jax.vmap(lambda o, i: policy.policy_step(params, carry0, o, i)[1])(obs, instruction)
+        out = outputs(obs, instruction)
         near_target = jnp.abs(out.angle - bearing[:, 0]) < jnp.abs(out.angle - bearing[:, 1])
         return near_target, out.valid
 
     def step(obs, instruction):  # the whole control step, to its waypoints
-        return jax.vmap(lambda o, i: policy.policy_step(params, carry0, o, i)[1].waypoints)(obs, instruction)
+        return outputs(obs, instruction).waypoints
 
     def by_text(obs, questions):
         model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
@@ -258,7 +261,7 @@ def report(args) -> str:
             weight = row["alpha_reason"] if cot else "no Polar-CoT"
             lines.append(
                 f"| {views} | {kind} | {name} ({weight}) | {acc} | {valid} | {_cell(row['text'])} | "
-                f"{_fps(row['fps_polar_cot'] if cot else None)} | {_fps(row.get('fps_step'))} | "
+                f"{_fps(row['fps_polar_cot'])} | {_fps(row.get('fps_step'))} | "
                 f"{row['fps_text']:.1f} |"
             )
         lines.append("")
