@@ -1,4 +1,5 @@
-"""The paper's ablation table on MJX-EVT: full TrackVLA++, w/o TIM, w/o Polar-CoT and TIM, TIM with 16 tokens.
+"""The paper's ablation table on MJX-EVT: full TrackVLA++, w/o TIM, w/o Polar-CoT and TIM, TIM with 16 tokens;
+and ``full_own``, the full model with its training memory placed by its own reasoning, not the labels.
 
     python experiments/ablation.py train  --config scratch64 --workdir runs/ablation --time-budget 540
     python experiments/ablation.py eval   --config scratch64 --workdir runs/ablation --episodes 2048
@@ -44,6 +45,8 @@ ROWS = {
     "no_tim": ("model.use_tim=false",),
     "no_cot_no_tim": ("model.use_tim=false", "model.use_cot=false"),
     "tim16": ("model.tim_tokens=16",),
+    # ours, not the paper's: full, its training memory placed by its own recorded reasoning (design.md)
+    "full_own": ("dagger.tim_own_tokens=true",),
 }
 SPLITS = common.SPLITS
 RECORDS = ("success", "tracking_rate", "collision")
@@ -141,15 +144,21 @@ ORDER = ("full", "no_tim", "no_cot_no_tim")  # the paper's ordering on DT SR: fu
 
 def ordering_lines(rows: dict) -> list[str]:
     """The report's plain statement of whether the DT rows show the paper's ordering (``ORDER``), each
-    step a paired SR difference: above 0 (its interval excludes 0), unresolved, or reversed."""
+    step a paired SR difference: above 0 (its interval excludes 0), unresolved, or reversed; and the first
+    step again with ``full_own`` (the memory trained as it runs) in place of full."""
     have = [n for n in ORDER if f"DT/{n}" in rows]
     if len(have) < 2:
         return []
-    out = ["", "The paper's ordering on DT SR, full > w/o TIM > w/o Polar-CoT and TIM, step by step:", ""]
-    for a, b in itertools.pairwise(have):
+
+    def step(a, b):
         d = paired_difference(rows[f"DT/{a}"]["success"], rows[f"DT/{b}"]["success"])
         verdict = "holds" if d["lo"] > 0 else "reversed" if d["hi"] < 0 else "not resolved by the interval"
-        out.append(f"- {a} - {b}: {metrics.percent_cell(d, signed=True)} points: {verdict}")
+        return f"- {a} - {b}: {metrics.percent_cell(d, signed=True)} points: {verdict}"
+
+    out = ["", "The paper's ordering on DT SR, full > w/o TIM > w/o Polar-CoT and TIM, step by step:", ""]
+    out += [step(a, b) for a, b in itertools.pairwise(have)]
+    if "DT/full_own" in rows and "DT/no_tim" in rows:
+        out.append(step("full_own", "no_tim"))
     return out
 
 

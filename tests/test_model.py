@@ -33,6 +33,38 @@ def small_run(*extra, history=3):
     )
 
 
+def test_training_memory_from_own_reasoning_equals_the_policy_steps():
+    """With the policy's own recorded tokens and confidences (``tim_reasoning``), the training pass builds
+    the memory the policy step carried: from an episode start, its waypoints equal the step's; the labels'
+    memory (confidence 1) differs."""
+    cfg = small_run().model
+    params = model_lib.init_params(cfg, 2)
+    rng = np.random.default_rng(4)
+    obs = rng.integers(0, 256, (4, cfg.num_views, 64, 64, 3), dtype=np.uint8)
+    instr = rng.integers(2, cfg.text_vocab, (9,)).astype(np.int32)
+    step = jax.jit(policy_lib.policy_step)
+    carry, tokens, confs = policy_lib.init_carry(cfg), [], []
+    for o in obs:
+        carry, out = step(params, carry, o, instr)
+        tokens.append(int(carry.prev_token))
+        confs.append(float(carry.prev_confidence))
+    assert 0 < min(confs[:3]) < max(confs[:3]) < 1 and len(set(tokens)) > 1  # a real gate, several sectors
+    model = nnx.merge(model_lib.graphdef(cfg), params)
+    labels = jnp.asarray([[(t + 101) % cfg.polar.invalid_id for t in tokens[:3]] + [tokens[3]]], jnp.int32)
+    own = (jnp.asarray([tokens[:3]], jnp.int32), jnp.asarray([confs[:3]], jnp.float32))
+    instr_pad = jnp.pad(instr, (0, cfg.instruction_len - len(instr)))[None]
+    forward = lambda reasoning: model.forward_tracking(
+        jnp.asarray(obs)[None], jnp.ones((1, 4), bool), jnp.ones((1, cfg.num_views), bool), labels,
+        instr_pad, tim_reasoning=reasoning,
+    )  # fmt: skip
+    logits, waypoints = forward(own)
+    np.testing.assert_allclose(waypoints[0], out.waypoints, atol=1e-6, rtol=0)  # measured: 2e-8
+    np.testing.assert_allclose(logits[0], out.reasoning_logits, atol=1e-5, rtol=0)
+    logits_labels, wp_labels = forward(None)  # measured: 7e-5 and 6e-4 apart
+    assert float(jnp.max(jnp.abs(wp_labels - waypoints))) > 1e-5
+    assert float(jnp.max(jnp.abs(logits_labels - logits))) > 1e-4
+
+
 @pytest.mark.parametrize("name", ["full", "base"])
 def test_teacher_forced_equals_prefill_and_decode(name):
     """The training pass (label fed back) equals the inference path (KV cache) on the same inputs."""

@@ -125,6 +125,9 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     assert lines[-2] == "- full - no_tim: -100.0 [-100.0, -100.0] points: reversed"
     assert lines[-1] == "- no_tim - no_cot_no_tim: +0.0 [+0.0, +0.0] points: not resolved by the interval"
     assert ablation.ordering_lines({"DT/full": ones, "DT/no_cot_no_tim": zeros})[-1].endswith("holds")
+    with_own = {"DT/full": zeros, "DT/no_tim": zeros, "DT/full_own": ones}
+    assert ablation.ordering_lines(with_own)[-1].startswith("- full_own - no_tim: +")
+    assert ablation.ordering_lines(with_own)[-1].endswith("holds")
 
 
 def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):

@@ -418,6 +418,31 @@ def test_teacher_forced_is_step_frame_by_frame():
     assert int(got2.count[0]) == 2
 
 
+def test_teacher_forced_takes_a_policys_confidences():
+    """Given confidences (a policy's own, Eq. 5) gate the memory as the policy step's do; masked slots are
+    skipped whatever confidence they carry; a wrong shape is refused by name."""
+    fine, polar, n = _window(1, 5)
+    labels = np.array([[400, 1000, 700]], np.int32)
+    conf = np.float32([[0.3, 0.9, 0.05]])
+    hfov = np.full((1,), math.pi / 2, np.float32)
+    got = tim.teacher_forced(fine, labels, np.ones((1, 3), bool), polar, n, hfov, confidence=conf)
+    state = tim.init(n, fine.shape[-1])
+    for j in range(3):
+        angle = decode(polar, labels[0, j])[0]
+        state = tim.update(state, tim.candidate(fine[0, j], angle, n), float(conf[0, j]))
+    np.testing.assert_allclose(got.memory[0], state.memory, atol=1e-6)
+    np.testing.assert_allclose(tim.mean_confidence(jax.tree.map(lambda a: a[0], got)), conf.mean(), rtol=1e-6)
+    ones = tim.teacher_forced(fine, labels, np.ones((1, 3), bool), polar, n, hfov)
+    assert float(jnp.max(jnp.abs(ones.memory - got.memory))) > 1e-3  # the gate changed the blend
+    masked = tim.teacher_forced(
+        fine, labels, np.array([[False, True, True]]), polar, n, hfov, confidence=conf
+    )
+    assert int(masked.count[0]) == 2
+    np.testing.assert_allclose(float(masked.conf_sum[0]), 0.95, rtol=1e-6)
+    with pytest.raises(ValueError, match="confidence"):
+        tim.teacher_forced(fine, labels, np.ones((1, 3), bool), polar, n, hfov, confidence=conf[:, :2])
+
+
 def test_teacher_forced_places_strips_by_each_samples_rig():
     """With a recorded camera rig, each sample's hfov and offset place its TIM strips (`tim.candidate`)."""
     fine, polar, n = _window(2, 4)

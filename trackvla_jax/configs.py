@@ -249,6 +249,8 @@ class DaggerConfig:
     ``train.steps`` updates are spread evenly over the ``rounds``. ``teacher_gap`` (lo, hi): the expert
     that drives keeps a route gap drawn per episode from U(lo, hi) metres, so the data sees the target at
     other distances than the nominal one; the relabel is always the nominal expert's (gap 2 m).
+    ``tim_own_tokens``: the training memory is placed by the learner's own reasoning tokens and confidences,
+    recorded as it collected, as at run time, instead of by the labels with confidence 1.
     """
 
     rounds: int = 4
@@ -258,6 +260,7 @@ class DaggerConfig:
     beta_min: float = 0.0
     noise: float = 0.1
     teacher_gap: tuple[float, float] = (2.0, 2.0)
+    tim_own_tokens: bool = False
 
     def __post_init__(self):
         g = self.teacher_gap
@@ -271,6 +274,8 @@ class DaggerConfig:
                 raise ValueError(f"dagger.{name}: expected a value in [0, 1], got {getattr(self, name)!r}")
         if not self.noise >= 0.0:
             raise ValueError(f"dagger.noise: expected >= 0, got {self.noise!r}")
+        if not isinstance(self.tim_own_tokens, bool):
+            raise ValueError(f"dagger.tim_own_tokens: expected True or False, got {self.tim_own_tokens!r}")
 
     def beta(self, round_index: int) -> float:
         """Probability that the expert drives in round ``round_index`` (0-based)."""

@@ -255,6 +255,7 @@ class TrackVLA(nnx.Module):
         hfov: jax.Array | None = None,
         offset: jax.Array | None = None,
         own_token: jax.Array | None = None,
+        tim_reasoning: tuple[jax.Array, jax.Array] | None = None,
     ) -> tuple[jax.Array, jax.Array]:
         """A tracking sample end to end (training). Returns (reasoning logits [B, K] or None, waypoints).
 
@@ -265,6 +266,9 @@ class TrackVLA(nnx.Module):
           instruction: int [B, L]; hfov: float [B] and offset: float [B, 2], each sample's camera rig for
             placing the TIM candidates (see `tim.teacher_forced`); None = ``cfg.hfov`` and no offset;
           own_token: bool [B] or None, see `forward`.
+          tim_reasoning: (int [B, k], float [B, k]) or None: the tokens and confidences that place the TIM
+            over the history frames (e.g. a policy's own, recorded as it ran); None = the labels with
+            confidence 1 (0 for ``<invalid>``).
         """
         cfg = self.cfg
         k = cfg.history
@@ -284,8 +288,9 @@ class TrackVLA(nnx.Module):
         memory = valid = None
         if cfg.use_tim:
             hfov = jnp.full((b,), cfg.hfov, jnp.float32) if hfov is None else hfov
+            tokens, conf = (labels[:, :k], None) if tim_reasoning is None else tim_reasoning
             state = tim.teacher_forced(
-                fine[:, :k], labels[:, :k], frame_mask[:, :k], cfg.polar, cfg.tim_tokens, hfov, offset
+                fine[:, :k], tokens, frame_mask[:, :k], cfg.polar, cfg.tim_tokens, hfov, offset, conf
             )
             memory, valid = state.memory, state.initialized
         embeds, mask = self.prefix(

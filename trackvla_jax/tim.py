@@ -306,20 +306,23 @@ def teacher_forced(
     n_tokens: int,
     hfov: jax.Array,
     offset: jax.Array | None = None,
+    confidence: jax.Array | None = None,
 ) -> TIMState:
-    """TIM after the frames of a training window, with their labels as the reasoning (teacher forcing).
+    """TIM after the frames of a training window, placed by given reasoning tokens (teacher forcing).
 
     Args:
       fine: [B, k, N, 8, 8, C] fine features of the window's frames, oldest first.
-      labels: int [B, k] their Polar-CoT labels; frame_mask: bool [B, k] (False = before the episode).
+      labels: int [B, k] the frames' reasoning tokens: their Polar-CoT labels, or the tokens a policy
+        predicted from them; frame_mask: bool [B, k] (False = before the episode).
       polar: the token discretisation; n_tokens: the memory's size (`SUPPORTED_TOKENS`).
       hfov: float [B] each sample's camera field of view in radians (an episode's rig is fixed, so one
         value per window); the N views face `default_view_yaws`.
       offset: float [B, 2] each sample's camera centre in the robot frame, (forward, left) metres, or None.
+      confidence: float [B, k] the tokens' confidences C (Eq. 5), or None: 1 for a valid token and 0 for
+        ``<invalid>`` (the confidence of a one-hot label).
     Returns:
-      batched `TIMState` ([B, n_tokens, C] memory): `step` frame by frame, the step inference takes, with
-      the label as the token and confidence 1 for a valid label, 0 for ``<invalid>`` (the confidence of a
-      one-hot label; Eq. 5). Slots before the episode start are skipped, not folded in as zeros.
+      batched `TIMState` ([B, n_tokens, C] memory): `step` frame by frame, the step inference takes. Slots
+      before the episode start are skipped, not folded in as zeros.
     """
     check_rank("fine", fine, 6, "[B, k, N, 8, 8, C]")
     b, k, n_views = np.shape(fine)[:3]
@@ -330,7 +333,11 @@ def teacher_forced(
         check_shape("offset", offset, (b, 2), "float [B, 2] (forward, left) metres, one per sample")
     yaws = default_view_yaws(n_views)
     live = jnp.asarray(frame_mask, bool)
-    conf = (decode(polar, labels)[2] & live).astype(jnp.float32)
+    if confidence is None:
+        conf = (decode(polar, labels)[2] & live).astype(jnp.float32)
+    else:
+        check_shape("confidence", confidence, (b, k), "float [B, k] in [0, 1]")
+        conf = jnp.where(live, jnp.asarray(confidence, jnp.float32), 0.0)
     offset = None if offset is None else jnp.asarray(offset, jnp.float32)
 
     def one(fine_w, label_w, conf_w, live_w, hfov_w, offset_w):

@@ -17,6 +17,7 @@ from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
 from trackvla_jax.train import buffer, dagger
+from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.export import load_export_meta
 from trackvla_jax.train.loop import finished, load_policy_params
 
@@ -49,13 +50,58 @@ def test_collected_round_is_reproduced_from_its_commands(collected):
     _, (rows, actions, episodes) = collected
     assert rows.obs.shape == (2, 12, 1, 64, 64, 3) and actions.shape == (2, 12, 3)
     assert set(episodes) >= {"success", "tracking_rate"}
-    again, actions2, _ = dagger.collect(CFG, None, 1, actions=np.asarray(actions))
+    reasoning = (np.asarray(rows.token), np.asarray(rows.confidence))
+    again, actions2, _ = dagger.collect(CFG, None, 1, actions=np.asarray(actions), reasoning=reasoning)
     for field in dataclasses.fields(buffer.Buffer):
         a, b = np.asarray(getattr(rows, field.name)), np.asarray(getattr(again, field.name))
         np.testing.assert_array_equal(a, b, err_msg=field.name)  # every frame byte for byte
     np.testing.assert_array_equal(np.asarray(actions), np.asarray(actions2))
     with pytest.raises(ValueError, match="actions"):
         dagger.collect(CFG, None, 1, actions=np.zeros((2, 5, 3)))
+    with pytest.raises(ValueError, match="reasoning"):
+        dagger.collect(
+            CFG, None, 1, actions=np.asarray(actions), reasoning=(reasoning[0][:, :5], reasoning[1])
+        )
+
+
+def test_collected_reasoning_is_the_learners_own(collected):
+    """The recorded token and confidence of frame t are the ones the learner alone computes from the
+    states of the episode (replayed here from its commands), step by step."""
+    params, (rows, actions, _) = collected
+    env = make_env(agent.env_config(CFG))
+    reset_keys, act_keys = dagger.round_keys(CFG, 1)
+    s0 = jax.jit(env.reset)(reset_keys[0])
+    rep = policies.replay(np.asarray(actions[0]))
+    keep = lambda tr: tr.state
+    _, _, states = jax.jit(lambda s: rollout(env, rep, s, rep.init(s), act_keys[0], 12, keep))(s0)
+    learner = agent.sim_policy(params, CFG.model)
+    act, carry = jax.jit(learner.act), learner.init(s0)
+    for t in range(12):
+        state_t = jax.tree.map(lambda x, t=t: x[t], states)
+        carry, _ = act(carry, state_t, jax.random.PRNGKey(t))
+        assert int(carry.prev_token) == int(rows.token[0, t]), t
+        np.testing.assert_allclose(float(carry.prev_confidence), float(rows.confidence[0, t]), rtol=1e-4)
+    # a valid sector at a confidence that changes from frame to frame (an untrained model's is small)
+    assert np.all(np.asarray(rows.token) != CFG.model.polar.invalid_id)
+    assert 0 < float(rows.confidence.min()) < float(rows.confidence.max())
+
+
+def test_online_step_places_the_memory_with_the_recorded_reasoning(collected):
+    """``dagger.tim_own_tokens``: the batch's memory comes from the buffer's tokens and confidences. With the
+    labels stored there at confidence 1 it trains exactly as without the option; with the learner's own
+    reasoning, otherwise."""
+    _, (rows, _, _) = collected
+    own_cfg = get_config("tiny", [*OVERRIDES, "dagger.tim_own_tokens=true"])
+    state = lambda: jax.device_put(step_lib.init_train_state(CFG), jax.local_devices()[0])
+    fill = lambda r: buffer.insert(CFG, buffer.init_buffer(CFG), r, 0)
+    key = jax.random.PRNGKey(2)
+    valid = rows.label != CFG.model.polar.invalid_id
+    as_labels = rows.replace(token=rows.label, confidence=valid.astype(jnp.float32))
+    _, plain = dagger.online_step(CFG)(state(), fill(rows), key)
+    _, own_labels = dagger.online_step(own_cfg)(state(), fill(as_labels), key)
+    _, own = dagger.online_step(own_cfg)(state(), fill(rows), key)
+    np.testing.assert_allclose(float(own_labels["loss/total"]), float(plain["loss/total"]), rtol=1e-6)
+    assert abs(float(own["loss/total"]) - float(plain["loss/total"])) > 1e-6
 
 
 def test_insert_fills_the_ring_slot(collected):

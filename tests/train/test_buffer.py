@@ -21,6 +21,8 @@ def _buffer(lengths, t=6, views=2, size=4):
         alive=jnp.asarray(alive),
         instruction=jnp.asarray(np.arange(e)[:, None] + np.zeros((1, 16), np.int32), jnp.int32),
         length=jnp.asarray(lengths, jnp.int32),
+        token=jnp.asarray(np.arange(e * t, dtype=np.int32).reshape(e, t) + 500),
+        confidence=jnp.asarray(np.random.default_rng(1).uniform(size=(e, t)), jnp.float32),
     )
 
 
@@ -44,3 +46,22 @@ def test_sample_batch_draws_alive_frames_with_their_history():
             assert b["label"][i, j] == (np.asarray(buf.label)[ep[i], tt] if tt >= 0 else 999)
         np.testing.assert_array_equal(b["waypoints"][i], np.asarray(buf.waypoints)[ep[i], t[i]])
         np.testing.assert_array_equal(b["camera"][i], np.asarray(buf.camera)[ep[i], t[i]])
+
+
+def test_sample_batch_with_the_learners_reasoning():
+    """``own``: the learner's recorded tokens and confidences of the same frames as the labels
+    (``<invalid>`` and 0 before the episode); the rest of the batch is the one drawn without it."""
+    buf = _buffer([5, 0, 3])
+    key = jax.random.PRNGKey(3)
+    plain = buffer.sample_batch(buf, key, 64, history=2, view_dropout=0.0, invalid_id=999)
+    own = buffer.sample_batch(buf, key, 64, history=2, view_dropout=0.0, invalid_id=999, own=True)
+    assert set(own) - set(plain) == {"tim_token", "tim_confidence"}
+    for k in plain:
+        np.testing.assert_array_equal(np.asarray(own[k]), np.asarray(plain[k]), err_msg=k)
+    own = jax.tree.map(np.asarray, own)
+    live = own["frame_mask"]
+    assert not live.all()  # some windows start before their episode
+    np.testing.assert_array_equal(own["tim_token"][live], own["label"][live] + 500)  # the same frames
+    assert np.all(own["tim_token"][~live] == 999) and np.all(own["tim_confidence"][~live] == 0)
+    ep, t = own["instruction"][:, 0], own["frames"][:, -1, 0, 0, 0, 0] - 16 * own["instruction"][:, 0]
+    np.testing.assert_array_equal(own["tim_confidence"][:, -1], np.asarray(buf.confidence)[ep, t])

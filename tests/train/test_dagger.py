@@ -51,6 +51,32 @@ def test_mixture_executes_teacher_or_learner():
     assert not np.allclose(np.asarray(action), np.asarray(a_teacher))
 
 
+def test_round_files_keep_the_learners_reasoning(tmp_path):
+    """A round file keeps commands, tokens and confidences; one from before the reasoning was kept still
+    replays, but a run that trains the memory on the learner's reasoning refuses it by name."""
+    from trackvla_jax.train import dagger
+
+    w, t = CFG.dagger.worlds, CFG.data.steps
+    rng = np.random.default_rng(0)
+    actions, token = rng.normal(size=(w, t, 3)), rng.integers(0, 900, (w, t))
+    conf = rng.uniform(size=(w, t))
+    dagger._save_round(tmp_path / "new.npz", actions, token, conf)
+    got, (tok, c) = dagger._load_round(tmp_path / "new.npz", CFG)
+    np.testing.assert_array_equal(got, actions.astype(np.float32))
+    np.testing.assert_array_equal(tok, token)
+    np.testing.assert_array_equal(c, conf.astype(np.float32))
+    np.savez(tmp_path / "old.npz", actions=actions.astype(np.float32))
+    assert dagger._load_round(tmp_path / "old.npz", CFG)[1] is None
+    own = get_config("tiny", [*OVERRIDES, "dagger.tim_own_tokens=true"])
+    with pytest.raises(ValueError, match=r"old\.npz keeps no learner reasoning"):
+        dagger._load_round(tmp_path / "old.npz", own)
+    with pytest.raises(ValueError, match="tim_own_tokens"):
+        DaggerConfig(tim_own_tokens=1)
+    no_tim = get_config("tiny", [*OVERRIDES, "dagger.tim_own_tokens=true", "model.use_tim=false"])
+    with pytest.raises(ValueError, match=r"model\.use_tim"):
+        dagger.fit_online(no_tim, tmp_path / "run", progress=False)
+
+
 @pytest.mark.slow
 def test_fit_online_resume_and_cli_in_a_fresh_process():
     """`online_check.py` in a subprocess: the relabel, re-simulation, resume and CLI checks compile large
@@ -65,4 +91,4 @@ def test_fit_online_resume_and_cli_in_a_fresh_process():
         env=dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1e9"),
     )  # fmt: skip
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-3000:]
-    assert "5 passed" in r.stdout
+    assert "7 passed" in r.stdout

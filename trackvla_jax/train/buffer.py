@@ -25,7 +25,9 @@ class Buffer:
     Frame t of a row is the state the command t was chosen in. obs uint8 [E, T, N, H, W, 3]; label int32
     [E, T] (Polar-CoT token); camera float32 [E, T, 4] (the rig); waypoints float32 [E, T, M, 3] (the
     expert's plan from that state); alive bool [E, T] (a prefix); instruction int32 [E, L]; length int32
-    [E] alive frames (0 = an empty row, never sampled).
+    [E] alive frames (0 = an empty row, never sampled); token int32 [E, T] and confidence float32 [E, T]: the
+    learner's own reasoning token at the frame (predicted from it) and its confidence (Eq. 5), recorded as
+    it ran (``dagger.tim_own_tokens`` places the training memory with them).
     """
 
     obs: jax.Array
@@ -35,6 +37,8 @@ class Buffer:
     alive: jax.Array
     instruction: jax.Array
     length: jax.Array
+    token: jax.Array
+    confidence: jax.Array
 
 
 def init_buffer(cfg: RunConfig) -> Buffer:
@@ -49,6 +53,8 @@ def init_buffer(cfg: RunConfig) -> Buffer:
         alive=jnp.zeros((e, t), bool),
         instruction=jnp.zeros((e, m.instruction_len), jnp.int32),
         length=jnp.zeros((e,), jnp.int32),
+        token=jnp.full((e, t), m.polar.invalid_id, jnp.int32),
+        confidence=jnp.zeros((e, t), jnp.float32),
     )
 
 
@@ -66,13 +72,16 @@ def insert(cfg: RunConfig, buffer: Buffer, rows: Buffer, round_index: int) -> Bu
     return _insert(buffer, rows, cfg.dagger.worlds, slot)
 
 
-def sample_batch(buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int) -> dict:
+def sample_batch(
+    buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int, own: bool = False
+) -> dict:
     """A tracking batch drawn on the device (the layout of `train.data.Dataset.tracking_batch`).
 
     Episodes are drawn in proportion to their alive frames and the frame uniformly among them (so every
     alive frame is equally likely); frames before the episode start are masked and zero, dropped views
     (view 0 always kept) zero. Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask, view_mask, label,
-    instruction, waypoints [B, M, 3] and camera [B, 4].
+    instruction, waypoints [B, M, 3] and camera [B, 4]; with ``own`` also tim_token int32 and tim_confidence
+    float32 [B, k + 1], the learner's recorded reasoning (``<invalid>`` and 0 before the episode).
     """
     k_ep, k_t, k_view = jax.random.split(key, 3)
     length = buffer.length.astype(jnp.float32)
@@ -86,7 +95,13 @@ def sample_batch(buffer: Buffer, key, batch: int, history: int, view_dropout: fl
     view_mask = jax.random.uniform(k_view, (batch, n_views)) >= view_dropout
     view_mask = view_mask.at[:, 0].set(True)
     keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(jnp.uint8)
-    return {
+    own_reasoning = {}
+    if own:
+        own_reasoning = {
+            "tim_token": jnp.where(frame_mask, buffer.token[ep[:, None], tc], invalid_id).astype(jnp.int32),
+            "tim_confidence": jnp.where(frame_mask, buffer.confidence[ep[:, None], tc], 0.0),
+        }
+    return own_reasoning | {
         "frames": buffer.obs[ep[:, None], tc] * keep[..., None, None, None],
         "frame_mask": frame_mask,
         "view_mask": view_mask,

@@ -13,8 +13,9 @@ Round r (`configs.DaggerConfig`):
      (`train.buffer.sample_batch`), so no batch is built on or copied from the host.
 
 Files: an episode is fully determined by its reset key (derived from the run's seed, the round and the
-world) and its executed commands, so ``rounds/round-00000.npz`` (commands [W, T, 3], 3.6 KB per
-300-step episode) is all that is written of the data, atomically, before training on it. A resumed run
+world) and its executed commands, so ``rounds/round-00000.npz`` (commands [W, T, 3], with the learner's
+reasoning tokens and confidences [W, T] that a replay cannot recompute: 6 KB per 300-step episode) is all
+that is written of the data, atomically, before training on it. A resumed run
 restores the newest checkpoint (one per round) and re-simulates the buffer's rounds from these files
 (the collection program with its learner replaced by the recorded commands), then goes on.
 """
@@ -94,6 +95,9 @@ def _collector(cfg: RunConfig):
             "alive": ~s.done,
             "waypoints": plan_waypoints(env, expert, s, tr.carry[1], horizon),  # the teacher's carry at s
             "action": jnp.asarray(tr.action, jnp.float32),
+            # the learner's reasoning from s (its carry after acting there; a replay leaves the initial one)
+            "token": tr.next_carry[0][0].prev_token.astype(jnp.int32),
+            "confidence": tr.next_carry[0][0].prev_confidence.astype(jnp.float32),
         }
 
     lo, hi = cfg.dagger.teacher_gap
@@ -114,18 +118,21 @@ def _collector(cfg: RunConfig):
         rows = Buffer(
             obs=recs["obs"], label=recs["label"], camera=recs["camera"], waypoints=recs["waypoints"],
             alive=recs["alive"], instruction=states.instruction.astype(jnp.int32),
-            length=jnp.sum(recs["alive"], axis=1, dtype=jnp.int32),
+            length=jnp.sum(recs["alive"], axis=1, dtype=jnp.int32), token=recs["token"],
+            confidence=recs["confidence"],
         )  # fmt: skip
         return rows, recs["action"], episodes
 
     return jax.jit(run)
 
 
-def collect(cfg: RunConfig, params, round_index: int, actions=None):
+def collect(cfg: RunConfig, params, round_index: int, actions=None, reasoning=None):
     """Round ``round_index``'s episodes: (`Buffer` rows [W], executed commands [W, T, 3], records [W]).
 
     With ``actions`` (a round's saved commands) the learner is replaced by their open-loop replay and
     ``params`` is not used (None will do): the same episodes come back, re-simulated, by the same program.
+    A replay does not run the learner, so its rows' reasoning is ``reasoning`` (the saved (token [W, T],
+    confidence [W, T]) of the round), or ``<invalid>`` and 0 without it.
     """
     d = cfg.dagger
     reset_keys, act_keys = round_keys(cfg, round_index)
@@ -140,20 +147,31 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None):
         params = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), model_lib.abstract_params(cfg.model))
     # committed to one device, as a run's are: collecting and replaying share one compiled program
     params = jax.device_put(params, jax.local_devices()[0])
-    return _collector(cfg)(params, reset_keys, act_keys, beta, noise, actions, jnp.asarray(replay))
+    rows, actions, episodes = _collector(cfg)(
+        params, reset_keys, act_keys, beta, noise, actions, jnp.asarray(replay)
+    )
+    if replay and reasoning is not None:
+        token, conf = reasoning
+        if np.shape(token) != want[:2] or np.shape(conf) != want[:2]:
+            raise ValueError(f"reasoning: expected token and confidence {want[:2]}, got {np.shape(token)}, "
+                             f"{np.shape(conf)}")  # fmt: skip
+        rows = rows.replace(token=jnp.asarray(token, jnp.int32), confidence=jnp.asarray(conf, jnp.float32))
+    return rows, actions, episodes
 
 
 @functools.lru_cache(maxsize=8)
 def online_step(cfg: RunConfig):
     """jit((TrainState, Buffer, key) -> (TrainState, metrics)): `sample_batch` then `train.step.step_fn`;
-    the state is donated. A share ``train.own_token_prob`` of the samples acts on its own token."""
+    the state is donated. A share ``train.own_token_prob`` of the samples acts on its own token; with
+    ``dagger.tim_own_tokens`` the learner's recorded reasoning places the memory."""
     from trackvla_jax.train.step import step_fn
 
     step = step_fn(cfg)
     m, t = cfg.model, cfg.train
 
     def run(state, buffer, key):
-        track = sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id)
+        own = cfg.dagger.tim_own_tokens
+        track = sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, own)
         if t.own_token_prob > 0:
             k_own = jax.random.fold_in(key, 1)
             track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))
@@ -162,17 +180,22 @@ def online_step(cfg: RunConfig):
     return jax.jit(run, donate_argnums=0)
 
 
-def _save_round(path: Path, actions) -> None:
+def _save_round(path: Path, actions, token, confidence) -> None:
     from trackvla_jax.train.atomic import atomic_write
 
-    arr = np.asarray(actions, np.float32)
-    atomic_write(path, lambda f: np.savez(f, actions=arr))
+    arrays = {
+        "actions": np.asarray(actions, np.float32), "token": np.asarray(token, np.int32),
+        "confidence": np.asarray(confidence, np.float32),
+    }  # fmt: skip
+    atomic_write(path, lambda f: np.savez(f, **arrays))
 
 
-def _load_round(path: Path, cfg: RunConfig) -> np.ndarray:
+def _load_round(path: Path, cfg: RunConfig):
+    """(commands [W, T, 3], (token, confidence) [W, T] or None for a file written before they were kept)."""
     try:
         with np.load(path, allow_pickle=False) as z:
             actions = z["actions"]
+            reasoning = (z["token"], z["confidence"]) if "token" in z.files else None
     except Exception as e:
         raise ValueError(
             f"workdir: round file {path} could not be read ({type(e).__name__}: {e}); delete it to "
@@ -181,17 +204,23 @@ def _load_round(path: Path, cfg: RunConfig) -> np.ndarray:
     want = (cfg.dagger.worlds, cfg.data.steps, 3)
     if actions.shape != want:
         raise ValueError(f"workdir: round file {path} holds commands {actions.shape}, expected {want}")
-    return actions
+    if reasoning is None and cfg.dagger.tim_own_tokens:
+        raise ValueError(
+            f"workdir: round file {path} keeps no learner reasoning, which dagger.tim_own_tokens trains the "
+            "memory with; delete it to collect that round again"
+        )
+    return actions, reasoning
 
 
 def _round_rows(cfg: RunConfig, params, round_dir: Path, r: int):
     """Round r's rows: re-simulated from its file when there is one, else collected (and the file written)."""
     path = round_dir / ROUND_FILE.format(r)
     if path.is_file():
-        rows, _, episodes = collect(cfg, params, r, actions=_load_round(path, cfg))
+        actions, reasoning = _load_round(path, cfg)
+        rows, _, episodes = collect(cfg, params, r, actions=actions, reasoning=reasoning)
         return rows, episodes, True
     rows, actions, episodes = collect(cfg, params, r)
-    _save_round(path, jax.device_get(actions))
+    _save_round(path, *jax.device_get((actions, rows.token, rows.confidence)))
     return rows, episodes, False
 
 
@@ -221,6 +250,11 @@ def fit_online(
     from trackvla_jax.train.step import FiniteWatch
 
     t_call = time.perf_counter()
+    if cfg.dagger.tim_own_tokens and not (cfg.model.use_tim and cfg.model.use_cot):
+        raise ValueError(
+            "dagger.tim_own_tokens: places the memory with the learner's Polar-CoT tokens; the model needs "
+            f"model.use_tim and model.use_cot, got {cfg.model.use_tim} and {cfg.model.use_cot}"
+        )
     workdir = Path(workdir)
     round_dir = workdir / "rounds"
     round_dir.mkdir(parents=True, exist_ok=True)

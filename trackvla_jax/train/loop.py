@@ -128,6 +128,11 @@ def fit(
             "train.own_token_prob: only online training (train.dagger.fit_online) draws the samples that act "
             f"on their own token; got {cfg.train.own_token_prob} for a recorded dataset"
         )
+    if cfg.dagger.tim_own_tokens:
+        raise ValueError(
+            "dagger.tim_own_tokens: only online training (train.dagger.fit_online) records the learner's own "
+            "reasoning that places the memory; a recorded dataset has only the labels"
+        )
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
     _check_dataset(cfg, dataset)

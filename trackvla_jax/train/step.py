@@ -96,7 +96,8 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     Tracking batch (see `trackvla_jax.train.data`): frames uint8 [B, k+1, N, H, W, 3], frame_mask bool
     [B, k+1], view_mask bool [B, N], label int32 [B, k+1], instruction int32 [B, L], waypoints f32 [B, M, 3],
     camera f32 [B, 4] (height, hfov, offset forward, offset left; optional: its hfov and offset place the
-    TIM candidates).
+    TIM candidates); tim_token int32 / tim_confidence f32 [B, k+1] (optional: they place the TIM in place of
+    the labels).
     QA batch: frames uint8 [B', N, H, W, 3], view_mask bool [B', N], tokens int32 [B', T],
     answer_mask bool [B', T].
     """
@@ -105,9 +106,11 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     tr = batch["track"]
     # recorded datasets carry each sample's camera rig (jittered or nominal): it places the TIM strips
     hfov, offset = (None, None) if "camera" not in tr else (tr["camera"][:, 1], tr["camera"][:, 2:4])
+    # online training may place the TIM with the learner's own recorded reasoning (dagger.tim_own_tokens)
+    own = (tr["tim_token"][:, :-1], tr["tim_confidence"][:, :-1]) if "tim_token" in tr else None
     logits, waypoints = model.forward_tracking(
         tr["frames"], tr["frame_mask"], tr["view_mask"], tr["label"], tr["instruction"], hfov, offset,
-        tr.get("own_token"),
+        tr.get("own_token"), own,
     )  # fmt: skip
     l_traj = losses.trajectory_loss(waypoints, tr["waypoints"])
     total = l_traj
