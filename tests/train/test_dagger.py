@@ -75,6 +75,10 @@ def test_round_files_keep_the_learners_reasoning(tmp_path):
     no_tim = get_config("tiny", [*OVERRIDES, "dagger.tim_own_tokens=true", "model.use_tim=false"])
     with pytest.raises(ValueError, match=r"model\.use_tim"):
         dagger.fit_online(no_tim, tmp_path / "run", progress=False)
+    from trackvla_jax.train.loop import fit
+
+    with pytest.raises(ValueError, match="a recorded dataset has only the labels"):
+        fit(own, None, tmp_path / "offline", progress=False)  # refused before the dataset is read
 
 
 @pytest.mark.slow
