@@ -95,13 +95,7 @@ def sample_batch(
     view_mask = jax.random.uniform(k_view, (batch, n_views)) >= view_dropout
     view_mask = view_mask.at[:, 0].set(True)
     keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(jnp.uint8)
-    own_reasoning = {}
-    if own:
-        own_reasoning = {
-            "tim_token": jnp.where(frame_mask, buffer.token[ep[:, None], tc], invalid_id).astype(jnp.int32),
-            "tim_confidence": jnp.where(frame_mask, buffer.confidence[ep[:, None], tc], 0.0),
-        }
-    return own_reasoning | {
+    batch = {
         "frames": buffer.obs[ep[:, None], tc] * keep[..., None, None, None],
         "frame_mask": frame_mask,
         "view_mask": view_mask,
@@ -110,3 +104,9 @@ def sample_batch(
         "waypoints": buffer.waypoints[ep, t],
         "camera": buffer.camera[ep, t],
     }
+    if own:
+        batch["tim_token"] = jnp.where(frame_mask, buffer.token[ep[:, None], tc], invalid_id).astype(
+            jnp.int32
+        )
+        batch["tim_confidence"] = jnp.where(frame_mask, buffer.confidence[ep[:, None], tc], 0.0)
+    return batch

@@ -142,6 +142,9 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None, reasoning=No
     want = (d.worlds, cfg.data.steps, 3)
     if replay and tuple(np.shape(actions)) != want:
         raise ValueError(f"actions: expected {want} (worlds, steps, 3), got {np.shape(actions)}")
+    if replay and reasoning is not None and any(np.shape(x) != want[:2] for x in reasoning):
+        shapes = [np.shape(x) for x in reasoning]
+        raise ValueError(f"reasoning: expected token and confidence {want[:2]}, got {shapes}")
     actions = jnp.asarray(actions, jnp.float32) if replay else jnp.zeros(want, jnp.float32)
     if params is None:  # a replay runs no model: any parameters of the right shapes serve
         params = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), model_lib.abstract_params(cfg.model))
@@ -150,11 +153,8 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None, reasoning=No
     rows, actions, episodes = _collector(cfg)(
         params, reset_keys, act_keys, beta, noise, actions, jnp.asarray(replay)
     )
-    if replay and reasoning is not None:
+    if replay and reasoning is not None:  # checked above, before the replay runs
         token, conf = reasoning
-        if np.shape(token) != want[:2] or np.shape(conf) != want[:2]:
-            raise ValueError(f"reasoning: expected token and confidence {want[:2]}, got {np.shape(token)}, "
-                             f"{np.shape(conf)}")  # fmt: skip
         rows = rows.replace(token=jnp.asarray(token, jnp.int32), confidence=jnp.asarray(conf, jnp.float32))
     return rows, actions, episodes
 
