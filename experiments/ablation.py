@@ -1,5 +1,6 @@
 """The paper's ablation table on MJX-EVT: full TrackVLA++, w/o TIM, w/o Polar-CoT and TIM, TIM with 16 tokens;
-and ``full_own``, the full model with its training memory placed by its own reasoning, not the labels.
+and ``full_own`` / ``tim16_own``, those two with their training memory placed by their own reasoning, not the
+labels.
 
     python experiments/ablation.py train  --config scratch64 --workdir runs/ablation --time-budget 540
     python experiments/ablation.py eval   --config scratch64 --workdir runs/ablation --episodes 2048
@@ -47,7 +48,10 @@ ROWS = {
     "tim16": ("model.tim_tokens=16",),
     # ours, not the paper's: full, its training memory placed by its own recorded reasoning (design.md)
     "full_own": ("dagger.tim_own_tokens=true",),
+    "tim16_own": ("model.tim_tokens=16", "dagger.tim_own_tokens=true"),
 }
+# the rows the report also pairs with full_own: those of the same training memory, or of none
+OWN_PAIRS = ("no_tim", "no_cot_no_tim", "tim16_own")
 SPLITS = common.SPLITS
 RECORDS = ("success", "tracking_rate", "collision")
 
@@ -166,6 +170,22 @@ def _pct(x) -> str:
     return " | ".join(common.rate_cell(x, k) for k in RECORDS)
 
 
+def difference_table(rows: dict, ref: str, names: list[str]) -> list[str]:
+    """Markdown lines: the paired DT differences ``ref`` minus each of ``names`` that ``rows`` holds
+    (SR, TR; 95% intervals); [] when ``ref`` or every one of ``names`` is missing."""
+    names = [n for n in names if f"DT/{n}" in rows]
+    if f"DT/{ref}" not in rows or not names:
+        return []
+    cell = lambda x: metrics.percent_cell(x, signed=True)
+    out = ["", f"Paired differences on DT, {ref} minus each row (95% intervals, percentage points):", "",
+           "| row | SR | TR |", "|---|---|---|"]  # fmt: skip
+    for name in names:
+        a, b = rows[f"DT/{ref}"], rows[f"DT/{name}"]
+        d = {k: paired_difference(a[k], b[k]) for k in ("success", "tracking_rate")}
+        out.append(f"| {ref} - {name} | {cell(d['success'])} | {cell(d['tracking_rate'])} |")
+    return out
+
+
 def report(args) -> str:
     files = sorted(Path(args.out).glob("ablation_*.json"))
     if not files:
@@ -179,18 +199,11 @@ def report(args) -> str:
                   f"Every row trained with `--set {' '.join(r.get('set', []))}` and its switch (`ROWS`).", "",
                   "| split / policy | SR % | TR % | CR % |", "|---|---|---|---|"]  # fmt: skip
         lines += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
-        full, missing = rows["DT/full"], [n for n in ROWS if f"DT/{n}" not in rows]
+        missing = [n for n in ROWS if f"DT/{n}" not in rows]
         if missing:
             lines += ["", f"Not trained and evaluated yet: {', '.join(missing)}."]
-        if len(missing) < len(ROWS) - 1:
-            lines += ["", "Paired differences on DT, full minus each row (95% intervals, percentage points):",
-                      "", "| row | SR | TR |", "|---|---|---|"]  # fmt: skip
-        for name in ROWS:
-            if name == "full" or name in missing:
-                continue
-            d = {k: paired_difference(full[k], rows[f"DT/{name}"][k]) for k in ("success", "tracking_rate")}
-            cell = lambda x: metrics.percent_cell(x, signed=True)
-            lines.append(f"| full - {name} | {cell(d['success'])} | {cell(d['tracking_rate'])} |")
+        lines += difference_table(rows, "full", [n for n in ROWS if n != "full"])
+        lines += difference_table(rows, "full_own", list(OWN_PAIRS))
         lines += [*ordering_lines(rows), ""]
     text = "\n".join(lines)
     common.write_text(Path(args.out) / "ablation.md", text)

@@ -128,6 +128,15 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     with_own = {"DT/full": zeros, "DT/no_tim": zeros, "DT/full_own": ones}
     assert ablation.ordering_lines(with_own)[-1].startswith("- full_own - no_tim: +")
     assert ablation.ordering_lines(with_own)[-1].endswith("holds")
+    both = {"success": [1.0] * 20 + [0.0] * 20, "tracking_rate": [0.5] * 40}
+    rows = {**{k: {**v, "tracking_rate": [0.5] * 40} for k, v in with_own.items()}, "DT/tim16_own": both}
+    assert ablation.difference_table(rows, "tim16", ["no_tim"]) == []  # no such reference row
+    assert ablation.difference_table(rows, "full_own", ["tim16"]) == []  # none of the rows played
+    table = ablation.difference_table(rows, "full_own", list(ablation.OWN_PAIRS))
+    assert table[1] == "Paired differences on DT, full_own minus each row (95% intervals, percentage points):"
+    assert [line.split(" | ")[0] for line in table[4:]] == ["| full_own - no_tim", "| full_own - tim16_own"]
+    assert table[-1].startswith("| full_own - tim16_own | +50.0 [")
+    assert table[-1].endswith("| +0.0 [+0.0, +0.0] |")
 
 
 def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):
