@@ -134,7 +134,7 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     assert ablation.difference_table(rows, "full_own", ["tim16"]) == []  # none of the rows played
     table = ablation.difference_table(rows, "full_own", list(ablation.OWN_PAIRS))
     assert table[1] == "Paired differences on DT, full_own minus each row (95% intervals, percentage points):"
-    assert [line.split(" | ")[0] for line in table[4:]] == ["| full_own - no_tim", "| full_own - tim16_own"]
+    assert [line.split(" | ")[0] for line in table[5:]] == ["| full_own - no_tim", "| full_own - tim16_own"]
     assert table[-1].startswith("| full_own - tim16_own | +50.0 [")
     assert table[-1].endswith("| +0.0 [+0.0, +0.0] |")
 
