@@ -8,11 +8,13 @@ labels.
 
 Every row is trained online (`train.dagger.fit_online`) with the same recipe and budget, only the
 ablation switch differs (``ROWS``); ``train`` resumes the first unfinished row and may be run again until
-all are done; ``--rows`` names a subset. ``eval`` plays the rows (and the full model, the reference of the
-pairs), the expert and the colour servo on one bank of DT episodes (and the full model on STT and AT), so
+all are done; ``--rows`` names a subset. ``eval`` plays the rows, the expert and the colour servo on one
+bank of DT episodes (and the first row, the full model by default, on STT and AT), so
 the rows are paired episode by episode; ``report`` writes ``ablation.md`` (from ``ablation_<card>.json``) with
 SR / TR / CR, 95% intervals and the paired differences full minus each ablation. The banks come from
-`common.EVAL_KEY`, which no training round draws from.
+`common.EVAL_KEY`, which no training round draws from. ``--tag`` names a file of its own
+(``ablation_<tag>_<card>``), e.g. for rows trained again with ``--set ... train.seed=1`` in another workdir;
+``report`` shows each file.
 """
 
 from __future__ import annotations
@@ -103,14 +105,15 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax.sim.env import EnvConfig, make_env
     from trackvla_jax.train.loop import load_policy_params
 
-    path = Path(args.out) / f"ablation_{common.slug(common.card())}.json"
+    path = Path(args.out) / f"ablation_{args.tag + '_' if args.tag else ''}{common.slug(common.card())}.json"
     worlds = min(args.worlds, args.episodes)
     out = {"config": args.config, "set": list(args.set), "card": common.card(), "episodes": args.episodes}
+    out["tag"] = args.tag
     out["worlds"] = worlds
     old = kept_table(path, out, args.splits, args.keep)
     kept, out["rows"], out["bank_check"] = old.get("rows", {}), {}, dict(old.get("bank_check", {}))
     for split in args.splits:
-        asked = ["full", *(n for n in args.rows if n != "full")] if split == "DT" else ["full"]
+        asked = args.rows if split == "DT" else args.rows[:1]
         names = [n for n in asked if f"{split}/{n}" not in kept]
         servo = [] if f"{split}/color_servo" in kept else [policies.color_servo()]
         if not names and not servo and f"{split}/expert" in kept:
@@ -195,7 +198,8 @@ def report(args) -> str:
     for f in files:
         r = json.loads(f.read_text())
         rows = r["rows"]
-        lines += [f"## {r['card']}, config `{r['config']}`, {r['episodes']} episodes per cell", "",
+        tag = f" (`{r['tag']}`)" if r.get("tag") else ""
+        lines += [f"## {r['card']}{tag}, config `{r['config']}`, {r['episodes']} episodes per cell", "",
                   f"Every row trained with `--set {' '.join(r.get('set', []))}` and its switch (`ROWS`).", "",
                   "| split / policy | SR % | TR % | CR % |", "|---|---|---|---|"]  # fmt: skip
         lines += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
@@ -222,9 +226,10 @@ def main(argv=None) -> int:
     p.add_argument("--worlds", type=int, default=1024)
     p.add_argument("--splits", nargs="+", choices=SPLITS, default=list(SPLITS), help="eval: these splits")
     p.add_argument("--keep", action="store_true", help="eval: keep the card's file's rows")
+    p.add_argument("--tag", default=None, help="eval: the output file's name part, e.g. a second seed's")
     p.add_argument(
         "--rows", nargs="+", choices=list(ROWS), default=list(ROWS),
-        help="train / eval these rows only (eval: 'full' always, on every split)",
+        help="train / eval these rows only (eval: the first one also on STT and AT)",
     )  # fmt: skip
     args = p.parse_args(argv)
     args.rows = list(dict.fromkeys(args.rows))
