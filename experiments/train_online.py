@@ -119,11 +119,10 @@ def steptime(cfg, variants: list[list[str]], out_dir: Path, repeats: int = 3, st
             b / per_step,
         )
         del state, batch
-    base = rows[0]["samples_per_s"]
-    for r in rows:
-        r["throughput_vs_baseline"] = r["samples_per_s"] / base
-    res = {"config": cfg.name, "card": common.card(), "rows": rows}
-    common.write_json(out_dir / f"online_steptime_{cfg.name}_{common.slug(common.card())}.json", res)
+        for r in rows:  # written after every variant: a run cut by its time limit keeps the rows it timed
+            r["throughput_vs_baseline"] = r["samples_per_s"] / rows[0]["samples_per_s"]
+        res = {"config": cfg.name, "card": common.card(), "rows": rows}
+        common.write_json(out_dir / f"online_steptime_{cfg.name}_{common.slug(common.card())}.json", res)
     return res
 
 
