@@ -16,7 +16,7 @@ from trackvla_jax.sim import policies
 from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
-from trackvla_jax.train import buffer, dagger
+from trackvla_jax.train import buffer, dagger, record
 from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.export import load_export_meta
 from trackvla_jax.train.loop import finished, load_policy_params
@@ -81,6 +81,16 @@ def test_collected_reasoning_is_the_learners_own(collected):
         carry, _ = act(carry, state_t, jax.random.PRNGKey(t))
         assert int(carry.prev_token) == int(rows.token[0, t]), t
         np.testing.assert_allclose(float(carry.prev_confidence), float(rows.confidence[0, t]), rtol=1e-4)
+        # the question facts of the frame: the front view's humans, as a recorded dataset keeps them
+        px, col = record.human_pixels(state_t.info["seg"], env.cfg.max_humans, env.cfg.image_size)
+        thr = env.cfg.label_pixel_frac * env.cfg.image_size**2
+        want = np.asarray(px[0] >= thr) & np.asarray(s0.sim.humans.active)
+        np.testing.assert_array_equal(np.asarray(rows.visible[0, t]), want)
+        np.testing.assert_array_equal(np.asarray(rows.column[0, t]), np.asarray(col[0]))
+    assert np.asarray(rows.visible[:, :, 0]).any()  # the target is in view at some frames
+    app = s0.sim.humans.appearance
+    want = np.stack([np.asarray(x, np.int32) for x in (app.shirt, app.pants, app.hat, app.tall)], -1)
+    np.testing.assert_array_equal(np.asarray(rows.appearance[0]), want)
     # a valid sector at a confidence that changes from frame to frame (an untrained model's is small)
     assert np.all(np.asarray(rows.token) != CFG.model.polar.invalid_id)
     assert 0 < float(rows.confidence.min()) < float(rows.confidence.max())
@@ -102,6 +112,14 @@ def test_online_step_places_the_memory_with_the_recorded_reasoning(collected):
     _, own = dagger.online_step(own_cfg)(state(), fill(rows), key)
     np.testing.assert_allclose(float(own_labels["loss/total"]), float(plain["loss/total"]), rtol=1e-6)
     assert abs(float(own["loss/total"]) - float(plain["loss/total"])) > 1e-6
+    # tiny trains question-answer samples (train.qa_batch_size 8) from the same buffer; 0 trains none
+    no_qa = get_config("tiny", [*OVERRIDES, "train.qa_batch_size=0"])
+    _, without = dagger.online_step(no_qa)(state(), fill(rows), key)
+    assert float(plain["loss/text"]) > 0 and "loss/text" not in without
+    np.testing.assert_allclose(
+        float(plain["loss/total"]) - CFG.train.beta_text * float(plain["loss/text"]),
+        float(without["loss/total"]), rtol=1e-5,
+    )  # fmt: skip
 
 
 def test_insert_fills_the_ring_slot(collected):

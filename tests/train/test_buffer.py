@@ -4,11 +4,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from trackvla_jax.train import buffer
+from trackvla_jax.sim import humans as hu
+from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, VOCAB
+from trackvla_jax.train import buffer, qa
 
 
-def _buffer(lengths, t=6, views=2, size=4):
+def _buffer(lengths, t=6, views=2, size=4, humans=3):
     e = len(lengths)
+    rng = np.random.default_rng(2)
+    shirt, pants = rng.integers(0, 11, (e, humans)), hu.PANTS_COLORS[rng.integers(0, 6, (e, humans))]
+    hat, tall = rng.integers(-1, 5, (e, humans)), rng.integers(0, 2, (e, humans))
     obs = np.zeros((e, t, views, size, size, 3), np.uint8)
     obs[..., 0] = np.arange(e)[:, None, None, None, None] * 16 + np.arange(t)[None, :, None, None, None]
     obs[..., 1] = 1 + np.arange(views)[None, None, :, None, None]
@@ -23,6 +28,9 @@ def _buffer(lengths, t=6, views=2, size=4):
         length=jnp.asarray(lengths, jnp.int32),
         token=jnp.asarray(np.arange(e * t, dtype=np.int32).reshape(e, t) + 500),
         confidence=jnp.asarray(np.random.default_rng(1).uniform(size=(e, t)), jnp.float32),
+        visible=jnp.asarray(rng.uniform(size=(e, t, humans)) < 0.6),
+        column=jnp.asarray(rng.uniform(0, size, (e, t, humans)), jnp.float32),
+        appearance=jnp.asarray(np.stack([shirt, pants, hat, tall], -1), jnp.int32),
     )
 
 
@@ -65,3 +73,37 @@ def test_sample_batch_with_the_learners_reasoning():
     assert np.all(own["tim_token"][~live] == 999) and np.all(own["tim_confidence"][~live] == 0)
     ep, t = own["instruction"][:, 0], own["frames"][:, -1, 0, 0, 0, 0] - 16 * own["instruction"][:, 0]
     np.testing.assert_array_equal(own["tim_confidence"][:, -1], np.asarray(buf.confidence)[ep, t])
+
+
+def test_sample_qa_batch_asks_about_the_facts_of_the_frames_it_draws():
+    """Questions about the buffer's frames: each sample's frame is an alive one (of a row with frames),
+    its answer is right for that frame's recorded facts, and every kind comes up."""
+    buf = _buffer([5, 0, 3], size=16)
+    b = jax.tree.map(np.asarray, buffer.sample_qa_batch(buf, jax.random.PRNGKey(4), 400, view_dropout=0.5))
+    n = qa.MAX_QUESTION_WORDS + qa.MAX_ANSWER_WORDS
+    assert b["frames"].shape == (400, 2, 16, 16, 3) and b["tokens"].shape == (400, n)
+    assert np.all(b["view_mask"][:, 0]) and 0.3 < b["view_mask"][:, 1].mean() < 0.7
+    assert set(b["kind"].tolist()) == set(range(len(qa.QA_KINDS)))
+    vis, col, app = (np.asarray(x) for x in (buf.visible, buf.column, buf.appearance))
+    for i in range(400):
+        e, t = divmod(int(b["frames"][i, 0, 0, 0, 0]), 16)
+        assert e in (0, 2) and t < np.asarray(buf.length)[e]
+        kept = b["view_mask"][i][:, None, None, None]
+        np.testing.assert_array_equal(b["frames"][i], np.where(kept, np.asarray(buf.obs)[e, t], 0))
+        words = [VOCAB[x] for x in b["tokens"][i] if x != PAD_ID]
+        answer = [VOCAB[x] for x in b["tokens"][i][b["answer_mask"][i]]]
+        assert answer[-1] == "." and words[len(words) - 2 :] == answer
+        seen = np.nonzero(vis[e, t])[0]
+        kind = qa.QA_KINDS[b["kind"][i]]
+        if kind == "count":
+            assert answer[0] == ["zero", "one", "two", "three"][seen.size]
+        elif kind in ("attribute", "yes_no"):
+            front = seen[np.argmin(np.abs(col[e, t, seen] - 7.5))]
+            garment = words[2] if kind == "attribute" else words[-4]
+            value = app[e, front, ("shirt", "pants", "hat").index(garment)]
+            if kind == "attribute":
+                assert answer[0] == ("no" if value < 0 else COLOR_NAMES[value])
+            else:
+                assert answer[0] == ("yes" if words[-5] == COLOR_NAMES[value] else "no")
+        else:
+            assert seen.size == 2 and answer[0] in ("left", "right")

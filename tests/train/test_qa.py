@@ -1,5 +1,6 @@
 """Question-answer samples: answers are right for their frames, kinds are balanced, hand-made facts."""
 
+import jax
 import numpy as np
 import pytest
 from recorded import CFG
@@ -85,8 +86,15 @@ def test_qa_kinds_are_balanced_and_yes_no_too(generated):
     assert np.mean(first == TOK.id("yes")) == pytest.approx(0.5, abs=0.08)
 
 
+def _said(kind, facts, seed=0):
+    """(question words, answer words) of `qa.qa_sample` of ``kind`` on hand-made ``facts``."""
+    args = [np.asarray(facts[k]) for k in ("visible", "col", "shirt", "pants", "hat", "tall")]
+    ids, said, answer = qa.qa_sample(jax.random.PRNGKey(seed), kind, *args, width=facts["width"])
+    words = [(VOCAB[int(i)], bool(a)) for i, s, a in zip(ids, said, answer) if s]
+    return [w for w, a in words if not a], [w for w, a in words if a]
+
+
 def test_qa_generators_on_hand_made_facts():
-    rng = np.random.default_rng(0)
     facts = {
         "visible": np.array([True, True, False]),
         "col": np.array([20.0, 5.0, -1.0]),
@@ -96,13 +104,17 @@ def test_qa_generators_on_hand_made_facts():
         "hat": np.array([-1, 3, -1]),
         "tall": np.array([True, False, True]),
     }
-    q, a = qa._q_match(rng, facts)
-    assert " ".join(q) == (
-        "which one matches the description of the tall person in the red shirt and black pants "
-        "without a hat ?"
+    for seed in range(4):  # the target (slot 0) is one of the two: it is the one described
+        q, a = _said(qa.QA_KINDS.index("match"), facts, seed)
+        assert " ".join(q) == (
+            "which one matches the description of the tall person in the red shirt and black pants "
+            "without a hat ?"
+        )
+        assert a == ["right", "."]
+    assert _said(qa.QA_KINDS.index("count"), facts) == (
+        TOK.words("how many people are there ?"),
+        ["two", "."],
     )
-    assert a == ["right", "."]
-    assert qa._q_count(rng, facts)[1] == ["two", "."]
     code = qa.appearance_code(facts["shirt"], facts["pants"], facts["hat"], facts["tall"])
     valid = qa.qa_validity(facts["visible"][None], facts["col"][None], code[None], 32)
     np.testing.assert_array_equal(valid, [[True, True, True, True]])
@@ -114,20 +126,45 @@ def test_qa_generators_on_hand_made_facts():
         32,
     )
     np.testing.assert_array_equal(valid, [[True, True, False, True], [False, True, False, False]])
-    for _ in range(20):  # the front person (nearest the centre, column 20 vs 5) is slot 0
-        q, a = qa._q_attribute(rng, facts)
+    garments = set()
+    for seed in range(20):  # the front person (nearest the centre, column 20 vs 5) is slot 0
+        q, a = _said(qa.QA_KINDS.index("attribute"), facts, seed)
+        garments.add(q[2])
         assert a[0] == {"shirt": "red", "pants": "black", "hat": "no"}[q[2]]
-    palette = set(hu.PANTS_COLORS.tolist())
-    for _ in range(20):
-        q, a = qa._q_yes_no(rng, facts)
+    assert garments == {"shirt", "pants", "hat"}
+    palette, answers = set(hu.PANTS_COLORS.tolist()), set()
+    for seed in range(40):
+        q, a = _said(qa.QA_KINDS.index("yes_no"), facts, seed)
+        answers.add(a[0])
+        truth = {"shirt": "red", "pants": "black"}[q[-2]]
+        assert a[0] == ("yes" if q[-3] == truth else "no")
+        assert q[:-3] == TOK.words("does the person in front of you wear") + (
+            ["a"] if q[-2] == "shirt" else []
+        )
         if q[-2] == "pants":
             assert COLOR_NAMES.index(q[-3]) in palette
+    assert answers == {"yes", "no"}
+    other = {**facts, "visible": np.array([False, True, True]), "col": np.array([-1.0, 5.0, 25.0])}
+    sides = {tuple(_said(qa.QA_KINDS.index("match"), other, seed)[1]) for seed in range(16)}
+    assert sides == {("left", "."), ("right", ".")}  # without the target, either one is described
 
 
 def test_the_longest_question_has_max_question_words():
-    facts = {"visible": np.array([True, True]), "col": np.array([10.0, 50.0]), "width": 64,
-             "shirt": np.array([0, 1]), "pants": np.array([5, 1]), "hat": np.array([2, 2]),
-             "tall": np.array([True, False])}  # fmt: skip
-    tokens, answer = qa.qa_tokens(np.random.default_rng(0), [2], [facts], length=40)
+    visible, col = np.array([[True, True]]), np.array([[10.0, 50.0]])
+    shirt, pants, hat, tall = (
+        np.array([[0, 1]]),
+        np.array([[5, 1]]),
+        np.array([[2, 2]]),
+        np.array([[True, False]]),
+    )
+    for seed in range(8):  # match is valid here; draw until it is the kind drawn
+        tokens, answer, kind = qa.qa_tokens(
+            jax.random.PRNGKey(seed), visible, col, shirt, pants, hat, tall, width=64, length=40
+        )
+        if int(kind[0]) == qa.QA_KINDS.index("match"):
+            break
+    assert int(kind[0]) == qa.QA_KINDS.index("match")
     assert int(np.argmax(answer[0])) == qa.MAX_QUESTION_WORDS  # a match question describing a hat
     assert int((tokens[0] != PAD_ID).sum()) == qa.MAX_QUESTION_WORDS + qa.MAX_ANSWER_WORDS
+    with pytest.raises(ValueError, match="length: expected >= 23"):
+        qa.qa_tokens(jax.random.PRNGKey(0), visible, col, shirt, pants, hat, tall, width=64, length=22)

@@ -1,5 +1,5 @@
 """The device-resident ring buffer of online training (`train.dagger`): the newest rounds' episodes, and
-the tracking batches drawn from it inside the jitted step.
+the tracking and question-answer batches drawn from it inside the jitted step.
 
 A round's ``dagger.worlds`` episodes fill one slot of ``dagger.buffer_rounds``; round r goes to slot
 ``r % buffer_rounds``, replacing the oldest. Nothing of a batch is built on or copied from the host.
@@ -13,9 +13,11 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from trackvla_jax import agent
 from trackvla_jax.configs import RunConfig
+from trackvla_jax.train import qa as qa_lib
 
-__all__ = ["Buffer", "init_buffer", "insert", "sample_batch"]
+__all__ = ["Buffer", "init_buffer", "insert", "sample_batch", "sample_qa_batch"]
 
 
 @struct.dataclass
@@ -27,7 +29,9 @@ class Buffer:
     expert's plan from that state); alive bool [E, T] (a prefix); instruction int32 [E, L]; length int32
     [E] alive frames (0 = an empty row, never sampled); token int32 [E, T] and confidence float32 [E, T]: the
     learner's own reasoning token at the frame (predicted from it) and its confidence (Eq. 5), recorded as
-    it ran (``dagger.tim_own_tokens`` places the training memory with them).
+    it ran (``dagger.tim_own_tokens`` places the training memory with them); visible bool [E, T, Hm] and
+    column float32 [E, T, Hm]: which human slots the front view shows (`train.qa.visible_humans`) and their
+    mean columns; appearance int32 [E, Hm, 4]: shirt, pants, hat, tall (the facts questions ask about).
     """
 
     obs: jax.Array
@@ -39,12 +43,16 @@ class Buffer:
     length: jax.Array
     token: jax.Array
     confidence: jax.Array
+    visible: jax.Array
+    column: jax.Array
+    appearance: jax.Array
 
 
 def init_buffer(cfg: RunConfig) -> Buffer:
     """An empty buffer for ``cfg`` (zeros; every row's length 0)."""
     m, d = cfg.model, cfg.data
     e, t, s = cfg.dagger.buffer_rounds * cfg.dagger.worlds, d.steps, m.image_size
+    h = agent.env_config(cfg).max_humans
     return Buffer(
         obs=jnp.zeros((e, t, m.num_views, s, s, 3), jnp.uint8),
         label=jnp.zeros((e, t), jnp.int32),
@@ -55,6 +63,9 @@ def init_buffer(cfg: RunConfig) -> Buffer:
         length=jnp.zeros((e,), jnp.int32),
         token=jnp.full((e, t), m.polar.invalid_id, jnp.int32),
         confidence=jnp.zeros((e, t), jnp.float32),
+        visible=jnp.zeros((e, t, h), bool),
+        column=jnp.full((e, t, h), -1.0, jnp.float32),
+        appearance=jnp.zeros((e, h, 4), jnp.int32),
     )
 
 
@@ -72,6 +83,18 @@ def insert(cfg: RunConfig, buffer: Buffer, rows: Buffer, round_index: int) -> Bu
     return _insert(buffer, rows, cfg.dagger.worlds, slot)
 
 
+def _draw(buffer: Buffer, key, batch: int, view_dropout: float):
+    """(episode [B], frame [B], view mask [B, N]) of a batch: episodes in proportion to their alive frames,
+    the frame uniformly among them (so every alive frame is equally likely), view 0 always kept."""
+    k_ep, k_t, k_view = jax.random.split(key, 3)
+    length = buffer.length.astype(jnp.float32)
+    ep = jax.random.categorical(k_ep, jnp.log(length), shape=(batch,))
+    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length[ep]).astype(jnp.int32)
+    t = jnp.clip(t, 0, buffer.length[ep] - 1)
+    view_mask = jax.random.uniform(k_view, (batch, buffer.obs.shape[2])) >= view_dropout
+    return ep, t, view_mask.at[:, 0].set(True)
+
+
 def sample_batch(
     buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int, own: bool = False
 ) -> dict:
@@ -83,17 +106,10 @@ def sample_batch(
     instruction, waypoints [B, M, 3] and camera [B, 4]; with ``own`` also tim_token int32 and tim_confidence
     float32 [B, k + 1], the learner's recorded reasoning (``<invalid>`` and 0 before the episode).
     """
-    k_ep, k_t, k_view = jax.random.split(key, 3)
-    length = buffer.length.astype(jnp.float32)
-    ep = jax.random.categorical(k_ep, jnp.log(length), shape=(batch,))
-    t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length[ep]).astype(jnp.int32)
-    t = jnp.clip(t, 0, buffer.length[ep] - 1)
+    ep, t, view_mask = _draw(buffer, key, batch, view_dropout)
     tt = t[:, None] + jnp.arange(-history, 1)[None]
     frame_mask = tt >= 0
     tc = jnp.maximum(tt, 0)
-    n_views = buffer.obs.shape[2]
-    view_mask = jax.random.uniform(k_view, (batch, n_views)) >= view_dropout
-    view_mask = view_mask.at[:, 0].set(True)
     keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(jnp.uint8)
     batch = {
         "frames": buffer.obs[ep[:, None], tc] * keep[..., None, None, None],
@@ -110,3 +126,21 @@ def sample_batch(
         )
         batch["tim_confidence"] = jnp.where(frame_mask, buffer.confidence[ep[:, None], tc], 0.0)
     return batch
+
+
+def sample_qa_batch(buffer: Buffer, key, batch: int, view_dropout: float) -> dict:
+    """A question-answer batch drawn on the device (the layout of `train.data.Dataset.qa_batch`): frames
+    drawn as `sample_batch` draws them, a question of a kind valid for each (`train.qa.qa_tokens`). Returns
+    frames uint8 [B, N, H, W, 3] (dropped views zero), view_mask bool [B, N], tokens int32 [B, L] and
+    answer_mask bool [B, L] (L = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS), kind int32 [B]."""
+    k_draw, k_qa = jax.random.split(key)
+    ep, t, view_mask = _draw(buffer, k_draw, batch, view_dropout)
+    app = buffer.appearance[ep]  # [B, Hm, 4]
+    tokens, answer_mask, kind = qa_lib.qa_tokens(
+        k_qa, buffer.visible[ep, t], buffer.column[ep, t], app[..., 0], app[..., 1], app[..., 2],
+        app[..., 3].astype(bool), width=buffer.obs.shape[4],
+        length=qa_lib.MAX_QUESTION_WORDS + qa_lib.MAX_ANSWER_WORDS,
+    )  # fmt: skip
+    frames = buffer.obs[ep, t] * view_mask[:, :, None, None, None].astype(jnp.uint8)
+    return {"frames": frames, "view_mask": view_mask, "tokens": tokens, "answer_mask": answer_mask,
+            "kind": kind}  # fmt: skip

@@ -39,7 +39,9 @@ from trackvla_jax.configs import RunConfig
 from trackvla_jax.sim import metrics, policies
 from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
-from trackvla_jax.train.buffer import Buffer, init_buffer, insert, sample_batch
+from trackvla_jax.train import qa
+from trackvla_jax.train.buffer import Buffer, init_buffer, insert, sample_batch, sample_qa_batch
+from trackvla_jax.train.record import human_pixels
 
 __all__ = ["collect", "fit_online", "online_step", "round_keys"]
 
@@ -85,10 +87,14 @@ def _collector(cfg: RunConfig):
     expert = policies.expert(env_cfg.robot)
     protocol = env_cfg.eval_protocol
     horizon, steps = cfg.model.num_waypoints, cfg.data.steps
+    size, humans = env_cfg.image_size, env_cfg.max_humans
 
     def record(tr):
         s = tr.state
+        px, column = human_pixels(s.info["seg"], humans, size)  # the front view's, as a question asks
         return {
+            "visible": qa.visible_humans(px[0], s.sim.humans.active, env_cfg.label_pixel_frac * size * size),
+            "column": column[0],
             "obs": s.obs,
             "label": s.info["label"].astype(jnp.int32),
             "camera": s.info["camera"].astype(jnp.float32),
@@ -115,11 +121,13 @@ def _collector(cfg: RunConfig):
         states = jax.vmap(env.reset)(reset_keys)
         fn = lambda s, k, a: one(params, s, k, beta, noise, a, replay)
         recs, episodes = jax.vmap(fn)(states, act_keys, actions)
+        app = states.sim.humans.appearance
         rows = Buffer(
             obs=recs["obs"], label=recs["label"], camera=recs["camera"], waypoints=recs["waypoints"],
             alive=recs["alive"], instruction=states.instruction.astype(jnp.int32),
             length=jnp.sum(recs["alive"], axis=1, dtype=jnp.int32), token=recs["token"],
-            confidence=recs["confidence"],
+            confidence=recs["confidence"], visible=recs["visible"], column=recs["column"],
+            appearance=jnp.stack([app.shirt, app.pants, app.hat, app.tall.astype(jnp.int32)], -1),
         )  # fmt: skip
         return rows, recs["action"], episodes
 
@@ -161,9 +169,10 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None, reasoning=No
 
 @functools.lru_cache(maxsize=8)
 def online_step(cfg: RunConfig):
-    """jit((TrainState, Buffer, key) -> (TrainState, metrics)): `sample_batch` then `train.step.step_fn`;
-    the state is donated. A share ``train.own_token_prob`` of the samples acts on its own token; with
-    ``dagger.tim_own_tokens`` the learner's recorded reasoning places the memory."""
+    """jit((TrainState, Buffer, key) -> (TrainState, metrics)): `sample_batch` (and, with
+    ``train.qa_batch_size``, `sample_qa_batch`) then `train.step.step_fn`; the state is donated. A share
+    ``train.own_token_prob`` of the samples acts on its own token; with ``dagger.tim_own_tokens`` the
+    learner's recorded reasoning places the memory."""
     from trackvla_jax.train.step import step_fn
 
     step = step_fn(cfg)
@@ -175,7 +184,10 @@ def online_step(cfg: RunConfig):
         if t.own_token_prob > 0:
             k_own = jax.random.fold_in(key, 1)
             track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))
-        return step(state, {"track": track})
+        batch = {"track": track}
+        if t.qa_batch_size:  # the paper's question-answer samples, about frames of the same buffer
+            batch["qa"] = sample_qa_batch(buffer, jax.random.fold_in(key, 2), t.qa_batch_size, t.view_dropout)
+        return step(state, batch)
 
     return jax.jit(run, donate_argnums=0)
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from trackvla_jax._checks import check_positive_int
@@ -75,7 +76,7 @@ class Dataset:
             raise ValueError(f"out_dir: {Path(out_dir)} holds no alive frame to sample")
         self._alive_ep, self._alive_t = ep.astype(np.int64), t.astype(np.int64)
         a = self.arrays
-        self._code = appearance_code(a["shirt"], a["pants"], a["hat"], a["tall"])  # [E, Hm]
+        self._code = np.asarray(appearance_code(a["shirt"], a["pants"], a["hat"], a["tall"]))  # [E, Hm]
 
     # -- properties ---------------------------------------------------------------------------------
     @property
@@ -95,7 +96,7 @@ class Dataset:
         """visible bool [F, Hm], col float32 [F, Hm] of the front view of frames (ep, t)."""
         a = self.arrays
         vis = visible_humans(a["human_pixels"][ep, t, 0], a["active"][ep], self.visible_pixels)
-        return vis, a["human_col"][ep, t, 0]
+        return np.asarray(vis), a["human_col"][ep, t, 0]
 
     # -- samplers -----------------------------------------------------------------------------------
     def tracking_batch(
@@ -163,21 +164,10 @@ class Dataset:
         a = self.arrays
         ep, t = self._sample(rng, batch)
         vis, col = self._visible(ep, t)
-        valid = qa_validity(vis, col, self._code[ep], self.image_size)
-        kind = np.argmax(np.where(valid, rng.random(valid.shape), -1.0), -1).astype(np.int32)
-        facts = [
-            {
-                "visible": vis[b],
-                "col": col[b],
-                "width": self.image_size,
-                "shirt": a["shirt"][e],
-                "pants": a["pants"][e],
-                "hat": a["hat"][e],
-                "tall": a["tall"][e],
-            }
-            for b, e in enumerate(ep)
-        ]
-        tokens, answer_mask = qa_tokens(rng, kind, facts, question_len + answer_len)
+        key = jax.random.PRNGKey(int(rng.integers(2**31 - 1)))
+        apps = (a["shirt"][ep], a["pants"][ep], a["hat"][ep], a["tall"][ep])
+        out = qa_tokens(key, vis, col, *apps, width=self.image_size, length=question_len + answer_len)
+        tokens, answer_mask, kind = (np.asarray(x) for x in out)
         view_mask = sample_view_mask(rng, batch, self.num_views, view_dropout)
         frames = a["obs"][ep, t] * view_mask[:, :, None, None, None].astype(np.uint8)
         return {
@@ -195,7 +185,7 @@ class Dataset:
         frames, alive frames for which each question kind is valid (``qa_kinds``), the expert's quality."""
         ep, t = self._alive_ep, self._alive_t
         vis, col = self._visible(ep, t)
-        valid = qa_validity(vis, col, self._code[ep], self.image_size)
+        valid = np.asarray(qa_validity(vis, col, self._code[ep], self.image_size))
         a = self.arrays
         return {
             "episodes": self.num_episodes,

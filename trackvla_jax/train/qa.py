@@ -1,6 +1,7 @@
-"""Question-answer samples about one recorded frame, in `tokenizer.VOCAB` words (pure numpy).
+"""Question-answer samples about one frame, in `tokenizer.VOCAB` words (pure JAX: jit- and vmap-able, so
+the same function serves recorded datasets on the host and batches drawn on the device).
 
-    tokens, answer_mask = qa_tokens(rng, kind, facts, length=28)
+    tokens, answer_mask, kind = qa_tokens(key, visible, col, shirt, pants, hat, tall, width=64, length=28)
 
 A human is *visible* when its front-view pixel count is at least the environment's Polar-CoT threshold
 ``label_pixel_frac * H * W``; *the person in front of you* is the visible human whose mean column is
@@ -20,12 +21,14 @@ nearest to the image centre. Kinds (`QA_KINDS`), drawn evenly among those valid 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 
 from trackvla_jax.sim import humans as hu
-from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, WordTokenizer
+from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, VOCAB, WordTokenizer
 
 __all__ = [
     "MATCH_MIN_SEPARATION",
@@ -34,6 +37,7 @@ __all__ = [
     "QA_KINDS",
     "appearance_code",
     "describe",
+    "qa_sample",
     "qa_tokens",
     "qa_validity",
     "visible_humans",
@@ -43,42 +47,73 @@ QA_KINDS = ("attribute", "count", "match", "yes_no")
 MATCH_MIN_SEPARATION = 0.1  # fraction of the image width between the two mean columns of a match question
 MAX_QUESTION_WORDS = 21  # the longest question (match, with a hat colour)
 MAX_ANSWER_WORDS = 2
+_SLOTS = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS
 
 _TOK = WordTokenizer()
-_NUMBER_WORDS = ("zero", "one", "two", "three", "four", "five", "six", "seven", "eight")
+_COLOR_IDS = np.array([_TOK.id(c) for c in COLOR_NAMES], np.int32)
+_NUMBER_IDS = np.array([_TOK.id(w) for w in "zero one two three four five six seven eight".split()], np.int32)
+_PALETTES = np.zeros((2, len(COLOR_NAMES)), bool)  # yes_no's other colour: shirt, pants
+_PALETTES[0, hu.SHIRT_COLORS], _PALETTES[1, hu.PANTS_COLORS] = True, True
 
 
-def _color(i) -> str:
-    return COLOR_NAMES[int(i)]
+def _color(i):
+    """The word id of colour index ``i`` (traced or not)."""
+    return jnp.asarray(_COLOR_IDS)[i]
+
+
+def _w(words: str) -> np.ndarray:
+    return np.array([_TOK.id(w) for w in words.split()], np.int32)
+
+
+def _seg(ids, present=True, answer=False):
+    """A run of word slots: ids int32 [n], whether each is said, whether it is the answer."""
+    ids = jnp.atleast_1d(jnp.asarray(ids, jnp.int32))
+    flags = (jnp.broadcast_to(jnp.asarray(x), ids.shape) for x in (present, answer))
+    return ids, *flags
+
+
+def _cat(*segs):
+    """The segments as [_SLOTS] slots (unsaid slots at the end)."""
+    ids, said, ans = (jnp.concatenate(x) for x in zip(*segs))
+    pad = _SLOTS - ids.shape[0]
+    return jnp.pad(ids, (0, pad)), jnp.pad(said, (0, pad)), jnp.pad(ans, (0, pad))
+
+
+def _describe_segs(shirt, pants, hat, tall):
+    """The slots of "the tall person in the red shirt and black pants with a red hat" ("without a hat")."""
+    return (
+        _seg(_w("the")), _seg(jnp.where(tall, _TOK.id("tall"), _TOK.id("short"))), _seg(_w("person in the")),
+        _seg(_color(shirt)), _seg(_w("shirt and")), _seg(_color(pants)), _seg(_w("pants")),
+        _seg(jnp.where(hat >= 0, _TOK.id("with"), _TOK.id("without"))), _seg(_w("a")),
+        _seg(_color(jnp.maximum(hat, 0)), hat >= 0), _seg(_w("hat")),
+    )  # fmt: skip
 
 
 def describe(shirt: int, pants: int, hat: int, tall: bool) -> list[str]:
-    """Words describing one human: "the tall person in the red shirt and black pants with a red hat"."""
-    words = ["the", "tall" if tall else "short", "person", "in", "the", _color(shirt), "shirt", "and"]
-    words += [_color(pants), "pants"]
-    words += ["with", "a", _color(hat), "hat"] if hat >= 0 else ["without", "a", "hat"]
-    return words
+    """Words describing one human, as a match question says them (hat -1: no hat)."""
+    ids, said, _ = _cat(*_describe_segs(jnp.int32(shirt), jnp.int32(pants), jnp.int32(hat), jnp.bool_(tall)))
+    return [VOCAB[int(i)] for i, s in zip(ids, said) if s]
 
 
-def visible_humans(pixels, active, threshold) -> np.ndarray:
+def visible_humans(pixels, active, threshold):
     """bool [..., Hm]: active humans with at least ``threshold`` pixels (``pixels`` int [..., Hm])."""
-    return (np.asarray(pixels) >= threshold) & np.asarray(active, bool)
-
-
-def _front_person(visible, col, width) -> int:
-    """Slot of the visible human whose mean column is nearest to the image centre (-1 if none)."""
-    idx = np.nonzero(visible)[0]
-    if idx.size == 0:
-        return -1
-    return int(idx[np.argmin(np.abs(col[idx] - (width - 1) / 2))])
+    return (jnp.asarray(pixels) >= threshold) & jnp.asarray(active, bool)
 
 
 def appearance_code(shirt, pants, hat, tall):
     """int [..., Hm], equal for two humans iff `describe` gives them the same words."""
-    return ((np.asarray(shirt) * 16 + np.asarray(pants)) * 16 + np.asarray(hat) + 1) * 2 + np.asarray(tall)
+    shirt, pants, hat, tall = (jnp.asarray(x) for x in (shirt, pants, hat, tall))
+    return ((shirt * 16 + pants) * 16 + hat + 1) * 2 + tall
 
 
-def qa_validity(visible, col, code, width: int) -> np.ndarray:
+def _first_two(visible):
+    """Slots of the first two visible humans (meaningless where fewer are visible)."""
+    a = jnp.argmax(visible, -1)
+    later = visible & (jnp.arange(visible.shape[-1]) > a[..., None])
+    return a, jnp.argmax(later, -1)
+
+
+def qa_validity(visible, col, code, width: int):
     """Which question kinds (`QA_KINDS` order) are valid for each frame.
 
     Args:
@@ -87,81 +122,91 @@ def qa_validity(visible, col, code, width: int) -> np.ndarray:
     Returns:
       bool [F, 4].
     """
-    visible = np.asarray(visible, bool)
-    n = visible.sum(-1)
-    hm = visible.shape[-1]
-    first = np.argmax(visible, -1)
-    last = hm - 1 - np.argmax(visible[:, ::-1], -1)
-    rows = np.arange(len(visible))
-    sep = np.abs(col[rows, first] - col[rows, last]) >= MATCH_MIN_SEPARATION * width
-    match = (n == 2) & (code[rows, first] != code[rows, last]) & sep
-    anyone = n >= 1
-    return np.stack([anyone, np.ones_like(anyone), match, anyone], -1)
+    visible = jnp.asarray(visible, bool)
+    a, b = _first_two(visible)
+    pick = lambda x, i: jnp.take_along_axis(jnp.asarray(x), i[..., None], -1)[..., 0]
+    sep = jnp.abs(pick(col, a) - pick(col, b)) >= MATCH_MIN_SEPARATION * width
+    match = (visible.sum(-1) == 2) & (pick(code, a) != pick(code, b)) & sep
+    anyone = visible.sum(-1) >= 1
+    return jnp.stack([anyone, jnp.ones_like(anyone), match, anyone], -1)
 
 
-def _q_attribute(rng, f) -> tuple[list[str], list[str]]:
-    h = _front_person(f["visible"], f["col"], f["width"])
-    garment = ("shirt", "pants", "hat")[rng.integers(3)]
-    question = ["what", "color", garment, "does", "the", "person", "in", "front", "of", "you", "wear", "?"]
-    value = int(f[garment][h])
-    answer = "no" if value < 0 else _color(value)
-    return question, [answer, "."]
-
-
-def _q_count(rng, f) -> tuple[list[str], list[str]]:
-    del rng
-    return ["how", "many", "people", "are", "there", "?"], [_NUMBER_WORDS[int(f["visible"].sum())], "."]
-
-
-def _q_match(rng, f) -> tuple[list[str], list[str]]:
-    a, b = np.nonzero(f["visible"])[0][:2]
-    if a == 0:
-        described, other = a, b
-    else:
-        described, other = (a, b) if rng.integers(2) == 0 else (b, a)
-    words = describe(f["shirt"][described], f["pants"][described], f["hat"][described], f["tall"][described])
-    question = ["which", "one", "matches", "the", "description", "of", *words, "?"]
-    side = "left" if f["col"][described] < f["col"][other] else "right"
-    return question, [side, "."]
-
-
-def _q_yes_no(rng, f) -> tuple[list[str], list[str]]:
-    h = _front_person(f["visible"], f["col"], f["width"])
-    garment = ("shirt", "pants")[rng.integers(2)]
-    true = int(f[garment][h])
-    yes = bool(rng.integers(2))
-    if yes:
-        color = true
-    else:
-        palette = hu.SHIRT_COLORS if garment == "shirt" else hu.PANTS_COLORS
-        color = int(rng.choice(palette[palette != true]))
-    lead = ["does", "the", "person", "in", "front", "of", "you", "wear"]
-    tail = ["a", _color(color), "shirt", "?"] if garment == "shirt" else [_color(color), "pants", "?"]
-    return lead + tail, ["yes" if yes else "no", "."]
-
-
-_QA_MAKERS = (_q_attribute, _q_count, _q_match, _q_yes_no)
-
-
-def qa_tokens(
-    rng: np.random.Generator, kind, facts: Sequence[dict], length: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """Token rows of one question and its answer per sample, drawn in sample order from ``rng``.
+def qa_sample(key, kind, visible, col, shirt, pants, hat, tall, width: int):
+    """One question and its answer about one frame, as word slots.
 
     Args:
-      kind: int [B] index into `QA_KINDS`, valid for the sample (`qa_validity`).
-      facts: B dicts of one frame: visible bool [Hm], col float [Hm] (front view), width (image width),
-        shirt, pants, hat int [Hm], tall bool [Hm].
-      length: L >= MAX_QUESTION_WORDS + MAX_ANSWER_WORDS.
+      key: PRNG key. kind: int [] index into `QA_KINDS`, valid for the frame (`qa_validity`).
+      visible: bool [Hm] visible humans (front view). col: float [Hm] their mean columns.
+      shirt, pants, hat: int [Hm] colour indices (hat -1: none). tall: bool [Hm]. width: image width.
+    Returns:
+      ids int32 [S], said bool [S], answer bool [S] (S = MAX_QUESTION_WORDS + MAX_ANSWER_WORDS): the
+      question's words, then the answer's, each where ``said``.
+    """
+    visible, col, shirt, pants, hat, tall = (jnp.asarray(x) for x in (visible, col, shirt, pants, hat, tall))
+    k_garment, k_side, k_yes, k_color = jax.random.split(key, 4)
+    front = jnp.argmin(jnp.where(visible, jnp.abs(col - (width - 1) / 2), jnp.inf))
+    dot = _seg(_w("."), answer=True)
+
+    def attribute():  # "what color shirt|pants|hat does the person in front of you wear ?" -> "<color> ."
+        g = jax.random.randint(k_garment, (), 0, 3)
+        value = jnp.stack([shirt, pants, hat])[g, front]
+        answer = jnp.where(value < 0, _TOK.id("no"), _color(jnp.maximum(value, 0)))
+        garment = jnp.asarray(_w("shirt pants hat"))[g]
+        question = (_seg(_w("what color")), _seg(garment), _seg(_w("does the person in front of you wear ?")))
+        return _cat(*question, _seg(answer, answer=True), dot)
+
+    def count():  # "how many people are there ?" -> "<zero..eight> ."
+        n = jnp.minimum(visible.sum(), len(_NUMBER_IDS) - 1)
+        number = jnp.asarray(_NUMBER_IDS)[n]
+        return _cat(_seg(_w("how many people are there ?")), _seg(number, answer=True), dot)
+
+    def match():  # the target is described when it is one of the two, otherwise one of them at random
+        a, b = _first_two(visible)
+        swap = (a != 0) & jax.random.bernoulli(k_side)
+        described, other = jnp.where(swap, b, a), jnp.where(swap, a, b)
+        words = _describe_segs(shirt[described], pants[described], hat[described], tall[described])
+        side = jnp.where(col[described] < col[other], _TOK.id("left"), _TOK.id("right"))
+        question = (_seg(_w("which one matches the description of")), *words, _seg(_w("?")))
+        return _cat(*question, _seg(side, answer=True), dot)
+
+    def yes_no():  # "does the person in front of you wear a <c> shirt ?" | "... wear <c> pants ?"
+        g = jax.random.randint(k_garment, (), 0, 2)
+        true = jnp.stack([shirt, pants])[g, front]
+        others = jnp.asarray(_PALETTES)[g] & (jnp.arange(len(COLOR_NAMES)) != true)
+        yes = jax.random.bernoulli(k_yes)
+        color = jnp.where(yes, true, jax.random.categorical(k_color, jnp.where(others, 0.0, -jnp.inf)))
+        garment = jnp.asarray(_w("shirt pants"))[g]
+        question = (_seg(_w("does the person in front of you wear")), _seg(_w("a"), g == 0),
+                    _seg(_color(color)), _seg(garment), _seg(_w("?")))  # fmt: skip
+        answer = jnp.where(yes, _TOK.id("yes"), _TOK.id("no"))
+        return _cat(*question, _seg(answer, answer=True), dot)
+
+    return jax.lax.switch(kind, (attribute, count, match, yes_no))
+
+
+@functools.partial(jax.jit, static_argnames=("width", "length"))
+def qa_tokens(key, visible, col, shirt, pants, hat, tall, *, width: int, length: int):
+    """A question-answer token row per frame, of a kind drawn evenly among those valid for it.
+
+    Args:
+      key: PRNG key. visible: bool [B, Hm]; col: float [B, Hm]; shirt, pants, hat: int [B, Hm]; tall: bool
+        [B, Hm] (as `qa_sample`). width: image width. length: L >= MAX_QUESTION_WORDS + MAX_ANSWER_WORDS.
     Returns:
       tokens int32 [B, L]: question word ids, then answer word ids, then <pad> (0); answer_mask bool
-      [B, L]: True exactly at the answer tokens.
+      [B, L]: True exactly at the answer tokens; kind int32 [B].
     """
-    tokens = np.full((len(facts), length), PAD_ID, np.int32)
-    answer_mask = np.zeros((len(facts), length), bool)
-    for b, f in enumerate(facts):
-        q, ans = _QA_MAKERS[kind[b]](rng, f)
-        ids = [_TOK.id(w) for w in q + ans]
-        tokens[b, : len(ids)] = ids
-        answer_mask[b, len(q) : len(ids)] = True
-    return tokens, answer_mask
+    if length < _SLOTS:
+        raise ValueError(f"length: expected >= {_SLOTS} (the question and answer words), got {length}")
+    code = appearance_code(shirt, pants, hat, tall)
+    valid = qa_validity(visible, col, code, width)
+    k_kind, k_q = jax.random.split(key)
+    kind = jnp.argmax(jnp.where(valid, jax.random.uniform(k_kind, valid.shape), -1.0), -1).astype(jnp.int32)
+    keys = jax.random.split(k_q, kind.shape[0])
+    sample = lambda k, *x: qa_sample(k, *x, width=width)
+    ids, said, answer = jax.vmap(sample)(keys, kind, visible, col, shirt, pants, hat, tall)
+    order = jnp.argsort(~said, axis=-1, stable=True)  # said slots first, in order
+    said = jnp.take_along_axis(said, order, -1)
+    tokens = jnp.where(said, jnp.take_along_axis(ids, order, -1), PAD_ID)
+    answer = jnp.take_along_axis(answer, order, -1) & said
+    pad = ((0, 0), (0, length - _SLOTS))
+    return jnp.pad(tokens, pad).astype(jnp.int32), jnp.pad(answer, pad), kind

@@ -31,7 +31,7 @@ from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import rollout
 from trackvla_jax.train.shards import NUM_WAYPOINTS, Manifest, new_manifest, open_store, write_shard
 
-__all__ = ["episode_keys", "future_waypoints", "generate", "generate_run"]
+__all__ = ["episode_keys", "future_waypoints", "generate", "generate_run", "human_pixels"]
 
 logger = logging.getLogger(__name__)
 
@@ -123,14 +123,20 @@ def _env(env_cfg: EnvConfig):
     return make_env(env_cfg)
 
 
+def human_pixels(seg, num_humans: int, width: int):
+    """(pixels int32 [N, Hm], mean column float32 [N, Hm], -1 where none) of each human slot in each view
+    of a segmentation ``seg`` [N, H, W] (human h is label h + 1): the facts a question is asked about."""
+    onehot = seg[..., None] == jnp.arange(1, num_humans + 1, dtype=seg.dtype)  # [N, H, W, Hm]
+    px = jnp.sum(onehot, axis=(1, 2), dtype=jnp.int32)
+    cols = jnp.arange(width, dtype=jnp.float32)[None, None, :, None]
+    col_sum = jnp.sum(jnp.where(onehot, cols, 0.0), axis=(1, 2))
+    return px, jnp.where(px > 0, col_sum / jnp.maximum(px, 1), -1.0).astype(jnp.float32)
+
+
 def _frame_record(state, num_humans: int, width: int) -> dict:
     """The per-frame fields of one environment state (``done`` in place of ``alive``)."""
     info = state.info
-    seg = info["seg"]  # [N, H, W]
-    onehot = seg[..., None] == jnp.arange(1, num_humans + 1, dtype=seg.dtype)  # [N, H, W, Hm]
-    px = jnp.sum(onehot, axis=(1, 2), dtype=jnp.int32)  # [N, Hm]
-    cols = jnp.arange(width, dtype=jnp.float32)[None, None, :, None]
-    col_sum = jnp.sum(jnp.where(onehot, cols, 0.0), axis=(1, 2))
+    px, col = human_pixels(info["seg"], num_humans, width)
     rec = {
         "obs": state.obs,
         "label": info["label"].astype(jnp.int32),
@@ -139,7 +145,7 @@ def _frame_record(state, num_humans: int, width: int) -> dict:
         "robot_pose": info["robot_pose"].astype(jnp.float32),
         "done": state.done,
         "human_pixels": px,
-        "human_col": jnp.where(px > 0, col_sum / jnp.maximum(px, 1), -1.0).astype(jnp.float32),
+        "human_col": col,
     }
     if "camera" in info:
         rec["camera"] = jnp.asarray(info["camera"], jnp.float32)
