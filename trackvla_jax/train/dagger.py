@@ -91,7 +91,7 @@ def _collector(cfg: RunConfig):
 
     def record(tr):
         s = tr.state
-        px, column = human_pixels(s.info["seg"], humans, size)  # the front view's, as a question asks
+        px, column = human_pixels(s.info["seg"][:1], humans, size)  # the front view's, as a question asks
         return {
             "visible": qa.visible_humans(px[0], s.sim.humans.active, env_cfg.label_pixel_frac * size * size),
             "column": column[0],
