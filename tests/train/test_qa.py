@@ -86,10 +86,13 @@ def test_qa_kinds_are_balanced_and_yes_no_too(generated):
     assert np.mean(first == TOK.id("yes")) == pytest.approx(0.5, abs=0.08)
 
 
+_SAMPLE = jax.jit(qa.qa_sample, static_argnames="width")  # one compile per facts shape, not one per call
+
+
 def _said(kind, facts, seed=0):
     """(question words, answer words) of `qa.qa_sample` of ``kind`` on hand-made ``facts``."""
     args = [np.asarray(facts[k]) for k in ("visible", "col", "shirt", "pants", "hat", "tall")]
-    ids, said, answer = qa.qa_sample(jax.random.PRNGKey(seed), kind, *args, width=facts["width"])
+    ids, said, answer = _SAMPLE(jax.random.PRNGKey(seed), kind, *args, width=facts["width"])
     words = [(VOCAB[int(i)], bool(a)) for i, s, a in zip(ids, said, answer) if s]
     return [w for w, a in words if not a], [w for w, a in words if a]
 
