@@ -116,9 +116,9 @@ def _true_token_right(env, frames: dict) -> np.ndarray:
 
 def _question(app_row) -> np.ndarray:
     from trackvla_jax.tokenizer import PAD_ID, WordTokenizer
-    from trackvla_jax.train.qa import MAX_QUESTION_WORDS, describe
+    from trackvla_jax.train.qa import MAX_QUESTION_WORDS, match_question
 
-    words = ["which", "one", "matches", "the", "description", "of", *describe(*app_row), "?"]
+    words = match_question(*app_row)
     ids = np.full(MAX_QUESTION_WORDS, PAD_ID, np.int32)
     ids[: len(words)] = [WordTokenizer().id(w) for w in words]
     return ids

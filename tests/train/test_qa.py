@@ -114,6 +114,7 @@ def test_qa_generators_on_hand_made_facts():
             "without a hat ?"
         )
         assert a == ["right", "."]
+        assert q == qa.match_question(0, 5, -1, True)  # the question recognition asks is this one
     assert _said(qa.QA_KINDS.index("count"), facts) == (
         TOK.words("how many people are there ?"),
         ["two", "."],

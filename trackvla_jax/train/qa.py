@@ -37,6 +37,7 @@ __all__ = [
     "QA_KINDS",
     "appearance_code",
     "describe",
+    "match_question",
     "qa_sample",
     "qa_tokens",
     "qa_validity",
@@ -89,10 +90,29 @@ def _describe_segs(shirt, pants, hat, tall):
     )  # fmt: skip
 
 
+def _match_segs(shirt, pants, hat, tall):
+    """The slots of the match question describing one human."""
+    lead = _seg(_w("which one matches the description of"))
+    return (lead, *_describe_segs(shirt, pants, hat, tall), _seg(_w("?")))
+
+
+def _said_words(segs) -> list[str]:
+    ids, said, _ = _cat(*segs)
+    return [VOCAB[int(i)] for i, s in zip(ids, said) if s]
+
+
+def _human(shirt, pants, hat, tall):
+    return jnp.int32(shirt), jnp.int32(pants), jnp.int32(hat), jnp.bool_(tall)
+
+
 def describe(shirt: int, pants: int, hat: int, tall: bool) -> list[str]:
     """Words describing one human, as a match question says them (hat -1: no hat)."""
-    ids, said, _ = _cat(*_describe_segs(jnp.int32(shirt), jnp.int32(pants), jnp.int32(hat), jnp.bool_(tall)))
-    return [VOCAB[int(i)] for i, s in zip(ids, said) if s]
+    return _said_words(_describe_segs(*_human(shirt, pants, hat, tall)))
+
+
+def match_question(shirt: int, pants: int, hat: int, tall: bool) -> list[str]:
+    """The words of the match question that describes one human, as `qa_sample` asks it."""
+    return _said_words(_match_segs(*_human(shirt, pants, hat, tall)))
 
 
 def visible_humans(pixels, active, threshold):
@@ -164,9 +184,8 @@ def qa_sample(key, kind, visible, col, shirt, pants, hat, tall, width: int):
         a, b = _first_two(visible)
         swap = (a != 0) & jax.random.bernoulli(k_side)
         described, other = jnp.where(swap, b, a), jnp.where(swap, a, b)
-        words = _describe_segs(shirt[described], pants[described], hat[described], tall[described])
+        question = _match_segs(shirt[described], pants[described], hat[described], tall[described])
         side = jnp.where(col[described] < col[other], _TOK.id("left"), _TOK.id("right"))
-        question = (_seg(_w("which one matches the description of")), *words, _seg(_w("?")))
         return _cat(*question, _seg(side, answer=True), dot)
 
     def yes_no():  # "does the person in front of you wear a <c> shirt ?" | "... wear <c> pants ?"
