@@ -4,9 +4,10 @@ Rows: trained TrackVLA++ policies (``--trackvla NAME=WORKDIR``, each on the view
 privileged expert, the IBVS row with a perfect detector (`box_servo`, tuned by `tune_box_servo.py` on
 development banks), the colour-mask servo (the same law on colour-matched pixels: an image-only detector),
 random and stationary. Every row of a split plays the same episodes, drawn from ``common.EVAL_KEY``, which
-no training round and no tuning draws from (so rows are paired); 95% intervals. An eval with ``--splits``
-or ``--baselines`` adds its rows to the card's JSON only where that file records the same bank (episodes,
-worlds, image size).
+no training round and no tuning draws from (so rows are paired, across views too: a key resets the same
+episode for any rig, and the report gives 4 views minus 1 view for a name played with both); 95%
+intervals. An eval with ``--splits`` or ``--baselines`` adds its rows to the card's JSON only where that
+file records the same bank (episodes, worlds, image size).
 
     python experiments/main_table.py eval --episodes 1024 --views 1 4 --trackvla full=runs/s64r3
     python experiments/main_table.py eval --trackvla full=runs/s64r3 --splits STT --baselines   # one cell
@@ -29,6 +30,9 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import common
+
+from trackvla_jax.demo import paired_difference
+from trackvla_jax.sim import metrics
 
 log = logging.getLogger("main_table")
 SPLITS = common.SPLITS
@@ -81,6 +85,28 @@ def evaluate_rows(args) -> dict:
     return out
 
 
+def views_lines(rows: dict) -> list[str]:
+    """The paired difference 4 views minus 1 view in SR, for each policy name with rows on both, a line a
+    split. The reset draws the same episodes for any number of views (only the cameras differ), so the
+    rows pair; the expert, which sees no image, must then succeed on the same episodes: a line says so."""
+    out = []
+    for split in SPLITS:
+        names = [k.split("/", 2)[2] for k in rows if k.startswith(f"4/{split}/")]
+        for name in [n for n in names if f"1/{split}/{n}" in rows]:
+            one, four = rows[f"1/{split}/{name}"]["success"], rows[f"4/{split}/{name}"]["success"]
+            if name == "expert":
+                n = int(np.sum(np.asarray(one) != np.asarray(four)))
+                same = "succeeds on the same episodes with 1 and 4 views"
+                differ = f"**{n} episodes differ** between 1 and 4 views, so these rows are not paired"
+                out.append(f"- {split} expert: {differ if n else same}")
+                continue
+            d = paired_difference(four, one)
+            verdict = "4 views better" if d["lo"] > 0 else "4 views worse" if d["hi"] < 0 else "not resolved"
+            out.append(f"- {split} {name}: 4 views - 1 view {metrics.percent_cell(d, signed=True)} points "
+                       f"SR ({verdict})")  # fmt: skip
+    return ["", "Paired over the same episodes, SR with 4 views minus 1 view:", "", *out] if out else []
+
+
 def report(args) -> str:
     files = sorted(Path(args.out).glob("main_table_*.json"))
     if not files:
@@ -103,7 +129,7 @@ def report(args) -> str:
                     continue
                 txt = [common.rate_cell(c, k) if c else "-" for c in cells for k in RECORDS]
                 lines.append(f"| {views} | {name} | " + " | ".join(txt) + " |")
-        lines.append("")
+        lines += [*views_lines(r["rows"]), ""]
     lines += ["The paper's rows (EVT-Bench in Habitat; another simulator, for reference only):", "", head,
               "|---|---|" + "---|" * 9]  # fmt: skip
     for name, cells in PAPER.items():

@@ -96,6 +96,23 @@ def test_a_partial_eval_keeps_the_file_only_when_it_holds_the_same_bank(tmp_path
         common.partial_table(path, ns(splits=None, baselines=[]), flags)  # a file from before the field
 
 
+def test_the_main_table_pairs_four_views_with_one_only_where_both_were_played(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import main_table
+
+    won = lambda *s: {"success": [float(x) for x in s]}
+    rows = {"1/DT/expert": won(1, 1, 0, 1), "4/DT/expert": won(1, 1, 0, 1), "1/DT/full": won(0, 0, 0, 0, 1),
+            "4/DT/full": won(1, 1, 1, 1, 1), "1/STT/full": won(1, 0), "4/AT/full": won(1, 0)}  # fmt: skip
+    lines = main_table.views_lines(rows)
+    assert lines[3] == "- DT expert: succeeds on the same episodes with 1 and 4 views"
+    assert lines[4].startswith("- DT full: 4 views - 1 view +80.0 [")
+    assert lines[4].endswith("(4 views better)")
+    assert len(lines) == 5  # STT and AT have one of the two: no line
+    rows["4/DT/expert"] = won(1, 0, 1, 1)
+    assert "**2 episodes differ**" in main_table.views_lines(rows)[3]
+    assert main_table.views_lines({"1/DT/full": won(1)}) == []
+
+
 def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_bank(tmp_path, monkeypatch):
     monkeypatch.syspath_prepend(str(ROOT / "experiments"))
     import ablation

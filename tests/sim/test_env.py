@@ -112,6 +112,19 @@ def test_reset_is_deterministic_per_key():
     assert not np.array_equal(np.asarray(a.obs), np.asarray(c.obs))
 
 
+def test_reset_draws_the_same_episode_for_any_number_of_views():
+    """The main table pairs its 1- and 4-view rows over the same episodes: a key resets the same world,
+    humans and robot whatever the rig, and the single camera is the rig's front view."""
+    (_, one), (_, four) = resets("STT", 1, 64, WORLDS, 11), resets("STT", 4, 64, WORLDS, 11)
+    per_view = {".obs", ".info['seg']", ".info['target_pixels']"}
+    flat4 = dict(jax.tree_util.tree_leaves_with_path(four))
+    for path, x in jax.tree_util.tree_leaves_with_path(one):
+        y = np.asarray(flat4[path])
+        if jax.tree_util.keystr(path) in per_view:
+            y = y[:, :1]  # the front view
+        np.testing.assert_array_equal(np.asarray(x), y, err_msg=jax.tree_util.keystr(path))
+
+
 RAM, STILL, PUSH = 0, 1, 2
 
 
