@@ -103,7 +103,8 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
-    from trackvla_jax.train.loop import load_policy_params
+    from trackvla_jax.train.export import load_export_meta
+    from trackvla_jax.train.loop import export_dir, load_policy_params
 
     path = Path(args.out) / f"ablation_{args.tag + '_' if args.tag else ''}{common.slug(common.card())}.json"
     worlds = min(args.worlds, args.episodes)
@@ -112,6 +113,7 @@ def evaluate_rows(args) -> dict:
     out["worlds"] = worlds
     old = kept_table(path, out, args.splits, args.keep)
     kept, out["rows"], out["bank_check"] = old.get("rows", {}), {}, dict(old.get("bank_check", {}))
+    out["trained_on"] = dict(old.get("trained_on", {}))  # row -> the card its training ran on
     for split in args.splits:
         asked = args.rows if split == "DT" else args.rows[:1]
         names = [n for n in asked if f"{split}/{n}" not in kept]
@@ -128,6 +130,8 @@ def evaluate_rows(args) -> dict:
             if not finished(Path(args.workdir) / name, cfg):
                 raise SystemExit(f"row {name}: its run has not finished; run `train` again to resume it")
             params = load_policy_params(Path(args.workdir) / name, cfg)
+            meta = load_export_meta(export_dir(Path(args.workdir) / name))
+            out["trained_on"][name] = meta.get("device", "unrecorded")
             pols.append(agent.sim_policy(params, cfg.model, name=name))
         for pol in policies.menu((*pols, policies.expert(), *servo)):  # one compile; expert: bank check
             recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank)
@@ -203,6 +207,9 @@ def report(args) -> str:
                   f"Every row trained with `--set {' '.join(r.get('set', []))}` and its switch (`ROWS`).", "",
                   "| split / policy | SR % | TR % | CR % |", "|---|---|---|---|"]  # fmt: skip
         lines += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
+        if r.get("trained_on"):  # files from before the record have none
+            cards = ", ".join(f"{n} on {c}" for n, c in r["trained_on"].items())
+            lines += ["", f"Trained (the card of its last round, as its export records it): {cards}."]
         missing = [n for n in ROWS if f"DT/{n}" not in rows]
         if missing:
             lines += ["", f"Not trained and evaluated yet: {', '.join(missing)}."]

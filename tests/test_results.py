@@ -155,13 +155,21 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     assert table[-1].startswith("| full_own - tim16_own | +50.0 [")
     assert table[-1].endswith("| +0.0 [+0.0, +0.0] |")
     rec = {k: [1.0, 0.0] * 20 for k in ablation.RECORDS}
-    seed1 = {"card": "cpu", "config": "scratch64", "episodes": 40, "set": ["train.seed=1"], "tag": "seed1",
-             "rows": {"DT/full_own": rec, "DT/no_tim": rec}}  # fmt: skip
+    seed1 = {
+        "card": "cpu",
+        "config": "scratch64",
+        "episodes": 40,
+        "set": ["train.seed=1"],
+        "tag": "seed1",
+        "rows": {"DT/full_own": rec, "DT/no_tim": rec},
+        "trained_on": {"full_own": "H200", "no_tim": "H100"},
+    }
     ablation.common.write_json(tmp_path / "seed" / "ablation_seed1_cpu.json", seed1)  # a file without full
     text = ablation.report(types.SimpleNamespace(out=tmp_path / "seed"))
     assert "## cpu (`seed1`), config `scratch64`, 40 episodes per cell" in text
     assert "| full_own - no_tim | +0.0 [+0.0, +0.0] |" in text
     assert "Not trained and evaluated yet: full, no_cot_no_tim, " in text
+    assert "as its export records it): full_own on H200, no_tim on H100." in text
 
 
 def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):

@@ -152,6 +152,7 @@ def test_fit_online_resumes_to_the_same_parameters(tmp_path):
     exported = load_policy_params(tmp_path / "whole", CFG)
     meta = load_export_meta(tmp_path / "whole" / "params")  # the export says where its run ended
     assert (meta["step"], meta["round"]) == (CFG.train.steps, CFG.dagger.rounds - 1)
+    assert meta["device"] == jax.devices()[0].device_kind  # `ablation.py` records it as the training card
     np.testing.assert_array_equal(
         np.asarray(jax.tree.leaves(exported)[0]), np.asarray(jax.tree.leaves(whole.params)[0])
     )

@@ -68,7 +68,8 @@ def test_killed_and_resumed_run_equals_uninterrupted(dataset, tmp_path):
 
     # the params-only export restores onto the model and drives the policy
     params = load_policy_params(tmp_path / "straight", CFG)
-    assert load_export_meta(tmp_path / "straight" / "params")["step"] == 4
+    meta = load_export_meta(tmp_path / "straight" / "params")
+    assert meta["step"] == 4 and meta["device"] == jax.devices()[0].device_kind  # the card it trained on
     for a, b in zip(_leaves(straight.params), _leaves(params), strict=True):
         np.testing.assert_array_equal(a, b)
     _, out = jax.jit(policy_lib.policy_step)(

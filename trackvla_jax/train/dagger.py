@@ -271,7 +271,7 @@ def fit_online(
     round_dir = workdir / "rounds"
     round_dir.mkdir(parents=True, exist_ok=True)
     d, t = cfg.dagger, cfg.train
-    meta = {"config": config_json(cfg)}
+    meta = {"config": config_json(cfg), "device": jax.devices()[0].device_kind}  # the card it ran on
     ckpt = Checkpointer(workdir / "checkpoints", save_every=1, max_to_keep=t.keep_checkpoints)
     state, start = _resume(cfg, workdir, ckpt, meta)
     (workdir / "config.json").write_text(json.dumps(meta["config"], indent=1))

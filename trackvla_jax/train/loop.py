@@ -18,6 +18,7 @@ import logging
 import time
 from pathlib import Path
 
+import jax
 import numpy as np
 
 from trackvla_jax import model as model_lib
@@ -137,7 +138,7 @@ def fit(
     workdir.mkdir(parents=True, exist_ok=True)
     _check_dataset(cfg, dataset)
     t = cfg.train
-    meta = {"config": config_json(cfg)}
+    meta = {"config": config_json(cfg), "device": jax.devices()[0].device_kind}  # the card it ran on
     if mesh is None:
         state = step_lib.init_local_train_state(cfg)
     else:
