@@ -47,7 +47,8 @@ INTRO = (
     '"right" for the match question (a model without Polar-CoT answers through the text head only). FPS: one '
     "frame at a time, of the step up to the reasoning token, of the whole policy step to its waypoints "
     '(without Polar-CoT one forward pass; "-": not measured in that file) and of the text head; 95% '
-    "intervals."
+    "intervals. Questions: the question-answer samples each training batch held beside its tracking "
+    "samples (`train.qa_batch_size`; none where the column names none)."
 )
 KINDS = {"look-alike": "DT", "distinct": "STT"}
 PAPER = {"TrackVLA++ (front view)": ("87.5", "4.8"), "TrackVLA++ w/o Polar-CoT": ("83.0", "5.2")}
@@ -212,7 +213,7 @@ def evaluate_rows(args) -> dict:
     from trackvla_jax.sim.env import EnvConfig, make_env
 
     kind, tag = common.device_kind()
-    out = {"card": kind, "frames": args.frames, "rows": {}, "true_token": {}}
+    out = {"card": kind, "tag": args.tag, "frames": args.frames, "rows": {}, "true_token": {}}
     t0 = time.perf_counter()
     trained = common.trained_runs(args.trackvla)
     for views in sorted({cfg.model.num_views for _, cfg, _ in trained}):
@@ -226,9 +227,12 @@ def evaluate_rows(args) -> dict:
             for name, cfg, params in runs:
                 row = evaluate(f"{views} view(s) {label} {name}", params, cfg, frames, args.batch)
                 row["alpha_reason"], row["use_cot"] = cfg.train.alpha_reason, cfg.model.use_cot
+                row["qa_batch_size"] = cfg.train.qa_batch_size  # > 0: it trained on questions
                 out["rows"][f"{views}/{label}/{name}"] = {k: np.asarray(v).tolist() for k, v in row.items()}
             out["wall_s"] = time.perf_counter() - t0
-            common.write_json(Path(args.out) / f"recognition_{tag}.json", out)
+            common.write_json(
+                Path(args.out) / f"recognition_{args.tag + '_' if args.tag else ''}{tag}.json", out
+            )
     return out
 
 
@@ -237,13 +241,14 @@ def report(args) -> str:
     if not files:
         raise SystemExit(f"--out: no recognition_*.json in {args.out}; run eval first")
     head = (
-        "| views | other person | model (Polar-CoT loss weight) | Polar-CoT ACC % | valid token % "
+        "| views | other person | model (Polar-CoT loss weight; questions) | Polar-CoT ACC % | valid token % "
         "| text ACC % | FPS to the token | FPS policy step | FPS text |"
     )
     lines = ["# Recognition on MJX-EVT (`experiments/recognition.py`)", "", INTRO, ""]
     for f in files:
         r = json.loads(f.read_text())
-        lines += [f"## {r['card']}: {r['frames']} frames per kind, held-out descriptions", "", head,
+        tag = f" (`{r['tag']}`)" if r.get("tag") else ""
+        lines += [f"## {r['card']}{tag}: {r['frames']} frames per kind, held-out descriptions", "", head,
                   "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
         for key, t in r["true_token"].items():
             views, kind = key.split("/")
@@ -259,6 +264,7 @@ def report(args) -> str:
                 (_cell(row["polar_cot"]), f"{100 * np.mean(row['valid']):.1f}") if cot else ("-", "-")
             )
             weight = row["alpha_reason"] if cot else "no Polar-CoT"
+            weight = f"{weight}; {row['qa_batch_size']} a batch" if row.get("qa_batch_size") else weight
             lines.append(
                 f"| {views} | {kind} | {name} ({weight}) | {acc} | {valid} | {_cell(row['text'])} | "
                 f"{_fps(row['fps_polar_cot'])} | {_fps(row.get('fps_step'))} | "
@@ -275,6 +281,7 @@ def main(argv=None) -> int:
     p = common.table_parser(__doc__)
     p.add_argument("--frames", type=int, default=1024, help="frames per kind of other person")
     p.add_argument("--batch", type=int, default=256)
+    p.add_argument("--tag", default=None, help="eval: recognition_<tag>_<card>.json, beside the card's file")
     args = p.parse_args(argv)
     if "eval" in args.modes and not args.trackvla:
         raise SystemExit("--trackvla: eval needs at least one NAME=WORKDIR")
