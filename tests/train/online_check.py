@@ -16,7 +16,7 @@ from trackvla_jax.sim import policies
 from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.robot import poses_to_waypoints
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
-from trackvla_jax.train import buffer, dagger, record
+from trackvla_jax.train import buffer, dagger, qa, record
 from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.export import load_export_meta
 from trackvla_jax.train.loop import finished, load_policy_params
@@ -120,6 +120,9 @@ def test_online_step_places_the_memory_with_the_recorded_reasoning(collected):
         float(plain["loss/total"]) - CFG.train.beta_text * float(plain["loss/text"]),
         float(without["loss/total"]), rtol=1e-5,
     )  # fmt: skip
+    asked = [float(plain[f"text/{k}_asked"]) for k in qa.QA_KINDS]  # every question counted under its kind
+    assert sum(asked) == CFG.train.qa_batch_size and "text/match_asked" not in without
+    assert all(0 <= float(plain[f"text/{k}_right"]) <= n for k, n in zip(qa.QA_KINDS, asked))
 
 
 def test_insert_fills_the_ring_slot(collected):

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import optax
 
-__all__ = ["reasoning_accuracy", "reasoning_loss", "text_loss", "trajectory_loss"]
+__all__ = ["answers_right", "reasoning_accuracy", "reasoning_loss", "text_loss", "trajectory_loss"]
 
 
 def trajectory_loss(pred: jax.Array, target: jax.Array) -> jax.Array:
@@ -52,3 +52,10 @@ def text_loss(logits: jax.Array, tokens: jax.Array, answer_mask: jax.Array) -> j
     nll = -jnp.take_along_axis(logp, tokens[:, 1:, None].astype(jnp.int32), axis=-1)[..., 0]
     m = answer_mask[:, 1:].astype(jnp.float32)
     return jnp.sum(nll * m) / jnp.maximum(jnp.sum(m), 1.0)
+
+
+def answers_right(logits: jax.Array, tokens: jax.Array, answer_mask: jax.Array) -> jax.Array:
+    """bool [B]: whether every answer token of a sample is the argmax of its logits (shapes as `text_loss`;
+    a sample without answer tokens counts as right)."""
+    hit = jnp.argmax(logits[:, :-1], axis=-1) == tokens[:, 1:]
+    return jnp.all(hit | ~answer_mask[:, 1:], axis=-1)

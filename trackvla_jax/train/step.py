@@ -25,6 +25,7 @@ from trackvla_jax import model as model_lib
 from trackvla_jax import polar_cot, sharding
 from trackvla_jax.configs import RunConfig
 from trackvla_jax.train import losses
+from trackvla_jax.train.qa import QA_KINDS
 
 __all__ = [
     "FINITE", "FiniteWatch", "TrainState", "TrainingDiverged", "init_sharded_train_state", "init_train_state",
@@ -99,7 +100,8 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     TIM candidates); tim_token int32 / tim_confidence f32 [B, k+1] (optional: they place the TIM in place of
     the labels).
     QA batch: frames uint8 [B', N, H, W, 3], view_mask bool [B', N], tokens int32 [B', T],
-    answer_mask bool [B', T].
+    answer_mask bool [B', T], kind int32 [B'] (optional: the metrics then count each kind's questions
+    and exact answers, ``text/<kind>_asked`` and ``text/<kind>_right``).
     """
     mcfg, tcfg = cfg.model, cfg.train
     model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
@@ -129,6 +131,12 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
         l_text = losses.text_loss(text, qa["tokens"], qa["answer_mask"])
         total = total + tcfg.beta_text * l_text
         metrics["loss/text"] = l_text
+        if "kind" in qa:  # per kind (`train.qa.QA_KINDS`): questions asked and answered exactly, as counts
+            right = losses.answers_right(text, qa["tokens"], qa["answer_mask"])
+            for i, name in enumerate(QA_KINDS):
+                asked = qa["kind"] == i
+                metrics[f"text/{name}_asked"] = jnp.sum(asked).astype(jnp.float32)
+                metrics[f"text/{name}_right"] = jnp.sum(asked & right).astype(jnp.float32)
     metrics["loss/total"] = total
     return total, metrics
 
