@@ -33,6 +33,7 @@ RESULTS = ROOT / "results"
         ("recognition.py", "report", "recognition.md", ("recognition_*.json",)),
         ("memory_need.py", "report", "memory_need.md", ("memory_need_*.json",)),
         ("ablation.py", "report", "ablation.md", ("ablation_*.json",)),
+        ("qa_probe.py", "report", "qa_probe.md", ("qa_probe_*.json",)),
     ],
 )
 def test_summary_tables_rebuild_from_their_json(tmp_path, script, mode, table, patterns):
@@ -111,6 +112,26 @@ def test_the_main_table_pairs_four_views_with_one_only_where_both_were_played(mo
     rows["4/DT/expert"] = won(1, 0, 1, 1)
     assert "**2 episodes differ**" in main_table.views_lines(rows)[3]
     assert main_table.views_lines({"1/DT/full": won(1)}) == []
+
+
+def test_the_qa_probe_reference_is_each_kinds_most_frequent_answer(monkeypatch):
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import qa_probe
+
+    tokens = np.array([[5, 7, 1], [5, 7, 1], [5, 8, 1], [6, 9, 2], [6, 9, 3]])
+    mask = np.array([[0, 1, 1]] * 3 + [[0, 0, 1]] * 2, bool)  # answers: "7 1" x2, "8 1"; "2", "3"
+    kinds = np.array([0, 0, 0, 2, 2])
+    share = qa_probe.majority_share({"tokens": tokens, "answer_mask": mask, "kind": kinds})
+    assert share == {"attribute": 2 / 3, "match": 0.5}  # kinds never asked have no entry
+    from trackvla_jax.tokenizer import WordTokenizer
+
+    left, right = WordTokenizer().id("left"), WordTokenizer().id("right")
+    qa = {"tokens": np.array([[5, left, 1], [5, right, 1], [5, left, 1], [5, 9, 1]]),
+          "answer_mask": np.array([[0, 1, 1]] * 4, bool), "kind": np.array([2, 2, 2, 0])}  # fmt: skip
+    visible = np.array([[1, 1, 0], [1, 0, 1], [0, 1, 1], [1, 0, 0]], bool)
+    col = np.array([[30.0, 50.0, 33.0], [60.0, 1.0, 10.0], [-1.0, 20.0, 40.0], [32.0, -1.0, -1.0]])
+    # described: the left one at 30 (central); the right one at 60 (off); the left one at 20 (off)
+    assert qa_probe.described_central(qa, visible, col, 64).tolist() == [True, False, False, False]
 
 
 def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_bank(tmp_path, monkeypatch):

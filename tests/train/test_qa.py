@@ -69,8 +69,6 @@ def test_qa_batch_answers_are_right(generated):
                 if desc == qa.describe(a["shirt"][e, h], a["pants"][e, h], a["hat"][e, h], a["tall"][e, h])
             ]  # fmt: skip
             assert len(owners) == 1
-            if 0 in vis:
-                assert owners == [0]  # the target is described when it is one of the two
             other = next(h for h in vis if h != owners[0])
             assert answer[0] == ("left" if col[owners[0]] < col[other] else "right")
 
@@ -107,14 +105,19 @@ def test_qa_generators_on_hand_made_facts():
         "hat": np.array([-1, 3, -1]),
         "tall": np.array([True, False, True]),
     }
-    for seed in range(4):  # the target (slot 0) is one of the two: it is the one described
+    described = set()
+    for seed in range(16):  # either of the two is described, the target (slot 0, right of slot 1) or not
         q, a = _said(qa.QA_KINDS.index("match"), facts, seed)
-        assert " ".join(q) == (
-            "which one matches the description of the tall person in the red shirt and black pants "
-            "without a hat ?"
-        )
-        assert a == ["right", "."]
-        assert q == qa.match_question(0, 5, -1, True)  # the question recognition asks is this one
+        if a == ["right", "."]:
+            assert " ".join(q) == (
+                "which one matches the description of the tall person in the red shirt and black pants "
+                "without a hat ?"
+            )
+            assert q == qa.match_question(0, 5, -1, True)  # the question recognition asks is this one
+        else:
+            assert a == ["left", "."] and q == qa.match_question(1, 5, 3, False)
+        described.add(a[0])
+    assert described == {"left", "right"}
     assert _said(qa.QA_KINDS.index("count"), facts) == (
         TOK.words("how many people are there ?"),
         ["two", "."],

@@ -13,8 +13,10 @@ nearest to the image centre. Kinds (`QA_KINDS`), drawn evenly among those valid 
   match      (exactly 2 visible, their descriptions differ and their mean columns are at least
              `MATCH_MIN_SEPARATION` of the width apart) "which one matches the description of the tall
              person in the red shirt and black pants without a hat ?" -> "left ." | "right ." (the
-             described one has the smaller | larger mean column). The target is described when it is one
-             of the two, otherwise one of them at random. (``:`` is not a vocabulary word, hence "of".)
+             described one has the smaller | larger mean column). Either of the two is described, at
+             random, whichever is the target: where it was always the target, which a tracking frame
+             holds near the centre, a trained head answered from the place alone (docs/design.md,
+             section 6). (``:`` is not a vocabulary word, hence "of".)
   yes_no     (>= 1 visible) "does the person in front of you wear a <color> shirt ?" or "... wear <color>
              pants ?" -> "yes ." | "no ." (true colour or a different one of that garment's palette, 50/50).
 """
@@ -180,9 +182,9 @@ def qa_sample(key, kind, visible, col, shirt, pants, hat, tall, width: int):
         number = jnp.asarray(_NUMBER_IDS)[n]
         return _cat(_seg(_w("how many people are there ?")), _seg(number, answer=True), dot)
 
-    def match():  # the target is described when it is one of the two, otherwise one of them at random
+    def match():  # either of the two is described, at random: its place in the frame says nothing
         a, b = _first_two(visible)
-        swap = (a != 0) & jax.random.bernoulli(k_side)
+        swap = jax.random.bernoulli(k_side)
         described, other = jnp.where(swap, b, a), jnp.where(swap, a, b)
         question = _match_segs(shirt[described], pants[described], hat[described], tall[described])
         side = jnp.where(col[described] < col[other], _TOK.id("left"), _TOK.id("right"))
