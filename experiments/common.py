@@ -212,9 +212,11 @@ def setup_logging() -> None:
     logging.getLogger("absl").setLevel(logging.WARNING)
 
 
-def run_modes(args, evaluate_rows, report) -> int:
+def run_modes(args, evaluate_rows, report, needs_trackvla: bool = False) -> int:
     """Run a table script's modes in order (eval prints its wall seconds, report its table), after logging
-    is set up and the sizes checked."""
+    is set up and the sizes checked; ``needs_trackvla``: an eval with no ``--trackvla`` run is refused."""
+    if needs_trackvla and "eval" in args.modes and not args.trackvla:
+        raise SystemExit("--trackvla: eval needs at least one NAME=WORKDIR")
     setup_logging()
     sizes = {k: getattr(args, k) for k in ("episodes", "worlds", "frames", "batch") if hasattr(args, k)}
     if any(v < 1 for v in sizes.values()):

@@ -155,10 +155,7 @@ def main(argv=None) -> int:
     p.add_argument("--episodes", type=int, default=64, help="expert episodes recorded per appearance set")
     p.add_argument("--questions", type=int, default=8192)
     p.add_argument("--batch", type=int, default=256)
-    args = p.parse_args(argv)
-    if "eval" in args.modes and not args.trackvla:
-        raise SystemExit("--trackvla: eval needs at least one NAME=WORKDIR")
-    return common.run_modes(args, evaluate_rows, report)
+    return common.run_modes(p.parse_args(argv), evaluate_rows, report, needs_trackvla=True)
 
 
 if __name__ == "__main__":

@@ -282,10 +282,7 @@ def main(argv=None) -> int:
     p.add_argument("--frames", type=int, default=1024, help="frames per kind of other person")
     p.add_argument("--batch", type=int, default=256)
     p.add_argument("--tag", default=None, help="eval: recognition_<tag>_<card>.json, beside the card's file")
-    args = p.parse_args(argv)
-    if "eval" in args.modes and not args.trackvla:
-        raise SystemExit("--trackvla: eval needs at least one NAME=WORKDIR")
-    return common.run_modes(args, evaluate_rows, report)
+    return common.run_modes(p.parse_args(argv), evaluate_rows, report, needs_trackvla=True)
 
 
 if __name__ == "__main__":
