@@ -124,6 +124,10 @@ def test_summarize_intervals():
     tr = recs["tracking_rate"]
     half = 1.959964 * tr.std(ddof=1) / np.sqrt(10)
     assert s["tracking_rate"]["lo"] == pytest.approx(tr.mean() - half)
+    for n in (1, 10, 567, 2346, 10_000):  # none or all: the bound sits at 0 or 1, never past it
+        none, every = (metrics.summarize({**recs, "success": np.full(n, v, bool)})["success"] for v in (0, 1))
+        assert 0.0 <= none["lo"] < 1e-12 < none["hi"] and every["lo"] < 1.0 - 1e-12 < every["hi"] <= 1.0
+        assert metrics.percent_cell(none).startswith("0.0 [0.0, ")
 
 
 def test_protocol_rejects_bad_values():

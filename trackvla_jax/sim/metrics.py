@@ -156,7 +156,7 @@ def _wilson(k: float, n: int, z: float = 1.959964) -> tuple[float, float]:
     p = k / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return centre - half, centre + half
+    return max(centre - half, 0.0), min(centre + half, 1.0)  # within [0, 1]; rounding left -4e-19 at k = 0
 
 
 def summarize(records: dict) -> dict[str, dict[str, float]]:
