@@ -72,14 +72,13 @@ def described_central(qa: dict, visible, col, width: int) -> np.ndarray:
 
 def answered(params, mcfg, qa: dict, batch: int) -> np.ndarray:
     """bool [B]: the text head's argmax is every answer token of each sample."""
-    from flax import nnx
 
     from trackvla_jax import model as model_lib
     from trackvla_jax.train import losses
 
     @jax.jit
     def right(frames, view_mask, tokens, answer_mask):
-        model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
+        model = model_lib.bind(params, mcfg)
         return losses.answers_right(model.text_logits(frames, view_mask, tokens), tokens, answer_mask)
 
     out = []

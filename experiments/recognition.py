@@ -133,7 +133,6 @@ def answer_fns(params, cfg):
     token valid) bool [B] (XLA computes only what the token needs: the step up to the reasoning token);
     policy step: (obs, instructions) -> waypoints [B, M, 3]; text head: (obs, questions) -> answered "left"
     bool [B]."""
-    from flax import nnx
 
     from trackvla_jax import model as model_lib
     from trackvla_jax import policy
@@ -154,7 +153,7 @@ def answer_fns(params, cfg):
         return outputs(obs, instruction).waypoints
 
     def by_text(obs, questions):
-        model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
+        model = model_lib.bind(params, cfg)
         logits = model.text_logits(obs, jnp.ones(obs.shape[:2], bool), questions)
         last = jnp.sum(questions != 0, axis=1) - 1  # the "?": its logit predicts the answer
         at = jnp.take_along_axis(logits, last[:, None, None], axis=1)[:, 0]

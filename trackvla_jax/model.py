@@ -33,6 +33,7 @@ from trackvla_jax.tokenizer import PAD_ID, UNK_ID
 __all__ = [
     "TrackVLA",
     "abstract_params",
+    "bind",
     "cast_floating",
     "check_params",
     "count_params",
@@ -345,8 +346,14 @@ def _abstract(cfg: ModelConfig):
 
 
 def graphdef(cfg: ModelConfig) -> nnx.GraphDef:
-    """The model's structure for ``cfg`` (static; `nnx.merge` it with params inside jitted code)."""
+    """The model's structure for ``cfg`` (static; `bind` merges it with params inside jitted code)."""
     return _abstract(cfg)[0]
+
+
+def bind(params, cfg: ModelConfig) -> TrackVLA:
+    """The model of ``cfg`` holding ``params`` cast to its compute dtype: what a forward pass calls (inside
+    jitted code, where the merge is free)."""
+    return nnx.merge(graphdef(cfg), cast_floating(params, cfg.dtype))
 
 
 def abstract_params(cfg: ModelConfig) -> nnx.State:

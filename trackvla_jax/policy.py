@@ -170,7 +170,7 @@ def policy_step(
     instruction = _check_inputs(cfg, obs, instruction)
     hfov, offset = _check_rig(hfov, offset)
     model_lib.check_params(params, cfg)
-    model = nnx.merge(model_lib.graphdef(cfg), model_lib.cast_floating(params, cfg.dtype))
+    model = model_lib.bind(params, cfg)
     memory = carry.tim
     if cfg.use_tim:
         memory = _tim_step(cfg, carry, hfov, offset)

@@ -104,7 +104,7 @@ def loss_fn(params: nnx.State, cfg: RunConfig, batch: dict) -> tuple[jax.Array, 
     and exact answers, ``text/<kind>_asked`` and ``text/<kind>_right``).
     """
     mcfg, tcfg = cfg.model, cfg.train
-    model = nnx.merge(model_lib.graphdef(mcfg), model_lib.cast_floating(params, mcfg.dtype))
+    model = model_lib.bind(params, mcfg)
     tr = batch["track"]
     # recorded datasets carry each sample's camera rig (jittered or nominal): it places the TIM strips
     hfov, offset = (None, None) if "camera" not in tr else (tr["camera"][:, 1], tr["camera"][:, 2:4])
