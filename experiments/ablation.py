@@ -193,14 +193,31 @@ def difference_table(rows: dict, ref: str, names: list[str]) -> list[str]:
     return out
 
 
+def card_lines(tables: list[dict]) -> list[str]:
+    """Markdown lines: each trained row that two or more cards' files hold over the same episodes, with its
+    SR on each and how many episodes end otherwise (the same parameters; only the card's rounding differs)."""
+    out = []
+    for key in dict.fromkeys(k for r in tables for k in r["rows"]):
+        have = [r for r in tables if key in r["rows"]]
+        if key.split("/", 1)[1] not in ROWS or len({r["card"] for r in have}) < 2:
+            continue
+        runs = [np.asarray(r["rows"][key]["success"]) for r in have]
+        if len({x.size for x in runs}) > 1:
+            continue
+        srs = ", ".join(f"{100 * x.mean():.1f}% on {r['card']}" for r, x in zip(have, runs))
+        differ = int(np.sum(np.any(np.stack(runs) != runs[0], axis=0)))
+        out.append(f"- {key}: {srs}; {differ} of {runs[0].size} episodes end otherwise")
+    return ["## One row on several cards", "", *out, ""] if out else []
+
+
 def report(args) -> str:
     files = sorted(Path(args.out).glob("ablation_*.json"))
     if not files:
         raise SystemExit(f"--out: no ablation_*.json in {args.out}; run eval first")
     why = 'What was measured to explain the rows: `online.md`, section "The ablation rows".'
     lines = ["# Ablation on MJX-EVT (`experiments/ablation.py`)", "", why, ""]
-    for f in files:
-        r = json.loads(f.read_text())
+    tables = [json.loads(f.read_text()) for f in files]
+    for r in tables:
         rows = r["rows"]
         tag = f" (`{r['tag']}`)" if r.get("tag") else ""
         lines += [f"## {r['card']}{tag}, config `{r['config']}`, {r['episodes']} episodes per cell", "",
@@ -216,6 +233,7 @@ def report(args) -> str:
         lines += difference_table(rows, "full", [n for n in ROWS if n != "full"])
         lines += difference_table(rows, "full_own", list(OWN_PAIRS))
         lines += [*ordering_lines(rows), ""]
+    lines += card_lines([r for r in tables if not r.get("tag")])  # a tagged file is another training run
     text = "\n".join(lines)
     common.write_text(Path(args.out) / "ablation.md", text)
     return text

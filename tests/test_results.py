@@ -191,6 +191,12 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     assert "| full_own - no_tim | +0.0 [+0.0, +0.0] |" in text
     assert "Not trained and evaluated yet: full, no_cot_no_tim, " in text
     assert "as its export records it): full_own on H200, no_tim on H100." in text
+    other = {**seed1, "card": "gpu", "tag": None, "rows": {"DT/full_own": {**rec, "success": [0.0] * 40}}}
+    ablation.common.write_json(tmp_path / "seed" / "ablation_gpu.json", other)
+    ablation.common.write_json(tmp_path / "seed" / "ablation_cpu.json", {**seed1, "tag": None})
+    text = ablation.report(types.SimpleNamespace(out=tmp_path / "seed"))
+    assert "- DT/full_own: 50.0% on cpu, 0.0% on gpu; 20 of 40 episodes end otherwise" in text
+    assert "DT/no_tim: " not in text  # one card's row only; the tagged file is another training run
 
 
 def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):
