@@ -45,6 +45,9 @@ PAPER = {  # as printed
 }
 
 
+WHY_WORSE = '`results/online.md`, section "Four views, trained"'
+
+
 def evaluate_rows(args) -> dict:
     from trackvla_jax import agent
     from trackvla_jax.sim import evaluate, policies
@@ -104,6 +107,8 @@ def views_lines(rows: dict) -> list[str]:
             verdict = "4 views better" if d["lo"] > 0 else "4 views worse" if d["hi"] < 0 else "not resolved"
             out.append(f"- {split} {name}: 4 views - 1 view {metrics.percent_cell(d, signed=True)} points "
                        f"SR ({verdict})")  # fmt: skip
+    if any("(4 views worse)" in line for line in out):  # the paper's ordering reversed: say why, where
+        out.append(f"- Four views track worse here than one; the measured reason: {WHY_WORSE}.")
     return ["", "Paired over the same episodes, SR with 4 views minus 1 view:", "", *out] if out else []
 
 

@@ -128,7 +128,10 @@ def tim_fed(policy, polar, how: str):
 def token_errors(env, policy, bank, polar) -> dict:
     """The policy's own Polar-CoT tokens against the labels of the states they were predicted in, over the
     first episode of every world of ``bank`` (steps before the episode ends). Angle errors are wrapped to
-    (-180, 180] degrees."""
+    (-180, 180] degrees. ``by_view`` splits the labelled steps by whether the front camera alone shows the
+    target (the label's pixel rule applied to view 0): with several views, the others are the steps only a
+    side or rear camera shows it; with one view, every labelled step is a front one."""
+    front_px = env.cfg.label_pixels
 
     def record(tr):  # next_carry.prev_token: the token predicted from tr.state's views
         return {
@@ -136,6 +139,7 @@ def token_errors(env, policy, bank, polar) -> dict:
             "label": tr.state.info["label"],
             "live": ~tr.state.done,
             "dist": tr.state.info["target_rel"][1],
+            "front": tr.state.info["target_pixels"][..., 0] >= front_px,
         }
 
     recs = common.first_episodes(env, policy, bank, record)
@@ -143,7 +147,8 @@ def token_errors(env, policy, bank, polar) -> dict:
     pa, pd, pv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["token"])))
     la, ld, lv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["label"])))
     both = live & pv & lv
-    ang = np.rad2deg(np.angle(np.exp(1j * (pa - la))))[both]
+    ang_all = np.rad2deg(np.angle(np.exp(1j * (pa - la))))
+    ang = ang_all[both]
     dist = (pd - ld)[both]
     q = lambda x: {f"p{k}": float(np.percentile(np.abs(x), k)) for k in (50, 75, 90, 99)} if x.size else {}
     n_valid, n_invalid = int((live & lv).sum()), int((live & ~lv).sum())
@@ -167,6 +172,7 @@ def token_errors(env, policy, bank, polar) -> dict:
         "distance_over_0.6m": float((np.abs(dist) > 0.6).mean()) if dist.size else None,
         "distance_over_1.2m": float((np.abs(dist) > 1.2).mean()) if dist.size else None,
         "by_true_distance": _by_distance(recs["dist"], live & lv, pv, pd - ld),
+        "by_view": _by_view(recs["front"], live & lv, pv, recs["token"] == recs["label"], ang_all),
     }
 
 
@@ -181,6 +187,22 @@ def _by_distance(true_dist, labelled, said_valid, dist_err, edges=common.DIST_BA
             "steps": int(band.sum()),
             "said_invalid": float((band & ~said_valid).sum() / max(band.sum(), 1)),
             "signed_distance_error_m": float(dist_err[named].mean()) if named.any() else None,
+        }
+    return out
+
+
+def _by_view(front, labelled, said_valid, exact, ang_err) -> dict:
+    """Over the steps labelled in view, split by ``front`` (the front camera shows the target) and not:
+    how many, how often the model says ``<invalid>``, names the exact sector, or misses the angle by more
+    than 24 degrees where it names one."""
+    out = {}
+    for name, here in (("front view", labelled & front), ("other views only", labelled & ~front)):
+        named = here & said_valid
+        out[name] = {
+            "steps": int(here.sum()),
+            "said_invalid": float((here & ~said_valid).sum() / max(here.sum(), 1)),
+            "exact_sector": float(exact[here].mean()) if here.any() else None,
+            "angle_over_24deg": float((np.abs(ang_err[named]) > 24).mean()) if named.any() else None,
         }
     return out
 

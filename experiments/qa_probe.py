@@ -50,7 +50,7 @@ def record_questions(cfg, split: str, appearances: str, episodes: int, questions
         generate(env_cfg, tmp, episodes, key, num_worlds=episodes, shard_episodes=episodes, progress=False)
         data = Dataset(tmp)
         qa = data.qa_batch(np.random.default_rng(0), questions)
-        vis, col = data._visible(qa["episode"], qa["t"])
+        vis, col = data.visible(qa["episode"], qa["t"])
     qa["central"] = described_central(qa, vis, col, data.image_size)
     return qa
 

@@ -83,7 +83,7 @@ def _stage(env, key):
 def make_frames(env, key, count: int, batch: int = 256) -> dict:
     """``count`` frames where both people show (numpy arrays, see `_stage`), drawn in batches from ``key``."""
     stage = jax.jit(jax.vmap(lambda k: _stage(env, k)))
-    threshold = env.cfg.label_pixel_frac * env.cfg.image_size**2
+    threshold = env.cfg.label_pixels
     kept, i = [], 0
     while sum(len(k["left"]) for k in kept) < count:
         obs, ins, left, bearing, pixels, app, label = jax.device_get(

@@ -28,6 +28,7 @@ if __package__ in (None, ""):
 
 import common
 
+from trackvla_jax import agent
 from trackvla_jax.configs import get_config
 from trackvla_jax.train import buffer as buffer_lib
 from trackvla_jax.train import dagger
@@ -65,7 +66,15 @@ def bench(cfg, out_dir: Path) -> dict:
     key = jax.random.PRNGKey(0)
     fixed = {
         "track": jax.device_put(
-            buffer_lib.sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id)
+            buffer_lib.sample_batch(
+                buffer,
+                key,
+                t.batch_size,
+                m.history,
+                t.view_dropout,
+                m.polar.invalid_id,
+                agent.env_config(cfg).label_pixels,
+            )
         )
     }
     resident = jax.jit(step_fn(cfg), donate_argnums=0)

@@ -254,3 +254,20 @@ def test_soft_label_shape_wrap_and_one_hot_limit():
         polar_cot.soft_label(cfg, ids, -1.0, 0.0)
     with pytest.raises(ValueError, match="sigma_dist"):
         polar_cot.soft_label(cfg, ids, 0.0, float("nan"))
+
+
+@given(st.integers(0, 2**31 - 1))
+def test_label_of_kept_views_is_the_labelling_rule_over_the_kept_views(seed):
+    """With every view kept, labels drawn by the rule are unchanged; with some dropped, a label stays a
+    sector exactly where the kept views hold enough target pixels (and <invalid> stays <invalid>)."""
+    rng = np.random.default_rng(seed)
+    px = rng.integers(0, 12, (5, 3, 4))  # [B, K, N]
+    ids = rng.integers(0, CFG.invalid_id + 1, (5, 3))
+    ids = np.where(px.sum(-1) >= 10, ids, CFG.invalid_id)  # the rule: 10 pixels over the views
+    everything = polar_cot.label_of_kept_views(ids, px, np.ones((5, 4), bool), 10, CFG.invalid_id)
+    np.testing.assert_array_equal(everything, ids)
+    mask = rng.uniform(size=(5, 4)) < 0.5
+    got = np.asarray(polar_cot.label_of_kept_views(ids, px, mask, 10, CFG.invalid_id))
+    seen = (px * mask[:, None, :]).sum(-1) >= 10
+    np.testing.assert_array_equal(got, np.where(seen, ids, CFG.invalid_id))
+    assert got.dtype == np.int32 and np.all((got == ids) | (got == CFG.invalid_id))

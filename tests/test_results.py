@@ -112,6 +112,8 @@ def test_the_main_table_pairs_four_views_with_one_only_where_both_were_played(mo
     rows["4/DT/expert"] = won(1, 0, 1, 1)
     assert "**2 episodes differ**" in main_table.views_lines(rows)[3]
     assert main_table.views_lines({"1/DT/full": won(1)}) == []
+    worse = main_table.views_lines({"1/DT/full": won(*[1] * 40), "4/DT/full": won(*[0] * 40)})
+    assert worse[3].endswith("(4 views worse)") and main_table.WHY_WORSE in worse[4]  # the reason cited
 
 
 def test_the_qa_probe_reference_is_each_kinds_most_frequent_answer(monkeypatch):
@@ -259,3 +261,22 @@ def test_a_policy_with_its_tim_fed_reads_only_the_replaced_token_and_confidence(
         assert not bool(policy_lib._tim_step(cfg, carry).initialized)  # confidence 0: the memory stays null
         carry = carry.replace(prev_confidence=jnp.float32(0.9))
         assert bool(policy_lib._tim_step(cfg, carry).initialized)  # the model's own would have been adopted
+
+
+def test_token_errors_by_view_split_the_labelled_steps_by_the_front_camera(monkeypatch):
+    """perception_gap's per-view split: only labelled steps count, each on its side of the front-view
+    test, and the angle miss is taken where the model named a sector."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import perception_gap as pg
+
+    front = np.array([1, 1, 0, 0, 0, 1], bool)
+    labelled = np.array([1, 1, 1, 1, 1, 0], bool)
+    said = np.array([1, 0, 1, 1, 0, 1], bool)
+    exact = np.array([1, 0, 0, 1, 0, 1], bool)
+    ang = np.array([0.0, 90.0, 30.0, 3.0, 0.0, 0.0])
+    got = pg._by_view(front, labelled, said, exact, ang)
+    want_front = {"steps": 2, "said_invalid": 0.5, "exact_sector": 0.5, "angle_over_24deg": 0.0}
+    assert got["front view"] == want_front
+    assert got["other views only"] == pytest.approx(
+        {"steps": 3, "said_invalid": 1 / 3, "exact_sector": 1 / 3, "angle_over_24deg": 0.5}
+    )

@@ -26,7 +26,8 @@ import numpy as np
 from trackvla_jax._checks import check_finite, check_positive_int, is_concrete
 
 __all__ = [
-    "PolarCoTConfig", "confidence", "decode", "encode", "sector_bounds", "soft_label", "wrap_angle"
+    "PolarCoTConfig", "confidence", "decode", "encode", "label_of_kept_views", "sector_bounds", "soft_label",
+    "wrap_angle",
 ]  # fmt: skip
 
 
@@ -115,6 +116,23 @@ def encode(cfg: PolarCoTConfig, angle, dist, valid=True) -> jax.Array:
     valid = jnp.asarray(valid, jnp.bool_) & jnp.isfinite(angle) & jnp.isfinite(dist)
     ids = _angle_bin(cfg, angle) * cfg.num_dist_bins + _dist_bin(cfg, dist)
     return jnp.where(valid, ids, cfg.invalid_id).astype(jnp.int32)
+
+
+def label_of_kept_views(ids, target_pixels, view_mask, min_pixels: float, invalid_id: int) -> jax.Array:
+    """The label of a sample that keeps only some of its views: ``<invalid>`` where the kept views show
+    fewer than ``min_pixels`` target pixels in all (the paper's annotation rule, "Data Collection": below the
+    threshold the target counts as unseen), else ``ids`` unchanged. With every view kept it is the identity
+    on labels drawn by that rule; without it, a sample whose only view of the target is dropped would be
+    taught a sector it cannot see (``docs/design.md``, section 6).
+
+    Args: ids int [..., K]; target_pixels int [..., K, N] per view; view_mask bool [..., N] (the same for
+    the K frames); min_pixels: the rule's threshold (`sim.env.EnvConfig.label_pixels`); invalid_id: the
+    grid's ``<invalid>`` (`PolarCoTConfig.invalid_id`).
+    Returns: int32 [..., K].
+    """
+    kept = jnp.where(jnp.asarray(view_mask)[..., None, :], jnp.asarray(target_pixels), 0)
+    seen = jnp.sum(kept, axis=-1) >= min_pixels
+    return jnp.where(seen, jnp.asarray(ids), invalid_id).astype(jnp.int32)
 
 
 def _check_ids(cfg: PolarCoTConfig, ids) -> jax.Array:

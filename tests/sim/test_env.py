@@ -63,6 +63,7 @@ def test_label_rule_and_pixel_threshold(env_and_states):
     env, states = env_and_states
     px = np.asarray(states.info["target_pixels"]).sum(axis=1)
     thr = env.cfg.label_pixel_frac * env.cfg.image_size**2
+    assert env.cfg.label_pixels == pytest.approx(thr)  # the one spelling the samplers and analyses use
     dist = np.asarray(states.info["target_rel"][:, 1])
     valid = np.asarray(states.info["label_valid"])
     np.testing.assert_array_equal(valid, (px >= thr) & (dist <= env.cfg.polar.max_dist))

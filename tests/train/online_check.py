@@ -83,10 +83,11 @@ def test_collected_reasoning_is_the_learners_own(collected):
         np.testing.assert_allclose(float(carry.prev_confidence), float(rows.confidence[0, t]), rtol=1e-4)
         # the question facts of the frame: the front view's humans, as a recorded dataset keeps them
         px, col = record.human_pixels(state_t.info["seg"], env.cfg.max_humans, env.cfg.image_size)
-        thr = env.cfg.label_pixel_frac * env.cfg.image_size**2
-        want = np.asarray(px[0] >= thr) & np.asarray(s0.sim.humans.active)
+        want = np.asarray(px[0] >= env.cfg.label_pixels) & np.asarray(s0.sim.humans.active)
         np.testing.assert_array_equal(np.asarray(rows.visible[0, t]), want)
         np.testing.assert_array_equal(np.asarray(rows.column[0, t]), np.asarray(col[0]))
+        # the target's pixels per view, whose sum the label's rule reads (re-applied to the kept views)
+        np.testing.assert_array_equal(np.asarray(rows.target_pixels[0, t]), np.asarray(px[:, 0]))
     assert np.asarray(rows.visible[:, :, 0]).any()  # the target is in view at some frames
     app = s0.sim.humans.appearance
     want = np.stack([np.asarray(x, np.int32) for x in (app.shirt, app.pants, app.hat, app.tall)], -1)

@@ -15,7 +15,8 @@ from trackvla_jax.train.shards import new_manifest, write_shard
 def write_synthetic(out, *, episodes=3, frames=12, views=3, size=16, humans=4, lengths=None, seed=0):
     """A dataset of random frames and labels (no simulation) in ``out``; returns its `Dataset`.
 
-    Frames are never 0 (zeros mark padding in batches); episode i has ``lengths[i]`` alive frames.
+    Frames are never 0 (zeros mark padding in batches); episode i has ``lengths[i]`` alive frames. A label
+    is ``<invalid>`` where the views show the target (slot 0) in fewer pixels than the label's rule asks.
     """
     rng = np.random.default_rng(seed)
     Path(out).mkdir(parents=True, exist_ok=True)
@@ -25,14 +26,16 @@ def write_synthetic(out, *, episodes=3, frames=12, views=3, size=16, humans=4, l
     pose = rng.normal(size=(episodes, frames, 3)).astype(np.float32)
     rows = {}
     for i in range(episodes):
+        px = rng.integers(0, 20, (frames, views, humans)).astype(np.int32)
+        seen = px[:, :, 0].sum(-1) >= cfg.label_pixels
         rows[i] = {
             "obs": rng.integers(1, 256, (frames, views, size, size, 3), dtype=np.uint8),
-            "label": rng.integers(0, 1800, frames).astype(np.int32),
-            "label_valid": np.ones(frames, bool),
+            "label": np.where(seen, rng.integers(0, 1800, frames), 1800).astype(np.int32),
+            "label_valid": seen,
             "target_rel": np.zeros((frames, 2), np.float32),
             "robot_pose": pose[i],
             "alive": np.arange(frames) < lengths[i],
-            "human_pixels": rng.integers(0, 20, (frames, views, humans)).astype(np.int32),
+            "human_pixels": px,
             "human_col": rng.uniform(0, size - 1, (frames, views, humans)).astype(np.float32),
             "waypoints": future_waypoints(pose[i : i + 1], lengths[i : i + 1])[0],
             "episode": np.int64(i),

@@ -9,7 +9,7 @@ from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, VOCAB
 from trackvla_jax.train import buffer, qa
 
 
-def _buffer(lengths, t=6, views=2, size=4, humans=3):
+def _buffer(lengths, t=6, views=2, size=4, humans=3, pixels=None):
     e = len(lengths)
     rng = np.random.default_rng(2)
     shirt, pants = rng.integers(0, 11, (e, humans)), hu.PANTS_COLORS[rng.integers(0, 6, (e, humans))]
@@ -31,12 +31,15 @@ def _buffer(lengths, t=6, views=2, size=4, humans=3):
         visible=jnp.asarray(rng.uniform(size=(e, t, humans)) < 0.6),
         column=jnp.asarray(rng.uniform(0, size, (e, t, humans)), jnp.float32),
         appearance=jnp.asarray(np.stack([shirt, pants, hat, tall], -1), jnp.int32),
+        target_pixels=jnp.asarray(np.full((e, t, views), 100), jnp.int32) if pixels is None else pixels,
     )
 
 
 def test_sample_batch_draws_alive_frames_with_their_history():
     buf = _buffer([5, 0, 3])
-    b = buffer.sample_batch(buf, jax.random.PRNGKey(0), 256, history=2, view_dropout=0.5, invalid_id=999)
+    b = buffer.sample_batch(
+        buf, jax.random.PRNGKey(0), 256, history=2, view_dropout=0.5, invalid_id=999, min_pixels=5
+    )
     b = jax.tree.map(np.asarray, b)
     ep = b["instruction"][:, 0]
     t = b["frames"][:, -1, 0, 0, 0, 0] - 16 * ep
@@ -56,13 +59,37 @@ def test_sample_batch_draws_alive_frames_with_their_history():
         np.testing.assert_array_equal(b["camera"][i], np.asarray(buf.camera)[ep[i], t[i]])
 
 
+def test_sample_batch_labels_follow_the_views_it_keeps():
+    """A frame whose target shows only in view 1 is labelled <invalid> in the samples that drop view 1, and
+    keeps its label in those that keep it; a frame the front view shows keeps its label either way."""
+    e, t = 2, 6
+    pixels = np.zeros((e, t, 2), np.int32)
+    pixels[:, ::2, 0] = 9  # even frames: the front view shows the target
+    pixels[:, 1::2, 1] = 9  # odd frames: only view 1 does
+    buf = _buffer([6, 6], t=t, pixels=jnp.asarray(pixels))
+    b = buffer.sample_batch(
+        buf, jax.random.PRNGKey(5), 256, history=1, view_dropout=0.5, invalid_id=999, min_pixels=5
+    )
+    b = jax.tree.map(np.asarray, b)
+    ep = b["instruction"][:, 0]
+    now = b["frames"][:, -1, 0, 0, 0, 0] - 16 * ep
+    tt = np.stack([now - 1, now], 1)
+    recorded = np.asarray(buf.label)[ep[:, None], np.maximum(tt, 0)]
+    kept = (tt % 2 == 0) | b["view_mask"][:, 1:2]
+    want = np.where(b["frame_mask"], np.where(kept, recorded, 999), 999)
+    np.testing.assert_array_equal(b["label"], want)
+    assert (~kept & b["frame_mask"]).any() and (kept & (tt % 2 == 1)).any()  # both cases drawn
+
+
 def test_sample_batch_with_the_learners_reasoning():
     """``own``: the learner's recorded tokens and confidences of the same frames as the labels
     (``<invalid>`` and 0 before the episode); the rest of the batch is the one drawn without it."""
     buf = _buffer([5, 0, 3])
     key = jax.random.PRNGKey(3)
-    plain = buffer.sample_batch(buf, key, 64, history=2, view_dropout=0.0, invalid_id=999)
-    own = buffer.sample_batch(buf, key, 64, history=2, view_dropout=0.0, invalid_id=999, own=True)
+    plain = buffer.sample_batch(buf, key, 64, history=2, view_dropout=0.0, invalid_id=999, min_pixels=5)
+    own = buffer.sample_batch(
+        buf, key, 64, history=2, view_dropout=0.0, invalid_id=999, min_pixels=5, own=True
+    )
     assert set(own) - set(plain) == {"tim_token", "tim_confidence"}
     for k in plain:
         np.testing.assert_array_equal(np.asarray(own[k]), np.asarray(plain[k]), err_msg=k)

@@ -52,6 +52,13 @@ def test_view_dropout_keeps_the_front_camera(fake):
     assert b["view_mask"][:, 0].all() and not b["view_mask"][:, 1:].any()
     assert not b["frames"][:, :, 1:].any()  # dropped views are zeroed
     assert b["frames"][:, -1, 0].all()  # the front view is kept (synthetic pixels are never 0)
+    # the labels are those of the front view alone: <invalid> where it shows the target too little
+    a, live = ds.arrays, b["frame_mask"]
+    ep, tc = b["episode"][:, None], np.maximum(b["t"][:, None] + np.arange(-2, 1), 0)
+    recorded = a["label"][ep, tc]  # the rule over all three views
+    want = np.where(a["human_pixels"][ep, tc, 0, 0] >= ds.visible_pixels, recorded, ds.invalid_id)
+    np.testing.assert_array_equal(b["label"][live], want[live])
+    assert (b["label"][live] != recorded[live]).any()  # some frames showed the target in dropped views only
     m = data.sample_view_mask(np.random.default_rng(4), 4000, 4, 0.25)
     assert m[:, 0].all()
     assert m[:, 1:].mean() == pytest.approx(0.75, abs=0.02)

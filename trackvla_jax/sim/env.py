@@ -100,6 +100,12 @@ class EnvConfig:
         self.camera  # validates num_views / image_size / hfov / height  # noqa: B018
 
     @property
+    def label_pixels(self) -> float:
+        """The fewest pixels in which a person counts as seen in a view (``label_pixel_frac`` of an image):
+        the Polar-CoT label's rule, also the front-view rule of the questions and the analyses."""
+        return self.label_pixel_frac * self.image_size * self.image_size
+
+    @property
     def eval_protocol(self) -> metrics.Protocol:
         return metrics.EVT_BENCH if self.protocol == "evt-bench" else metrics.UNREALCV
 
@@ -194,7 +200,7 @@ class Env:
         d = txy - pose[:2]
         dist = jnp.linalg.norm(d)
         bearing = wrap_angle(jnp.arctan2(d[1], d[0]) - pose[2])
-        visible = jnp.sum(target_px) >= cfg.label_pixel_frac * n_px
+        visible = jnp.sum(target_px) >= cfg.label_pixels
         valid = visible & (dist <= cfg.polar.max_dist)
         contact = jnp.any(sim.data._impl.contact.dist < 0)
         info = {

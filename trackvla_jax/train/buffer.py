@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from trackvla_jax import agent
+from trackvla_jax import agent, polar_cot
 from trackvla_jax.configs import RunConfig
 from trackvla_jax.train import qa as qa_lib
 
@@ -31,7 +31,9 @@ class Buffer:
     learner's own reasoning token at the frame (predicted from it) and its confidence (Eq. 5), recorded as
     it ran (``dagger.tim_own_tokens`` places the training memory with them); visible bool [E, T, Hm] and
     column float32 [E, T, Hm]: which human slots the front view shows (`train.qa.visible_humans`) and their
-    mean columns; appearance int32 [E, Hm, 4]: shirt, pants, hat, tall (the facts questions ask about).
+    mean columns; appearance int32 [E, Hm, 4]: shirt, pants, hat, tall (the facts questions ask about);
+    target_pixels int32 [E, T, N]: the target's pixels in each view (the label's rule, re-applied to the
+    views a sample keeps).
     """
 
     obs: jax.Array
@@ -46,6 +48,7 @@ class Buffer:
     visible: jax.Array
     column: jax.Array
     appearance: jax.Array
+    target_pixels: jax.Array
 
 
 def init_buffer(cfg: RunConfig) -> Buffer:
@@ -66,6 +69,7 @@ def init_buffer(cfg: RunConfig) -> Buffer:
         visible=jnp.zeros((e, t, h), bool),
         column=jnp.full((e, t, h), -1.0, jnp.float32),
         appearance=jnp.zeros((e, h, 4), jnp.int32),
+        target_pixels=jnp.zeros((e, t, m.num_views), jnp.int32),
     )
 
 
@@ -96,34 +100,38 @@ def _draw(buffer: Buffer, key, batch: int, view_dropout: float):
 
 
 def sample_batch(
-    buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int, own: bool = False
-) -> dict:
+    buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int, min_pixels: float,
+    own: bool = False,
+) -> dict:  # fmt: skip
     """A tracking batch drawn on the device (the layout of `train.data.Dataset.tracking_batch`).
 
     Episodes are drawn in proportion to their alive frames and the frame uniformly among them (so every
     alive frame is equally likely); frames before the episode start are masked and zero, dropped views
-    (view 0 always kept) zero. Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask, view_mask, label,
-    instruction, waypoints [B, M, 3] and camera [B, 4]; with ``own`` also tim_token int32 and tim_confidence
-    float32 [B, k + 1], the learner's recorded reasoning (``<invalid>`` and 0 before the episode).
+    (view 0 always kept) zero, and the labels those of the kept views (`polar_cot.label_of_kept_views`, the
+    target counted seen in ``min_pixels``). Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask,
+    view_mask, label, instruction, waypoints [B, M, 3] and camera [B, 4]; with ``own`` also tim_token int32
+    and tim_confidence float32 [B, k + 1], the learner's recorded reasoning (``<invalid>`` and 0 before the
+    episode).
     """
     ep, t, view_mask = _draw(buffer, key, batch, view_dropout)
     tt = t[:, None] + jnp.arange(-history, 1)[None]
     frame_mask = tt >= 0
     tc = jnp.maximum(tt, 0)
     keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(jnp.uint8)
+    label, pixels = buffer.label[ep[:, None], tc], buffer.target_pixels[ep[:, None], tc]
+    kept_label = polar_cot.label_of_kept_views(label, pixels, view_mask, min_pixels, invalid_id)
     batch = {
         "frames": buffer.obs[ep[:, None], tc] * keep[..., None, None, None],
         "frame_mask": frame_mask,
         "view_mask": view_mask,
-        "label": jnp.where(frame_mask, buffer.label[ep[:, None], tc], invalid_id).astype(jnp.int32),
+        "label": jnp.where(frame_mask, kept_label, invalid_id).astype(jnp.int32),
         "instruction": buffer.instruction[ep],
         "waypoints": buffer.waypoints[ep, t],
         "camera": buffer.camera[ep, t],
     }
     if own:
-        batch["tim_token"] = jnp.where(frame_mask, buffer.token[ep[:, None], tc], invalid_id).astype(
-            jnp.int32
-        )
+        token = buffer.token[ep[:, None], tc]
+        batch["tim_token"] = jnp.where(frame_mask, token, invalid_id).astype(jnp.int32)
         batch["tim_confidence"] = jnp.where(frame_mask, buffer.confidence[ep[:, None], tc], 0.0)
     return batch
 

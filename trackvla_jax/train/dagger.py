@@ -93,10 +93,11 @@ def _collector(cfg: RunConfig):
         s = tr.state
         px, column = human_pixels(s.info["seg"][:1], humans, size)  # the front view's, as a question asks
         return {
-            "visible": qa.visible_humans(px[0], s.sim.humans.active, env_cfg.label_pixel_frac * size * size),
+            "visible": qa.visible_humans(px[0], s.sim.humans.active, env_cfg.label_pixels),
             "column": column[0],
             "obs": s.obs,
             "label": s.info["label"].astype(jnp.int32),
+            "target_pixels": s.info["target_pixels"].astype(jnp.int32),
             "camera": s.info["camera"].astype(jnp.float32),
             "alive": ~s.done,
             "waypoints": plan_waypoints(env, expert, s, tr.carry[1], horizon),  # the teacher's carry at s
@@ -128,6 +129,7 @@ def _collector(cfg: RunConfig):
             length=jnp.sum(recs["alive"], axis=1, dtype=jnp.int32), token=recs["token"],
             confidence=recs["confidence"], visible=recs["visible"], column=recs["column"],
             appearance=jnp.stack([app.shirt, app.pants, app.hat, app.tall.astype(jnp.int32)], -1),
+            target_pixels=recs["target_pixels"],
         )  # fmt: skip
         return rows, recs["action"], episodes
 
@@ -177,10 +179,13 @@ def online_step(cfg: RunConfig):
 
     step = step_fn(cfg)
     m, t = cfg.model, cfg.train
+    min_px = agent.env_config(cfg).label_pixels
 
     def run(state, buffer, key):
         own = cfg.dagger.tim_own_tokens
-        track = sample_batch(buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, own)
+        track = sample_batch(
+            buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, min_px, own
+        )
         if t.own_token_prob > 0:
             k_own = jax.random.fold_in(key, 1)
             track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))

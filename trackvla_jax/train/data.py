@@ -17,6 +17,7 @@ import jax
 import numpy as np
 
 from trackvla_jax._checks import check_positive_int
+from trackvla_jax.polar_cot import label_of_kept_views
 from trackvla_jax.tokenizer import PAD_ID
 from trackvla_jax.train.qa import (
     MAX_ANSWER_WORDS,
@@ -92,7 +93,7 @@ class Dataset:
         pick = rng.integers(0, self._alive_ep.size, batch)
         return self._alive_ep[pick].astype(np.int32), self._alive_t[pick].astype(np.int32)
 
-    def _visible(self, ep, t):
+    def visible(self, ep, t):
         """visible bool [F, Hm], col float32 [F, Hm] of the front view of frames (ep, t)."""
         a = self.arrays
         vis = visible_humans(a["human_pixels"][ep, t, 0], a["active"][ep], self.visible_pixels)
@@ -109,7 +110,8 @@ class Dataset:
             views are zeros.
           frame_mask bool [B, K]: False for empty slots (the last is always True).
           view_mask bool [B, N]: view 0 always True, the others dropped with prob ``view_dropout``.
-          label int32 [B, K]: Polar-CoT tokens of the slots (the invalid id for empty slots).
+          label int32 [B, K]: Polar-CoT tokens of the slots (the invalid id for empty slots), those of the
+            kept views (`polar_cot.label_of_kept_views` over the target's recorded pixels per view).
           instruction int32 [B, 16]; waypoints float32 [B, 8, 3] at t; episode int32 [B]; t int32 [B];
           camera float32 [B, 4] at t when the dataset recorded it.
         """
@@ -125,7 +127,11 @@ class Dataset:
         view_mask = sample_view_mask(rng, batch, self.num_views, view_dropout)
         keep = (frame_mask[:, :, None] & view_mask[:, None, :]).astype(np.uint8)
         frames = a["obs"][ep[:, None], tc] * keep[..., None, None, None]
-        label = np.where(frame_mask, a["label"][ep[:, None], tc], self.invalid_id).astype(np.int32)
+        pixels = a["human_pixels"][ep[:, None], tc, :, 0]  # slot 0 is the target
+        label = label_of_kept_views(
+            a["label"][ep[:, None], tc], pixels, view_mask, self.visible_pixels, self.invalid_id
+        )
+        label = np.where(frame_mask, label, self.invalid_id).astype(np.int32)
         out = {
             "frames": frames,
             "frame_mask": frame_mask,
@@ -163,7 +169,7 @@ class Dataset:
         view_dropout = _check_prob("view_dropout", view_dropout)
         a = self.arrays
         ep, t = self._sample(rng, batch)
-        vis, col = self._visible(ep, t)
+        vis, col = self.visible(ep, t)
         key = jax.random.PRNGKey(int(rng.integers(2**31 - 1)))
         apps = (a["shirt"][ep], a["pants"][ep], a["hat"][ep], a["tall"][ep])
         out = qa_tokens(key, vis, col, *apps, width=self.image_size, length=question_len + answer_len)
@@ -184,7 +190,7 @@ class Dataset:
         """Counts over the loaded data: episodes, frames (all / alive), invalid-label fraction of alive
         frames, alive frames for which each question kind is valid (``qa_kinds``), the expert's quality."""
         ep, t = self._alive_ep, self._alive_t
-        vis, col = self._visible(ep, t)
+        vis, col = self.visible(ep, t)
         valid = np.asarray(qa_validity(vis, col, self._code[ep], self.image_size))
         a = self.arrays
         return {
