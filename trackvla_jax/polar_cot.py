@@ -120,10 +120,10 @@ def encode(cfg: PolarCoTConfig, angle, dist, valid=True) -> jax.Array:
 
 def label_of_kept_views(ids, target_pixels, view_mask, min_pixels: float, invalid_id: int) -> jax.Array:
     """The label of a sample that keeps only some of its views: ``<invalid>`` where the kept views show
-    fewer than ``min_pixels`` target pixels in all (the paper's annotation rule, "Data Collection": below the
-    threshold the target counts as unseen), else ``ids`` unchanged. With every view kept it is the identity
-    on labels drawn by that rule; without it, a sample whose only view of the target is dropped would be
-    taught a sector it cannot see (``docs/design.md``, section 6).
+    fewer than ``min_pixels`` target pixels in all (the paper's annotation rule, "Dataset Construction":
+    below the threshold the target counts as unseen), else ``ids`` unchanged. With every view kept it is
+    the identity on labels drawn by that rule; without it, a sample whose only view of the target is
+    dropped would be taught a sector it cannot see (``docs/design.md``, section 6).
 
     Args: ids int [..., K]; target_pixels int [..., K, N] per view; view_mask bool [..., N] (the same for
     the K frames); min_pixels: the rule's threshold (`sim.env.EnvConfig.label_pixels`); invalid_id: the
