@@ -188,6 +188,7 @@ class TrainConfig:
     beta_text: float = 0.5
     view_dropout: float = 0.5
     seed: int = 0
+    init_from: str = ""  # an export (or its workdir) whose parameters start a fresh run (loop.warm_start)
     save_every: int = 100
     log_every: int = 10
     keep_checkpoints: int = 2
@@ -209,6 +210,8 @@ class TrainConfig:
             "view_dropout": (0.0, 1.0, True, True),
             "own_token_prob": (0.0, 1.0, True, True),
         }
+        if not isinstance(self.init_from, str):
+            raise ValueError(f"train.init_from: expected a path (str, '' for none), got {self.init_from!r}")
         for name, (lo, hi, lo_in, hi_in) in ranges.items():
             v = getattr(self, name)
             ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)

@@ -145,3 +145,37 @@ def test_divergence_stops_the_run_on_its_last_finite_checkpoint(dataset, tmp_pat
     state, _ = ckpt.restore(2, target=init_train_state(cfg))
     assert all(np.isfinite(x).all() for x in _leaves(state.params))
     ckpt.close()
+
+
+def test_warm_start_takes_every_matching_parameter_and_keeps_the_rest_fresh(tmp_path):
+    """``train.init_from``: a 4-view run started from a 1-view export holds the export's parameters
+    wherever key path and shape match; `view_embed` ([N, d]) keeps its fresh init, as do the optimizer's
+    moments; a model the export has no parameters for is refused, naming the leaf."""
+    from trackvla_jax import model as model_lib
+    from trackvla_jax.train import step as step_lib
+    from trackvla_jax.train.export import export_params
+    from trackvla_jax.train.loop import warm_start
+
+    one = CFG
+    noise = lambda x: x + 0.01 * jax.random.normal(jax.random.PRNGKey(x.size), x.shape, x.dtype)
+    params = jax.tree.map(noise, model_lib.init_params(one.model, 5))  # every leaf unlike a fresh init
+    export_params(tmp_path / "one" / "params", params, {"config": config_json(one)})
+    four = override(override(CFG, "model.num_views=4"), f"train.init_from={tmp_path / 'one'}")
+    fresh = step_lib.init_train_state(four)
+    got = warm_start(fresh, four)
+    flat = lambda t: {
+        jax.tree_util.keystr(p): np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(t)[0]
+    }
+    src, new, start = flat(params), flat(fresh.params), flat(got.params)
+    changed = [k for k in start if "view_embed" not in k]
+    assert len(changed) == len(start) - 1 and all(np.array_equal(start[k], src[k]) for k in changed)
+    [k] = [k for k in start if "view_embed" in k]
+    assert start[k].shape == (4, src[k].shape[1]) and np.array_equal(start[k], new[k])
+    assert not any(np.array_equal(src[k], new[k]) for k in changed)  # so each taken leaf is the export's
+    assert all(np.array_equal(a, b) for a, b in zip(_leaves(got.opt_state), _leaves(fresh.opt_state)))
+    assert warm_start(fresh, override(four, "train.init_from=")) is fresh
+    no_tim = override(one, "model.use_tim=false")
+    export_params(tmp_path / "no_tim" / "params", model_lib.init_params(no_tim.model, 5),
+                  {"config": config_json(no_tim)})  # fmt: skip
+    with pytest.raises(ValueError, match=r"train.init_from: .* has no parameter .*tim"):
+        warm_start(fresh, override(four, f"train.init_from={tmp_path / 'no_tim'}"))

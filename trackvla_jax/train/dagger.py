@@ -329,12 +329,12 @@ def fit_online(
 
 def _resume(cfg: RunConfig, workdir: Path, ckpt, meta: dict):
     """(train state, first round to run): fresh, or the newest readable round checkpoint of ``workdir``."""
-    from trackvla_jax.train.loop import check_resume_config
+    from trackvla_jax.train.loop import check_resume_config, warm_start
     from trackvla_jax.train.step import init_local_train_state
 
     state = init_local_train_state(cfg)  # collection and training step compile once for fresh and resumed
     if ckpt.latest_step() is None:
-        return state, 0
+        return warm_start(state, cfg), 0
     state, saved = ckpt.restore(target=state)  # the newest readable one
     check_resume_config(workdir, saved.get("config"), meta["config"], int(state.step))
     log.info("resumed after round %d (step %d) in %s", int(saved["round"]), int(state.step), workdir)

@@ -22,7 +22,7 @@ import jax
 import numpy as np
 
 from trackvla_jax import model as model_lib
-from trackvla_jax.configs import RunConfig
+from trackvla_jax.configs import RunConfig, from_json
 from trackvla_jax.train import step as step_lib
 from trackvla_jax.train.checkpoint import Checkpointer
 from trackvla_jax.train.export import export_params, load_params
@@ -145,7 +145,9 @@ def fit(
         state = step_lib.init_sharded_train_state(cfg, mesh)
     ckpt = Checkpointer(workdir / "checkpoints", save_every=t.save_every, max_to_keep=t.keep_checkpoints)
     start = 0
-    if ckpt.latest_step():
+    if not ckpt.latest_step():
+        state = warm_start(state, cfg)
+    else:
         state, saved = ckpt.restore(target=state)  # the newest readable one
         start = int(state.step)
         check_resume_config(workdir, saved.get("config"), meta["config"], start)
@@ -197,6 +199,34 @@ def export_dir(workdir_or_params) -> Path:
     return path if (path / "layout").is_dir() else path / "params"
 
 
+def warm_start(state, cfg: RunConfig):
+    """A fresh ``state`` with the parameters of the export ``cfg.train.init_from`` (or its workdir) wherever
+    the key path and shape match; the other leaves keep their fresh init and are logged (e.g. `view_embed`,
+    [N, d], between 1 and 4 views), and the optimizer state stays fresh. A leaf of ``cfg``'s model that the
+    export lacks (another architecture) is a ValueError naming it. No ``init_from``: ``state`` unchanged."""
+    if not cfg.train.init_from:
+        return state
+    path = export_dir(cfg.train.init_from)
+    m = trained_config(path).model
+    dense = dataclasses.replace(m, llm=dataclasses.replace(m.llm, weight_format="dense"))  # as exported
+    source = load_params(path, target=model_lib.abstract_params(dense))
+    stored = {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_flatten_with_path(source)[0]}
+    leaves, treedef = jax.tree_util.tree_flatten_with_path(state.params)
+    out, fresh = [], []
+    for p, leaf in leaves:
+        key = jax.tree_util.keystr(p)
+        if key not in stored:
+            raise ValueError(f"train.init_from: {path} has no parameter {key} (a model of another layout)")
+        if stored[key].shape != leaf.shape:
+            fresh.append(f"{key} {tuple(stored[key].shape)} -> {tuple(leaf.shape)}")
+            out.append(leaf)
+        else:
+            out.append(jax.device_put(stored[key].astype(leaf.dtype), leaf.sharding))
+    log.info("started from %s: %d of %d parameters; fresh: %s", path, len(out) - len(fresh), len(out),
+             ", ".join(fresh) or "none")  # fmt: skip
+    return state.replace(params=jax.tree_util.tree_unflatten(treedef, out))
+
+
 def trained_step(workdir_or_params) -> int | None:
     """The training step a parameter export holds (None for an export that does not record it)."""
     from trackvla_jax.train.export import load_export_meta
@@ -218,7 +248,6 @@ def finished(workdir_or_params, cfg: RunConfig) -> bool:
 
 def trained_config(workdir_or_params) -> RunConfig:
     """The `RunConfig` a parameter export (``workdir/params`` or that folder) was trained with."""
-    from trackvla_jax.configs import from_json
     from trackvla_jax.train.export import load_export_meta
 
     return from_json(load_export_meta(export_dir(workdir_or_params)).get("config"))
