@@ -207,9 +207,7 @@ def warm_start(state, cfg: RunConfig):
     if not cfg.train.init_from:
         return state
     path = export_dir(cfg.train.init_from)
-    m = trained_config(path).model
-    dense = dataclasses.replace(m, llm=dataclasses.replace(m.llm, weight_format="dense"))  # as exported
-    source = load_params(path, target=model_lib.abstract_params(dense))
+    source = load_policy_params(path, trained_config(path), masters=True)  # training exports are dense
     stored = {jax.tree_util.keystr(p): x for p, x in jax.tree_util.tree_flatten_with_path(source)[0]}
     leaves, treedef = jax.tree_util.tree_flatten_with_path(state.params)
     out, fresh = [], []
