@@ -1,6 +1,6 @@
 """The paper's ablation table on MJX-EVT: full TrackVLA++, w/o TIM, w/o Polar-CoT and TIM, TIM with 16 tokens;
 and ``full_own`` / ``tim16_own``, those two with their training memory placed by their own reasoning, not the
-labels.
+labels; and ``full_own_4v``, full_own with four cameras (the paper's 4-view claim, on the same episodes).
 
     python experiments/ablation.py train  --config scratch64 --workdir runs/ablation --time-budget 540
     python experiments/ablation.py eval   --config scratch64 --workdir runs/ablation --episodes 2048
@@ -51,9 +51,11 @@ ROWS = {
     # ours, not the paper's: full, its training memory placed by its own recorded reasoning (design.md)
     "full_own": ("dagger.tim_own_tokens=true",),
     "tim16_own": ("model.tim_tokens=16", "dagger.tim_own_tokens=true"),
+    # full_own with four cameras: the paper's 4-view claim (DT SR above one view's), paired on this bank
+    "full_own_4v": ("dagger.tim_own_tokens=true", "model.num_views=4"),
 }
 # the rows the report also pairs with full_own: those of the same training memory, or of none
-OWN_PAIRS = ("no_tim", "no_cot_no_tim", "tim16_own")
+OWN_PAIRS = ("no_tim", "no_cot_no_tim", "tim16_own", "full_own_4v")
 SPLITS = common.SPLITS
 RECORDS = ("success", "tracking_rate", "collision")
 
@@ -96,15 +98,56 @@ def _ordered(rows: dict) -> dict:
     return {k: rows[k] for k in sorted(rows, key=order.index)}
 
 
+def rigs(names: list[str], args) -> dict[tuple[int, int], list[str]]:
+    """``names`` grouped by their model's cameras, (num_views, image_size) -> rows, the full row's rig
+    first (present even when empty: the expert and the colour servo play there). A split's episodes are
+    the same for any rig (the reset draws them before the cameras), so the groups pair."""
+    rig = lambda name: (lambda m: (m.num_views, m.image_size))(row_config(name, args.config, args.set).model)
+    out: dict[tuple[int, int], list[str]] = {rig("full"): []}
+    for name in names:
+        out.setdefault(rig(name), []).append(name)
+    return out
+
+
+def _trained_policy(name: str, args, trained_on: dict):
+    from trackvla_jax import agent
+    from trackvla_jax.train.export import load_export_meta
+    from trackvla_jax.train.loop import export_dir, load_policy_params
+
+    cfg = row_config(name, args.config, args.set)
+    if not finished(Path(args.workdir) / name, cfg):
+        raise SystemExit(f"row {name}: its run has not finished; run `train` again to resume it")
+    params = load_policy_params(Path(args.workdir) / name, cfg)
+    trained_on[name] = load_export_meta(export_dir(Path(args.workdir) / name)).get("device", "unrecorded")
+    return agent.sim_policy(params, cfg.model, name=name)
+
+
+def _play(env, bank, pols, split: str, episodes: int, kept: dict, out: dict) -> None:
+    """Plays each of ``pols`` on ``bank`` into ``out["rows"]``; a row ``kept`` holds (the expert replayed
+    on a kept bank) stays as kept, and the episodes whose success differ go to ``out["bank_check"]``."""
+    from trackvla_jax.sim import evaluate
+
+    for pol in pols:
+        recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), episodes, out["worlds"], bank=bank)
+        key, rec = f"{split}/{pol.name}", {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
+        if key in kept:
+            out["bank_check"][split] = int(np.sum(np.asarray(rec["success"]) != kept[key]["success"]))
+            log.log(logging.WARNING if out["bank_check"][split] else logging.INFO,
+                    "%s: the expert's success differs from the kept file's in %d episodes",
+                    split, out["bank_check"][split])  # fmt: skip
+            rec = kept[key]
+        out["rows"][key] = rec
+        log.info("%s %-14s SR %.1f%% (%d views)", split, pol.name, 100 * np.mean(recs["success"]),
+                 env.cfg.num_views)  # fmt: skip
+
+
 def evaluate_rows(args) -> dict:
     """Plays the rows (module docstring) and writes ``ablation_<card>.json``. With ``--keep`` the rows the
     file already holds stay as measured and only the others are played, with the expert replayed on every
-    split played as a check of the bank (``bank_check``: episodes whose success differs from the file's)."""
-    from trackvla_jax import agent
+    split played as a check of the bank (``bank_check``: episodes whose success differs from the file's).
+    A row of other cameras (``full_own_4v``) plays the same episodes in an environment of its rig."""
     from trackvla_jax.sim import evaluate, policies
     from trackvla_jax.sim.env import EnvConfig, make_env
-    from trackvla_jax.train.export import load_export_meta
-    from trackvla_jax.train.loop import export_dir, load_policy_params
 
     path = Path(args.out) / f"ablation_{args.tag + '_' if args.tag else ''}{common.slug(common.card())}.json"
     worlds = min(args.worlds, args.episodes)
@@ -121,29 +164,13 @@ def evaluate_rows(args) -> dict:
         if not names and not servo and f"{split}/expert" in kept:
             log.info("%s: every row is kept; nothing to play", split)
             continue
-        base = row_config("full", args.config, args.set).model
-        env = make_env(EnvConfig(split=split, num_views=base.num_views, image_size=base.image_size))
-        bank = evaluate.episode_bank(env, common.split_key(split), worlds, -(-args.episodes // worlds))
-        pols = []
-        for name in names:
-            cfg = row_config(name, args.config, args.set)
-            if not finished(Path(args.workdir) / name, cfg):
-                raise SystemExit(f"row {name}: its run has not finished; run `train` again to resume it")
-            params = load_policy_params(Path(args.workdir) / name, cfg)
-            meta = load_export_meta(export_dir(Path(args.workdir) / name))
-            out["trained_on"][name] = meta.get("device", "unrecorded")
-            pols.append(agent.sim_policy(params, cfg.model, name=name))
-        for pol in policies.menu((*pols, policies.expert(), *servo)):  # one compile; expert: bank check
-            recs, _ = evaluate.run_episodes(env, pol, jax.random.PRNGKey(0), args.episodes, worlds, bank=bank)
-            key, rec = f"{split}/{pol.name}", {k: np.asarray(recs[k], float).tolist() for k in RECORDS}
-            if key in kept:  # the expert replayed on a kept bank
-                out["bank_check"][split] = int(np.sum(np.asarray(rec["success"]) != kept[key]["success"]))
-                log.log(logging.WARNING if out["bank_check"][split] else logging.INFO,
-                        "%s: the expert's success differs from the kept file's in %d episodes",
-                        split, out["bank_check"][split])  # fmt: skip
-                rec = kept[key]
-            out["rows"][key] = rec
-            log.info("%s %-14s SR %.1f%%", split, pol.name, 100 * np.mean(recs["success"]))
+        for i, ((views, size), group) in enumerate(rigs(names, args).items()):
+            env = make_env(EnvConfig(split=split, num_views=views, image_size=size))
+            bank = evaluate.episode_bank(env, common.split_key(split), worlds, -(-args.episodes // worlds))
+            pols = [_trained_policy(name, args, out["trained_on"]) for name in group]
+            refs = [policies.expert(), *servo] if i == 0 else []  # expert: the bank check
+            if pols or refs:
+                _play(env, bank, policies.menu((*pols, *refs)), split, args.episodes, kept, out)
     out["rows"] = _ordered({**kept, **out["rows"]})
     out["splits"] = [s for s in SPLITS if any(k.startswith(f"{s}/") for k in out["rows"])]
     common.write_json(path, out)
@@ -155,21 +182,24 @@ ORDER = ("full", "no_tim", "no_cot_no_tim")  # the paper's ordering on DT SR: fu
 
 def ordering_lines(rows: dict) -> list[str]:
     """The report's plain statement of whether the DT rows show the paper's ordering (``ORDER``), each
-    step a paired SR difference: above 0 (its interval excludes 0), unresolved, or reversed; and the first
-    step again with ``full_own`` (the memory trained as it runs) in place of full."""
-    have = [n for n in ORDER if f"DT/{n}" in rows]
-    if len(have) < 2:
-        return []
+    step a paired SR difference: above 0 (its interval excludes 0), unresolved, or reversed; the first
+    step again with ``full_own`` (the memory trained as it runs) in place of full; and the paper's 4-view
+    claim, ``full_own_4v`` above ``full_own``."""
 
     def step(a, b):
         d = paired_difference(rows[f"DT/{a}"]["success"], rows[f"DT/{b}"]["success"])
         verdict = "holds" if d["lo"] > 0 else "reversed" if d["hi"] < 0 else "not resolved by the interval"
         return f"- {a} - {b}: {metrics.percent_cell(d, signed=True)} points: {verdict}"
 
-    out = ["", "The paper's ordering on DT SR, full > w/o TIM > w/o Polar-CoT and TIM, step by step:", ""]
-    out += [step(a, b) for a, b in itertools.pairwise(have)]
-    if "DT/full_own" in rows and "DT/no_tim" in rows:
-        out.append(step("full_own", "no_tim"))
+    out, have = [], [n for n in ORDER if f"DT/{n}" in rows]
+    if len(have) >= 2:
+        head = "The paper's ordering on DT SR, full > w/o TIM > w/o Polar-CoT and TIM, step by step:"
+        out += ["", head, "", *(step(a, b) for a, b in itertools.pairwise(have))]
+        if "DT/full_own" in rows and "DT/no_tim" in rows:
+            out.append(step("full_own", "no_tim"))
+    if "DT/full_own" in rows and "DT/full_own_4v" in rows:
+        out += ["", "The paper's 4 views > 1 view on DT SR (its main table), the same episodes:", "",
+                step("full_own_4v", "full_own")]  # fmt: skip
     return out
 
 

@@ -92,7 +92,7 @@ def views_lines(rows: dict) -> list[str]:
     """The paired difference 4 views minus 1 view in SR, for each policy name with rows on both, a line a
     split. The reset draws the same episodes for any number of views (only the cameras differ), so the
     rows pair; the expert, which sees no image, must then succeed on the same episodes: a line says so."""
-    out, worse = [], False
+    out, worse = [], []
     for split in SPLITS:
         names = [k.split("/", 2)[2] for k in rows if k.startswith(f"4/{split}/")]
         for name in [n for n in names if f"1/{split}/{n}" in rows]:
@@ -105,11 +105,12 @@ def views_lines(rows: dict) -> list[str]:
                 continue
             d = paired_difference(four, one)
             verdict = "4 views better" if d["lo"] > 0 else "4 views worse" if d["hi"] < 0 else "not resolved"
-            worse |= d["hi"] < 0
+            worse += [f"{split} ({name})"] if d["hi"] < 0 else []
             out.append(f"- {split} {name}: 4 views - 1 view {metrics.percent_cell(d, signed=True)} points "
                        f"SR ({verdict})")  # fmt: skip
     if worse:  # the paper's ordering reversed: say why, where
-        out.append(f"- Four views track worse here than one; the measured reason: {WHY_WORSE}.")
+        where = ", ".join(worse)
+        out.append(f"- Four views track worse than one on {where}; the measured reason: {WHY_WORSE}.")
     return ["", "Paired over the same episodes, SR with 4 views minus 1 view:", "", *out] if out else []
 
 

@@ -114,6 +114,7 @@ def test_the_main_table_pairs_four_views_with_one_only_where_both_were_played(mo
     assert main_table.views_lines({"1/DT/full": won(1)}) == []
     worse = main_table.views_lines({"1/DT/full": won(*[1] * 40), "4/DT/full": won(*[0] * 40)})
     assert worse[3].endswith("(4 views worse)") and main_table.WHY_WORSE in worse[4]  # the reason cited
+    assert "worse than one on DT (full);" in worse[4]
 
 
 def test_the_qa_probe_reference_is_each_kinds_most_frequent_answer(monkeypatch):
@@ -168,6 +169,15 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     with_own = {"DT/full": zeros, "DT/no_tim": zeros, "DT/full_own": ones}
     assert ablation.ordering_lines(with_own)[-1].startswith("- full_own - no_tim: +")
     assert ablation.ordering_lines(with_own)[-1].endswith("holds")
+    views = ablation.ordering_lines({"DT/full_own": ones, "DT/full_own_4v": zeros})  # said without ORDER
+    assert views[1].startswith("The paper's 4 views > 1 view") and views[-1].endswith("points: reversed")
+    assert views[-1].startswith("- full_own_4v - full_own: -100.0")
+    args = types.SimpleNamespace(config="tiny", set=["model.image_size=32"])
+    size = ablation.row_config("full", "tiny", args.set).model.image_size
+    assert ablation.rigs(["no_tim", "full_own_4v", "full_own"], args) == {
+        (1, size): ["no_tim", "full_own"], (4, size): ["full_own_4v"],
+    }  # fmt: skip
+    assert ablation.rigs([], args) == {(1, size): []}  # the reference rows' rig, even with no row to play
     both = {"success": [1.0] * 20 + [0.0] * 20, "tracking_rate": [0.5] * 40}
     rows = {**{k: {**v, "tracking_rate": [0.5] * 40} for k, v in with_own.items()}, "DT/tim16_own": both}
     assert ablation.difference_table(rows, "tim16", ["no_tim"]) == []  # no such reference row
