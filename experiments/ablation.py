@@ -102,7 +102,11 @@ def rigs(names: list[str], args) -> dict[tuple[int, int], list[str]]:
     """``names`` grouped by their model's cameras, (num_views, image_size) -> rows, the full row's rig
     first (present even when empty: the expert and the colour servo play there). A split's episodes are
     the same for any rig (the reset draws them before the cameras), so the groups pair."""
-    rig = lambda name: (lambda m: (m.num_views, m.image_size))(row_config(name, args.config, args.set).model)
+
+    def rig(name: str) -> tuple[int, int]:
+        model = row_config(name, args.config, args.set).model
+        return model.num_views, model.image_size
+
     out: dict[tuple[int, int], list[str]] = {rig("full"): []}
     for name in names:
         out.setdefault(rig(name), []).append(name)
