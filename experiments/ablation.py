@@ -264,7 +264,8 @@ def report(args) -> str:
         missing = [n for n in ROWS if f"DT/{n}" not in rows]
         if missing:
             lines += ["", f"Not trained and evaluated yet: {', '.join(missing)}."]
-        lines += difference_table(rows, "full", [n for n in ROWS if n != "full"])
+        # the paper's ablations of full; the 4-view row pairs with full_own (OWN_PAIRS)
+        lines += difference_table(rows, "full", [n for n in ROWS if n not in ("full", "full_own_4v")])
         lines += difference_table(rows, "full_own", list(OWN_PAIRS))
         lines += [*ordering_lines(rows), ""]
     lines += card_lines([r for r in tables if not r.get("tag")])  # a tagged file is another training run
