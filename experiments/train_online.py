@@ -14,6 +14,7 @@ episodes of each split (EVT-Bench protocol, nominal camera rig, a bank no traini
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import logging
 import sys
@@ -28,7 +29,6 @@ if __package__ in (None, ""):
 
 import common
 
-from trackvla_jax import agent
 from trackvla_jax.configs import get_config
 from trackvla_jax.train import buffer as buffer_lib
 from trackvla_jax.train import dagger
@@ -61,22 +61,10 @@ def bench(cfg, out_dir: Path) -> dict:
     rows, _, _ = jax.block_until_ready(dagger.collect(cfg, state.params, 1))
     t_round = time.perf_counter() - t0  # includes compiling, unless this process already collected
     buffer = buffer_lib.insert(cfg, buffer_lib.init_buffer(cfg), rows, 0)
-    m, t = cfg.model, cfg.train
+    t = cfg.train
     online = dagger.online_step(cfg)
     key = jax.random.PRNGKey(0)
-    fixed = {
-        "track": jax.device_put(
-            buffer_lib.sample_batch(
-                buffer,
-                key,
-                t.batch_size,
-                m.history,
-                t.view_dropout,
-                m.polar.invalid_id,
-                agent.env_config(cfg).label_pixels,
-            )
-        )
-    }
+    fixed = jax.jit(functools.partial(dagger.online_batch, cfg))(buffer, key)  # the sampler's batch, resident
     resident = jax.jit(step_fn(cfg), donate_argnums=0)
     times = {}
     for name, fn in (

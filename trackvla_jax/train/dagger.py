@@ -43,7 +43,7 @@ from trackvla_jax.train import qa
 from trackvla_jax.train.buffer import Buffer, init_buffer, insert, sample_batch, sample_qa_batch
 from trackvla_jax.train.record import human_pixels
 
-__all__ = ["collect", "fit_online", "online_step", "round_keys"]
+__all__ = ["collect", "fit_online", "online_batch", "online_step", "round_keys"]
 
 log = logging.getLogger(__name__)
 ROUND_FILE = "round-{:05d}.npz"
@@ -169,32 +169,34 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None, reasoning=No
     return rows, actions, episodes
 
 
+def online_batch(cfg: RunConfig, buffer: Buffer, key) -> dict:
+    """One training batch drawn from ``buffer`` on the device, as `online_step` trains on it: {"track":
+    `sample_batch`, with ``own_token`` [B] where ``train.own_token_prob`` > 0, and "qa": `sample_qa_batch`
+    where ``train.qa_batch_size`` > 0}. Traceable (jit it, or call it inside jitted code)."""
+    m, t, own = cfg.model, cfg.train, cfg.dagger.tim_own_tokens
+    min_px = agent.env_config(cfg).label_pixels
+    track = sample_batch(
+        buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, min_px, own
+    )
+    if t.own_token_prob > 0:
+        k_own = jax.random.fold_in(key, 1)
+        track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))
+    batch = {"track": track}
+    if t.qa_batch_size:  # the paper's question-answer samples, about frames of the same buffer
+        batch["qa"] = sample_qa_batch(buffer, jax.random.fold_in(key, 2), t.qa_batch_size, t.view_dropout)
+    return batch
+
+
 @functools.lru_cache(maxsize=8)
 def online_step(cfg: RunConfig):
-    """jit((TrainState, Buffer, key) -> (TrainState, metrics)): `sample_batch` (and, with
+    """jit((TrainState, Buffer, key) -> (TrainState, metrics)): `online_batch` (`sample_batch` and, with
     ``train.qa_batch_size``, `sample_qa_batch`) then `train.step.step_fn`; the state is donated. A share
     ``train.own_token_prob`` of the samples acts on its own token; with ``dagger.tim_own_tokens`` the
     learner's recorded reasoning places the memory."""
     from trackvla_jax.train.step import step_fn
 
     step = step_fn(cfg)
-    m, t = cfg.model, cfg.train
-    min_px = agent.env_config(cfg).label_pixels
-
-    def run(state, buffer, key):
-        own = cfg.dagger.tim_own_tokens
-        track = sample_batch(
-            buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, min_px, own
-        )
-        if t.own_token_prob > 0:
-            k_own = jax.random.fold_in(key, 1)
-            track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))
-        batch = {"track": track}
-        if t.qa_batch_size:  # the paper's question-answer samples, about frames of the same buffer
-            batch["qa"] = sample_qa_batch(buffer, jax.random.fold_in(key, 2), t.qa_batch_size, t.view_dropout)
-        return step(state, batch)
-
-    return jax.jit(run, donate_argnums=0)
+    return jax.jit(lambda state, buffer, key: step(state, online_batch(cfg, buffer, key)), donate_argnums=0)
 
 
 def _save_round(path: Path, actions, token, confidence) -> None:
