@@ -244,6 +244,18 @@ def card_lines(tables: list[dict]) -> list[str]:
     return ["## One row on several cards", "", *out, ""] if out else []
 
 
+def shared_lines(table: dict, tables: list[dict]) -> list[str]:
+    """Markdown lines naming the rows of a tagged `table` that equal, episode by episode, the same card's
+    untagged table's rows (carried over, not played again), so that a rerun's reference rows say so."""
+    base = [r for r in tables if not r.get("tag") and r["card"] == table["card"]]
+    if not table.get("tag") or not base:
+        return []
+    same = [k for k, v in table["rows"].items() if base[0]["rows"].get(k) == v]
+    if not same:
+        return []
+    return ["", f"The same outcomes, episode by episode, as the untagged table's: {', '.join(same)}."]
+
+
 def report(args) -> str:
     files = sorted(Path(args.out).glob("ablation_*.json"))
     if not files:
@@ -251,6 +263,7 @@ def report(args) -> str:
     why = 'What was measured to explain the rows: `online.md`, section "The ablation rows".'
     lines = ["# Ablation on MJX-EVT (`experiments/ablation.py`)", "", why, ""]
     tables = [json.loads(f.read_text()) for f in files]
+    tables.sort(key=lambda r: bool(r.get("tag")))  # the cards' own tables first, tagged reruns after
     for r in tables:
         rows = r["rows"]
         tag = f" (`{r['tag']}`)" if r.get("tag") else ""
@@ -258,6 +271,7 @@ def report(args) -> str:
                   f"Every row trained with `--set {' '.join(r.get('set', []))}` and its switch (`ROWS`).", "",
                   "| split / policy | SR % | TR % | CR % |", "|---|---|---|---|"]  # fmt: skip
         lines += [f"| {k} | {_pct(v)} |" for k, v in rows.items()]
+        lines += shared_lines(r, tables)
         if r.get("trained_on"):  # files from before the record have none
             cards = ", ".join(f"{n} on {c}" for n, c in r["trained_on"].items())
             lines += ["", f"Trained (the card of its last round, as its export records it): {cards}."]

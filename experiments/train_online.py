@@ -4,11 +4,16 @@
     python experiments/train_online.py train --config scratch64 --workdir runs/s64 --time-budget 500
     python experiments/train_online.py eval --config scratch64 --workdir runs/s64 --episodes 2048
 
+    python experiments/train_online.py collectmem --config scratch64 --set model.num_views=4 \
+        dagger.worlds=512 --variant "" --variant dagger.collect_chunks=4
+
 ``train`` resumes from the workdir (run it again after a time-limited job ends). ``bench`` times one
 collection round (the learner, the expert relabel and MJX-EVT, vmapped over worlds) and the training step
 with its batch drawn on the device against the same step on a batch already there (the input pipeline's
-cost, as a ratio). ``eval`` plays the trained policy, the expert and the colour servo on the same banked
-episodes of each split (EVT-Bench protocol, nominal camera rig, a bank no training round drew from).
+cost, as a ratio). ``collectmem`` compiles the collection program of each variant for shapes alone and
+reads XLA's memory analysis of it (on this machine's backend), beside the ring buffer's size. ``eval``
+plays the trained policy, the expert and the colour servo on the same banked episodes of each split
+(EVT-Bench protocol, nominal camera rig, a bank no training round drew from).
 """
 
 from __future__ import annotations
@@ -123,6 +128,47 @@ def steptime(cfg, variants: list[list[str]], out_dir: Path, repeats: int = 3, st
     return res
 
 
+def collect_memory(cfg, base: list[str], variants: list[list[str]], out_dir: Path, tag: str | None) -> dict:
+    """Device bytes of one collection round for each list of overrides in ``variants``, from XLA's memory
+    analysis of the compiled program (arguments + outputs + temporaries - aliased; nothing is allocated),
+    beside the bytes of the ring buffer that stays resident while it runs (`train.buffer.init_buffer`).
+    ``base``: the overrides ``cfg`` was made with, for the record; ``tag``: the file name's part."""
+    import numpy as np
+
+    from trackvla_jax import model as model_lib
+    from trackvla_jax.configs import override
+
+    rows = []
+    for sets in variants:
+        c = cfg
+        for item in sets:
+            c = override(c, item)
+        w, t = c.dagger.worlds, c.data.steps
+        reset_keys, act_keys = dagger.round_keys(c, 0)
+        scalar = jax.ShapeDtypeStruct((), np.float32)
+        args = (model_lib.abstract_params(c.model), reset_keys, act_keys, scalar, scalar,
+                jax.ShapeDtypeStruct((w, t, 3), np.float32), jax.ShapeDtypeStruct((), np.bool_))  # fmt: skip
+        t0 = time.perf_counter()
+        mem = dagger._collector(c).lower(*args).compile().memory_analysis()
+        compile_s = time.perf_counter() - t0
+        buf = jax.eval_shape(lambda c=c: buffer_lib.init_buffer(c))
+        buffer_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(buf))
+        parts = {k: int(getattr(mem, f"{k}_size_in_bytes")) for k in ("argument", "output", "temp", "alias")}
+        collect = parts["argument"] + parts["output"] + parts["temp"] - parts["alias"]
+        rows.append({"set": sets, **{f"{k}_bytes": v for k, v in parts.items()}, "collect_bytes": collect,
+                     "buffer_bytes": buffer_bytes, "compile_s": compile_s})  # fmt: skip
+        log.info(
+            "%-50s collection %6.2f GB (temporaries %6.2f GB) + buffer %6.2f GB = %6.2f GB",
+            " ".join(sets) or "(baseline)", collect / 1e9, parts["temp"] / 1e9, buffer_bytes / 1e9,
+            (collect + buffer_bytes) / 1e9,
+        )  # fmt: skip
+        res = {"config": cfg.name, "set": base, "backend": jax.default_backend(), "card": common.card(),
+               "rows": rows}  # fmt: skip
+        name = f"online_collectmem_{tag or cfg.name}_{common.slug(common.card())}.json"
+        common.write_json(out_dir / name, res)  # after every variant, as steptime's
+    return res
+
+
 def oracle(horizon: int):
     """The expert's relabel plan (`sim.rollout.plan_waypoints`) driven through the waypoint controller: the
     best a policy that predicts the labels exactly can do with ``command_horizon = horizon``."""
@@ -210,9 +256,8 @@ def evaluate_policy(
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument(
-        "modes", nargs="+", choices=["train", "eval", "bench", "steptime"], help="run in this order"
-    )
+    modes = ["train", "eval", "bench", "steptime", "collectmem"]
+    p.add_argument("modes", nargs="+", choices=modes, help="run in this order")
     p.add_argument("--config", default="scratch64")
     p.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE")
     p.add_argument("--workdir", default="runs/scratch64")
@@ -226,13 +271,15 @@ def main(argv=None) -> int:
     p.add_argument(
         "--oracle-reasoning", action="store_true", help="eval: also the policy on the true Polar-CoT token"
     )
-    p.add_argument("--tag", default=None, help="eval: the output file's name part (default: the config's)")
+    p.add_argument(
+        "--tag", default=None, help="eval, collectmem: the output file's name part (default: the config's)"
+    )
     p.add_argument(
         "--variant",
         action="append",
         default=[],
         metavar="KEY=VALUE,...",
-        help="steptime: overrides of one variant, comma-separated (repeat; the first is the baseline)",
+        help="steptime, collectmem: a variant's overrides, comma-separated (repeat; the first: baseline)",
     )
     p.add_argument(
         "--bank", choices=["eval", "dev"], default="eval",
@@ -257,8 +304,12 @@ def main(argv=None) -> int:
                 args.splits, out, args.horizons, args.oracles, args.oracle_reasoning, args.tag,
                 not args.no_reference, args.bank,
             )  # fmt: skip
-        elif mode == "steptime":
-            steptime(cfg, [[x for x in v.split(",") if x] for v in (args.variant or [""])], out)
+        elif mode in ("steptime", "collectmem"):
+            variants = [[x for x in v.split(",") if x] for v in (args.variant or [""])]
+            if mode == "steptime":
+                steptime(cfg, variants, out)
+            else:
+                collect_memory(cfg, args.set, variants, out, args.tag)
         else:
             print(json.dumps(bench(cfg, out), indent=1))
     return 0

@@ -209,6 +209,8 @@ def test_an_ablation_eval_keeps_rows_only_from_a_table_of_the_same_recipe_and_ba
     text = ablation.report(types.SimpleNamespace(out=tmp_path / "seed"))
     assert "- DT/full_own: 50.0% on cpu, 0.0% on gpu; 20 of 40 episodes end otherwise" in text
     assert "DT/no_tim: " not in text  # one card's row only; the tagged file is another training run
+    assert text.index("## cpu, config") < text.index("## cpu (`seed1`)")  # a tagged file after the cards'
+    assert text.count("as the untagged table's: DT/full_own, DT/no_tim.") == 1  # seed1 against cpu, not gpu
 
 
 def test_a_policy_told_another_persons_description_acts_on_that_sentence(monkeypatch):

@@ -254,6 +254,8 @@ class DaggerConfig:
     other distances than the nominal one; the relabel is always the nominal expert's (gap 2 m).
     ``tim_own_tokens``: the training memory is placed by the learner's own reasoning tokens and confidences,
     recorded as it collected, as at run time, instead of by the labels with confidence 1.
+    ``collect_chunks``: a collection plays its worlds in this many equal chunks, one after another (the
+    same episodes; less device memory while collecting, for a buffer that leaves little beside it).
     """
 
     rounds: int = 4
@@ -264,6 +266,7 @@ class DaggerConfig:
     noise: float = 0.1
     teacher_gap: tuple[float, float] = (2.0, 2.0)
     tim_own_tokens: bool = False
+    collect_chunks: int = 1
 
     def __post_init__(self):
         g = self.teacher_gap
@@ -271,7 +274,10 @@ class DaggerConfig:
         ok = isinstance(g, tuple) and len(g) == 2 and all(number(x) for x in g)
         if not (ok and all(math.isfinite(x) for x in g) and 0.5 <= g[0] <= g[1]):
             raise ValueError(f"dagger.teacher_gap: expected (lo, hi) metres with 0.5 <= lo <= hi, got {g!r}")
-        _check_ints(self, "dagger", ("rounds", "worlds", "buffer_rounds"), 1)
+        _check_ints(self, "dagger", ("rounds", "worlds", "buffer_rounds", "collect_chunks"), 1)
+        if self.worlds % self.collect_chunks:
+            w, c = self.worlds, self.collect_chunks
+            raise ValueError(f"dagger.collect_chunks: expected a divisor of dagger.worlds ({w}), got {c}")
         for name in ("beta_decay", "beta_min"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"dagger.{name}: expected a value in [0, 1], got {getattr(self, name)!r}")

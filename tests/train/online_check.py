@@ -64,6 +64,27 @@ def test_collected_round_is_reproduced_from_its_commands(collected):
         )
 
 
+def test_a_collection_in_chunks_plays_the_same_episodes(collected):
+    """``dagger.collect_chunks=2`` plays the two worlds one after the other: the round comes back as the
+    whole round at once does. Frames, labels and outcomes byte for byte; floats to rounding, since XLA may
+    sum a batch of one world in another order than a batch of two (seen: the expert's waypoints, 2e-7 m)."""
+    params, (rows, actions, episodes) = collected
+    chunked = get_config("tiny", [*OVERRIDES, "dagger.collect_chunks=2"])
+    got, got_actions, got_episodes = dagger.collect(chunked, params, 1)
+    want = {f.name: getattr(rows, f.name) for f in dataclasses.fields(buffer.Buffer)}
+    have = {f.name: getattr(got, f.name) for f in dataclasses.fields(buffer.Buffer)}
+    want.update(actions=actions, **{f"episodes.{k}": v for k, v in episodes.items()})
+    have.update(actions=got_actions, **{f"episodes.{k}": v for k, v in got_episodes.items()})
+    for name, a in want.items():
+        a, b = np.asarray(a), np.asarray(have[name])
+        if np.issubdtype(a.dtype, np.floating):
+            np.testing.assert_allclose(b, a, rtol=0, atol=1e-5, err_msg=name)
+        else:
+            np.testing.assert_array_equal(b, a, err_msg=name)
+    with pytest.raises(ValueError, match=r"dagger\.collect_chunks: expected a divisor of dagger\.worlds"):
+        get_config("tiny", [*OVERRIDES, "dagger.collect_chunks=3"])
+
+
 def test_collected_reasoning_is_the_learners_own(collected):
     """The recorded token and confidence of frame t are the ones the learner alone computes from the
     states of the episode (replayed here from its commands), step by step."""

@@ -95,4 +95,4 @@ def test_fit_online_resume_and_cli_in_a_fresh_process():
         env=dict(os.environ, JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="1e9"),
     )  # fmt: skip
     assert r.returncode == 0, r.stdout[-6000:] + r.stderr[-3000:]
-    assert "7 passed" in r.stdout
+    assert "8 passed" in r.stdout

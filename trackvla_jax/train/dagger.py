@@ -78,6 +78,16 @@ def _learner(params, cfg: RunConfig, actions, replay) -> policies.Policy:
     return policies.Policy("learner or replay", init, act)
 
 
+def _in_chunks(play, chunks: int, xs):
+    """``play(*xs)`` over leading axes [W] as ``chunks`` calls on [W / chunks] in sequence (`jax.lax.map`),
+    the outputs joined back to [W]; one call, as the plain ``play(*xs)``, where ``chunks`` is 1."""
+    if chunks == 1:
+        return play(*xs)
+    split = lambda x: x.reshape(chunks, x.shape[0] // chunks, *x.shape[1:])
+    out = jax.lax.map(lambda x: play(*x), jax.tree.map(split, xs))
+    return jax.tree.map(lambda x: x.reshape(-1, *x.shape[2:]), out)
+
+
 @functools.lru_cache(maxsize=8)
 def _collector(cfg: RunConfig):
     """jit((params, reset keys, act keys, beta, noise, actions, replay) -> (Buffer rows, executed commands,
@@ -120,8 +130,8 @@ def _collector(cfg: RunConfig):
 
     def run(params, reset_keys, act_keys, beta, noise, actions, replay):
         states = jax.vmap(env.reset)(reset_keys)
-        fn = lambda s, k, a: one(params, s, k, beta, noise, a, replay)
-        recs, episodes = jax.vmap(fn)(states, act_keys, actions)
+        play = jax.vmap(lambda s, k, a: one(params, s, k, beta, noise, a, replay))
+        recs, episodes = _in_chunks(play, cfg.dagger.collect_chunks, (states, act_keys, actions))
         app = states.sim.humans.appearance
         rows = Buffer(
             obs=recs["obs"], label=recs["label"], camera=recs["camera"], waypoints=recs["waypoints"],
