@@ -56,7 +56,7 @@ def test_view_dropout_keeps_the_front_camera(fake):
     a, live = ds.arrays, b["frame_mask"]
     ep, tc = b["episode"][:, None], np.maximum(b["t"][:, None] + np.arange(-2, 1), 0)
     recorded = a["label"][ep, tc]  # the rule over all three views
-    want = np.where(a["human_pixels"][ep, tc, 0, 0] >= ds.visible_pixels, recorded, ds.invalid_id)
+    want = np.where(a["human_pixels"][ep, tc, 0, 0] >= ds.label_pixels, recorded, ds.invalid_id)
     np.testing.assert_array_equal(b["label"][live], want[live])
     assert (b["label"][live] != recorded[live]).any()  # some frames showed the target in dropped views only
     m = data.sample_view_mask(np.random.default_rng(4), 4000, 4, 0.25)

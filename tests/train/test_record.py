@@ -28,6 +28,7 @@ def test_layout_and_manifest(generated):
     assert on_disk["complete"] and on_disk["num_episodes"] == EPISODES
     assert [s["episodes"] for s in on_disk["shards"]] == [2, 2]
     assert on_disk["env"]["split"] == "STT" and on_disk["env"]["steps"] == STEPS
+    assert on_disk["env"]["label_pixels"] == CFG.label_pixel_frac * CFG.image_size**2
     q = on_disk["quality"]["STT"]
     assert q["episodes"] == EPISODES
     assert q["tracking_rate"] == pytest.approx(float(np.mean(a["tracking_rate"])), abs=1e-6)

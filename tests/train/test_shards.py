@@ -1,5 +1,6 @@
 """The shard store: a rerun rewrites only missing or damaged shards; loading refuses damaged ones."""
 
+import json
 import shutil
 
 import numpy as np
@@ -57,6 +58,10 @@ def test_missing_and_corrupt_directories_raise(generated, tmp_path):
         data.Dataset(bad)
     shard.unlink()
     with pytest.raises(FileNotFoundError, match="missing"):
+        data.Dataset(bad)
+    old = json.loads((bad / shards.MANIFEST).read_text()) | {"version": shards.FORMAT_VERSION - 1}
+    (bad / shards.MANIFEST).write_text(json.dumps(old))  # a store an earlier format wrote
+    with pytest.raises(ValueError, match=f"format version {shards.FORMAT_VERSION - 1}, this code reads"):
         data.Dataset(bad)
     (bad / shards.MANIFEST).write_text("{not json")
     with pytest.raises(ValueError, match="manifest"):

@@ -71,7 +71,7 @@ class Dataset:
         self.num_views = env["num_views"]
         self.image_size = env["image_size"]
         self.invalid_id = env["invalid_id"]
-        self.visible_pixels = env["label_pixel_frac"] * self.image_size * self.image_size
+        self.label_pixels = env["label_pixels"]  # `EnvConfig.label_pixels` of the generating config
         ep, t = np.nonzero(self.arrays["alive"])
         if ep.size == 0:
             raise ValueError(f"out_dir: {Path(out_dir)} holds no alive frame to sample")
@@ -96,7 +96,7 @@ class Dataset:
     def visible(self, ep, t):
         """visible bool [F, Hm], col float32 [F, Hm] of the front view of frames (ep, t)."""
         a = self.arrays
-        vis = visible_humans(a["human_pixels"][ep, t, 0], a["active"][ep], self.visible_pixels)
+        vis = visible_humans(a["human_pixels"][ep, t, 0], a["active"][ep], self.label_pixels)
         return np.asarray(vis), a["human_col"][ep, t, 0]
 
     # -- samplers -----------------------------------------------------------------------------------
@@ -129,7 +129,7 @@ class Dataset:
         frames = a["obs"][ep[:, None], tc] * keep[..., None, None, None]
         pixels = a["human_pixels"][ep[:, None], tc, :, 0]  # slot 0 is the target
         label = label_of_kept_views(
-            a["label"][ep[:, None], tc], pixels, view_mask, self.visible_pixels, self.invalid_id
+            a["label"][ep[:, None], tc], pixels, view_mask, self.label_pixels, self.invalid_id
         )
         label = np.where(frame_mask, label, self.invalid_id).astype(np.int32)
         out = {

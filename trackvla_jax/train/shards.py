@@ -47,7 +47,7 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the summary records label_pixels (the label rule's threshold)
 MANIFEST = "manifest.json"
 NUM_WAYPOINTS = 8
 
@@ -86,7 +86,7 @@ class Manifest:
     """The contents of ``manifest.json``.
 
     ``env``: summary of the generating `EnvConfig` (split, num_views, image_size, max_humans, steps,
-    frames T, label_pixel_frac, invalid label id, ...); ``env_config``: the whole config as JSON;
+    frames T, label_pixel_frac and label_pixels, invalid label id, ...); ``env_config``: the whole config;
     ``key``: the generation key's uint32 data; ``shards``: one entry per complete shard (index, file,
     first_episode, episodes, bytes, sha256, and sums for the quality statistics); ``fields``: the array
     names of a shard; ``timing``: cumulative generation wall time and world-steps.
@@ -164,9 +164,15 @@ class Manifest:
         try:
             d = json.loads(path.read_text())
             names = {f.name for f in dataclasses.fields(cls)}
-            return cls(**{k: v for k, v in d.items() if k in names})
+            manifest = cls(**{k: v for k, v in d.items() if k in names})
         except (ValueError, TypeError) as e:
             raise ValueError(f"out_dir: {path} is not a readable manifest ({e})") from e
+        if manifest.version != FORMAT_VERSION:
+            raise ValueError(
+                f"out_dir: {path} is of format version {manifest.version}, this code reads version "
+                f"{FORMAT_VERSION}; {_REWRITE_HINT}"
+            )
+        return manifest
 
 
 def new_manifest(env_cfg: EnvConfig, num_episodes, shard_episodes, steps, key_data) -> Manifest:
@@ -181,6 +187,7 @@ def new_manifest(env_cfg: EnvConfig, num_episodes, shard_episodes, steps, key_da
         "camera_height": env_cfg.camera_height,
         "camera_jitter": repr(getattr(env_cfg, "camera_jitter", None)),
         "label_pixel_frac": env_cfg.label_pixel_frac,
+        "label_pixels": env_cfg.label_pixels,
         "invalid_id": env_cfg.polar.invalid_id,
         "steps": steps,
         "frames": steps + 1,
