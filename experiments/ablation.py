@@ -51,8 +51,9 @@ ROWS = {
     # ours, not the paper's: full, its training memory placed by its own recorded reasoning (design.md)
     "full_own": ("dagger.tim_own_tokens=true",),
     "tim16_own": ("model.tim_tokens=16", "dagger.tim_own_tokens=true"),
-    # full_own with four cameras: the paper's 4-view claim (DT SR above one view's), paired on this bank
-    "full_own_4v": ("dagger.tim_own_tokens=true", "model.num_views=4"),
+    # full_own with four cameras: the paper's 4-view claim (DT SR above one view's), paired on this bank;
+    # its rounds collected in two halves (the same episodes), so a round fits one H100 80GB beside the ring
+    "full_own_4v": ("dagger.tim_own_tokens=true", "model.num_views=4", "dagger.collect_chunks=2"),
 }
 # the rows the report also pairs with full_own: those of the same training memory, or of none
 OWN_PAIRS = ("no_tim", "no_cot_no_tim", "tim16_own", "full_own_4v")

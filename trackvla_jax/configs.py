@@ -248,8 +248,8 @@ class DaggerConfig:
     Round r collects ``worlds`` episodes (``data.steps`` steps each, ``data.split``) with the mixture policy:
     the expert's command (plus Gaussian noise of std ``noise`` x the robot's limits) with probability
     beta_r = max(``beta_decay`` ** r, ``beta_min``), else the learner's; every visited state is labelled with
-    the expert's waypoints from it. The newest ``buffer_rounds`` rounds stay on the device; the
-    ``train.steps`` updates are spread evenly over the ``rounds``. ``teacher_gap`` (lo, hi): the expert
+    the expert's waypoints from it. The newest ``buffer_rounds`` rounds stay on the device (`ring_rounds`);
+    the ``train.steps`` updates are spread evenly over the ``rounds``. ``teacher_gap`` (lo, hi): the expert
     that drives keeps a route gap drawn per episode from U(lo, hi) metres, so the data sees the target at
     other distances than the nominal one; the relabel is always the nominal expert's (gap 2 m).
     ``tim_own_tokens``: the training memory is placed by the learner's own reasoning tokens and confidences,
@@ -285,6 +285,12 @@ class DaggerConfig:
             raise ValueError(f"dagger.noise: expected >= 0, got {self.noise!r}")
         if not isinstance(self.tim_own_tokens, bool):
             raise ValueError(f"dagger.tim_own_tokens: expected True or False, got {self.tim_own_tokens!r}")
+
+    @property
+    def ring_rounds(self) -> int:
+        """Rounds the device buffer holds: ``buffer_rounds``, or every round of a run of fewer (a slot no
+        round would fill is never allocated)."""
+        return min(self.buffer_rounds, self.rounds)
 
     def beta(self, round_index: int) -> float:
         """Probability that the expert drives in round ``round_index`` (0-based)."""

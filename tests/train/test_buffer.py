@@ -134,3 +134,22 @@ def test_sample_qa_batch_asks_about_the_facts_of_the_frames_it_draws():
                 assert answer[0] == ("yes" if words[-5] == COLOR_NAMES[value] else "no")
         else:
             assert seen.size == 2 and answer[0] in ("left", "right")
+
+
+def test_the_ring_holds_the_rounds_a_run_fills():
+    """``buffer_rounds`` slots, or one per round where the run has fewer; round r fills slot r % slots,
+    replacing the oldest round there and nothing else."""
+    from trackvla_jax.configs import get_config
+
+    base = ["dagger.worlds=2", "data.steps=3"]
+    for rounds, kept, slots in ((3, 8, 3), (8, 3, 3), (4, 4, 4)):
+        cfg = get_config("tiny", [*base, f"dagger.rounds={rounds}", f"dagger.buffer_rounds={kept}"])
+        assert cfg.dagger.ring_rounds == slots
+        shapes = jax.eval_shape(lambda cfg=cfg: buffer.init_buffer(cfg))
+        assert shapes.obs.shape[0] == shapes.length.shape[0] == slots * 2
+    cfg = get_config("tiny", [*base, "dagger.rounds=5", "dagger.buffer_rounds=2"])
+    ring = buffer.init_buffer(cfg)
+    for r in range(5):  # round r's two episodes of length r + 1
+        rows = jax.tree.map(lambda x: x[:2], ring).replace(length=jnp.full((2,), r + 1, jnp.int32))
+        ring = buffer.insert(cfg, ring, rows, r)
+    np.testing.assert_array_equal(np.asarray(ring.length), [5, 5, 4, 4])  # rounds 4 and 3, in slots 0 and 1

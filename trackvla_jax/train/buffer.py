@@ -1,8 +1,9 @@
 """The device-resident ring buffer of online training (`train.dagger`): the newest rounds' episodes, and
 the tracking and question-answer batches drawn from it inside the jitted step.
 
-A round's ``dagger.worlds`` episodes fill one slot of ``dagger.buffer_rounds``; round r goes to slot
-``r % buffer_rounds``, replacing the oldest. Nothing of a batch is built on or copied from the host.
+A round's ``dagger.worlds`` episodes fill one slot of ``dagger.ring_rounds`` (``buffer_rounds``, or every
+round of a shorter run); round r goes to slot ``r % ring_rounds``, replacing the oldest. Nothing of a
+batch is built on or copied from the host.
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ __all__ = ["Buffer", "init_buffer", "insert", "sample_batch", "sample_qa_batch"]
 
 @struct.dataclass
 class Buffer:
-    """Recorded episodes on the device (E = ``buffer_rounds * worlds`` rows, T = ``data.steps`` frames).
+    """Recorded episodes on the device (E = ``ring_rounds * worlds`` rows, T = ``data.steps`` frames).
 
     Frame t of a row is the state the command t was chosen in. obs uint8 [E, T, N, H, W, 3]; label int32
     [E, T] (Polar-CoT token); camera float32 [E, T, 4] (the rig); waypoints float32 [E, T, M, 3] (the
@@ -54,7 +55,7 @@ class Buffer:
 def init_buffer(cfg: RunConfig) -> Buffer:
     """An empty buffer for ``cfg`` (zeros; every row's length 0)."""
     m, d = cfg.model, cfg.data
-    e, t, s = cfg.dagger.buffer_rounds * cfg.dagger.worlds, d.steps, m.image_size
+    e, t, s = cfg.dagger.ring_rounds * cfg.dagger.worlds, d.steps, m.image_size
     h = agent.env_config(cfg).max_humans
     return Buffer(
         obs=jnp.zeros((e, t, m.num_views, s, s, 3), jnp.uint8),
@@ -83,7 +84,7 @@ def _insert(buffer: Buffer, rows: Buffer, worlds: int, slot):
 
 def insert(cfg: RunConfig, buffer: Buffer, rows: Buffer, round_index: int) -> Buffer:
     """``buffer`` with round ``round_index``'s rows in its ring slot (the buffer is donated)."""
-    slot = jnp.int32(round_index % cfg.dagger.buffer_rounds)
+    slot = jnp.int32(round_index % cfg.dagger.ring_rounds)
     return _insert(buffer, rows, cfg.dagger.worlds, slot)
 
 

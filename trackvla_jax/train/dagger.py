@@ -7,7 +7,7 @@ Round r (`configs.DaggerConfig`):
      the current parameters) and the privileged expert: one jitted `sim.rollout.rollout`, vmapped over
      worlds. Each step keeps the observation, the Polar-CoT label, the camera rig, the executed command
      and the expert's waypoints from that very state (`sim.rollout.plan_waypoints`, the DAgger relabel);
-  2. put the episodes into the device-resident ring buffer of the newest ``buffer_rounds`` rounds
+  2. put the episodes into the device-resident ring buffer of the newest ``dagger.ring_rounds`` rounds
      (`train.buffer`);
   3. run this round's share of ``train.steps`` updates; each draws its batch inside the jitted step
      (`train.buffer.sample_batch`), so no batch is built on or copied from the host.
@@ -295,7 +295,7 @@ def fit_online(
     per_round = math.ceil(t.steps / d.rounds)
     end = d.rounds if stop_at_round is None else min(stop_at_round, d.rounds)
     buffer = init_buffer(cfg)
-    for r in range(max(0, start - d.buffer_rounds), start):  # the buffer as it was after round start - 1
+    for r in range(max(0, start - d.ring_rounds), start):  # the buffer as it was after round start - 1
         rows, _, _ = _round_rows(cfg, state.params, round_dir, r)
         buffer = insert(cfg, buffer, rows, r)
     watch = FiniteWatch()
