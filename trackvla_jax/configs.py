@@ -185,6 +185,7 @@ class TrainConfig:
     reason_sigma_angle: float = 0.0  # soft Polar-CoT target widths, bins (0: the paper's one-hot CE)
     reason_sigma_dist: float = 0.0
     own_token_prob: float = 0.0  # online: share of samples acting on their own token (model.forward)
+    side_view_weight: float = 1.0  # online: how much likelier a frame only a side camera sees the target in
     beta_text: float = 0.5
     view_dropout: float = 0.5
     seed: int = 0
@@ -209,6 +210,7 @@ class TrainConfig:
             "beta_text": (0.0, math.inf, True, False),
             "view_dropout": (0.0, 1.0, True, True),
             "own_token_prob": (0.0, 1.0, True, True),
+            "side_view_weight": (0.0, math.inf, False, False),
         }
         if not isinstance(self.init_from, str):
             raise ValueError(f"train.init_from: expected a path (str, '' for none), got {self.init_from!r}")

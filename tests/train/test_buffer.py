@@ -3,7 +3,9 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
+from trackvla_jax.configs import TrainConfig, get_config
 from trackvla_jax.sim import humans as hu
 from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, VOCAB
 from trackvla_jax.train import buffer, qa
@@ -139,8 +141,6 @@ def test_sample_qa_batch_asks_about_the_facts_of_the_frames_it_draws():
 def test_the_ring_holds_the_rounds_a_run_fills():
     """``buffer_rounds`` slots, or one per round where the run has fewer; round r fills slot r % slots,
     replacing the oldest round there and nothing else."""
-    from trackvla_jax.configs import get_config
-
     base = ["dagger.worlds=2", "data.steps=3"]
     for rounds, kept, slots in ((3, 8, 3), (8, 3, 3), (4, 4, 4)):
         cfg = get_config("tiny", [*base, f"dagger.rounds={rounds}", f"dagger.buffer_rounds={kept}"])
@@ -153,3 +153,37 @@ def test_the_ring_holds_the_rounds_a_run_fills():
         rows = jax.tree.map(lambda x: x[:2], ring).replace(length=jnp.full((2,), r + 1, jnp.int32))
         ring = buffer.insert(cfg, ring, rows, r)
     np.testing.assert_array_equal(np.asarray(ring.length), [5, 5, 4, 4])  # rounds 4 and 3, in slots 0 and 1
+
+
+def test_side_view_weight_draws_frames_only_a_side_camera_sees_more_often():
+    pixels = np.full((3, 6, 2), 100, np.int32)
+    for e, t in ((0, 1), (2, 2), (0, 5)):  # the front view misses the target, the side view has it
+        pixels[e, t] = (2, 100)
+    buf = _buffer([5, 0, 3], pixels=jnp.asarray(pixels))
+    side = np.asarray(buffer.side_view_frames(buf, invalid_id=999, min_pixels=5))
+    np.testing.assert_array_equal(np.argwhere(side), [[0, 1], [2, 2]])  # (0, 5) is past the episode's end
+    assert not buffer.side_view_frames(buf.replace(label=jnp.full((3, 6), 999)), 999, 5).any()
+    for weight, share in ((1.0, 2 / 8), (4.0, 8 / 14), (0.25, 0.5 / 6.5)):
+        b = buffer.sample_batch(
+            buf, jax.random.PRNGKey(3), 4000, history=1, view_dropout=0.0, invalid_id=999, min_pixels=5,
+            side_weight=weight,
+        )  # fmt: skip
+        ep = np.asarray(b["instruction"][:, 0])
+        t = np.asarray(b["frames"][:, -1, 0, 0, 0, 0]) - 16 * ep
+        assert np.all(t < np.asarray(buf.length)[ep])  # alive frames only, the empty row never
+        drawn = np.unique(ep * 6 + t)
+        assert len(drawn) == 8  # every alive frame is drawn at some point
+        assert abs(side[ep, t].mean() - share) < 0.035, (weight, side[ep, t].mean())
+    with pytest.raises(ValueError, match=r"train\.side_view_weight"):
+        TrainConfig(side_view_weight=0.0)
+    # the option as online training reads it: online_batch draws what sample_batch draws with that weight
+    from trackvla_jax import agent
+    from trackvla_jax.train import dagger
+
+    cfg = get_config("tiny", ["train.side_view_weight=4.0", "train.view_dropout=0.0", "train.batch_size=64"])
+    got = dagger.online_batch(cfg, buf, jax.random.PRNGKey(5))["track"]
+    want = buffer.sample_batch(
+        buf, jax.random.PRNGKey(5), 64, cfg.model.history, 0.0, cfg.model.polar.invalid_id,
+        agent.env_config(cfg).label_pixels, side_weight=4.0,
+    )  # fmt: skip
+    jax.tree.map(np.testing.assert_array_equal, got, want)

@@ -75,6 +75,9 @@ def test_round_files_keep_the_learners_reasoning(tmp_path):
     no_tim = get_config("tiny", [*OVERRIDES, "dagger.tim_own_tokens=true", "model.use_tim=false"])
     with pytest.raises(ValueError, match=r"model\.use_tim"):
         dagger.fit_online(no_tim, tmp_path / "run", progress=False)
+    one_view = get_config("tiny", [*OVERRIDES, "train.side_view_weight=3.0", "model.num_views=1"])
+    with pytest.raises(ValueError, match=r"train\.side_view_weight: .* model\.num_views=1"):
+        dagger.fit_online(one_view, tmp_path / "run1v", progress=False)
     from trackvla_jax.train.loop import fit
 
     with pytest.raises(ValueError, match="a recorded dataset has only the labels"):

@@ -110,6 +110,9 @@ def test_dataset_shape_mismatch_is_refused(tmp_path):
     online_only = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, own_token_prob=0.5))
     with pytest.raises(ValueError, match=r"train\.own_token_prob: only online"):
         fit(online_only, small, tmp_path / "run2", progress=False)
+    weighted = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, side_view_weight=2.0))
+    with pytest.raises(ValueError, match=r"train\.side_view_weight: only online"):
+        fit(weighted, small, tmp_path / "run3", progress=False)
 
 
 class _PoisonedAfter:

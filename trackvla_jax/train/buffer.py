@@ -18,7 +18,7 @@ from trackvla_jax import agent, polar_cot
 from trackvla_jax.configs import RunConfig
 from trackvla_jax.train import qa as qa_lib
 
-__all__ = ["Buffer", "init_buffer", "insert", "sample_batch", "sample_qa_batch"]
+__all__ = ["Buffer", "init_buffer", "insert", "sample_batch", "sample_qa_batch", "side_view_frames"]
 
 
 @struct.dataclass
@@ -88,33 +88,56 @@ def insert(cfg: RunConfig, buffer: Buffer, rows: Buffer, round_index: int) -> Bu
     return _insert(buffer, rows, cfg.dagger.worlds, slot)
 
 
-def _draw(buffer: Buffer, key, batch: int, view_dropout: float):
-    """(episode [B], frame [B], view mask [B, N]) of a batch: episodes in proportion to their alive frames,
-    the frame uniformly among them (so every alive frame is equally likely), view 0 always kept."""
+def _draw(buffer: Buffer, key, batch: int, view_dropout: float, weights=None):
+    """(episode [B], frame [B], view mask [B, N]) of a batch, view 0 always kept. Without ``weights``:
+    episodes in proportion to their alive frames, the frame uniformly among them (so every alive frame is
+    equally likely); with ``weights`` float [E, T] (0 where not alive): each frame in proportion to its
+    weight (inverse CDF over the E x T frames)."""
     k_ep, k_t, k_view = jax.random.split(key, 3)
+    view_mask = jax.random.uniform(k_view, (batch, buffer.obs.shape[2])) >= view_dropout
+    view_mask = view_mask.at[:, 0].set(True)
+    if weights is not None:
+        cdf = jnp.cumsum(weights.reshape(-1).astype(jnp.float32))
+        # below the total, so the first frame whose cdf exceeds it has a weight > 0
+        u = jnp.minimum(jax.random.uniform(k_ep, (batch,)) * cdf[-1], jnp.nextafter(cdf[-1], 0.0))
+        flat = jnp.searchsorted(cdf, u, side="right").astype(jnp.int32)
+        return flat // weights.shape[1], flat % weights.shape[1], view_mask
     length = buffer.length.astype(jnp.float32)
     ep = jax.random.categorical(k_ep, jnp.log(length), shape=(batch,))
     t = jnp.floor(jax.random.uniform(k_t, (batch,)) * length[ep]).astype(jnp.int32)
     t = jnp.clip(t, 0, buffer.length[ep] - 1)
-    view_mask = jax.random.uniform(k_view, (batch, buffer.obs.shape[2])) >= view_dropout
-    return ep, t, view_mask.at[:, 0].set(True)
+    return ep, t, view_mask
+
+
+def side_view_frames(buffer: Buffer, invalid_id: int, min_pixels: float) -> jax.Array:
+    """bool [E, T]: alive frames whose label names the target although the front view (view 0) shows it in
+    fewer than ``min_pixels`` pixels: only a side or rear camera sees it (the label rule of
+    `polar_cot.label_of_kept_views` over all views)."""
+    front = buffer.target_pixels[..., 0] < min_pixels
+    return buffer.alive & (buffer.label != invalid_id) & front
 
 
 def sample_batch(
     buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int, min_pixels: float,
-    own: bool = False,
+    own: bool = False, side_weight: float = 1.0,
 ) -> dict:  # fmt: skip
     """A tracking batch drawn on the device (the layout of `train.data.Dataset.tracking_batch`).
 
     Episodes are drawn in proportion to their alive frames and the frame uniformly among them (so every
-    alive frame is equally likely); frames before the episode start are masked and zero, dropped views
-    (view 0 always kept) zero, and the labels those of the kept views (`polar_cot.label_of_kept_views`, the
-    target counted seen in ``min_pixels``). Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask,
-    view_mask, label, instruction, waypoints [B, M, 3] and camera [B, 4]; with ``own`` also tim_token int32
-    and tim_confidence float32 [B, k + 1], the learner's recorded reasoning (``<invalid>`` and 0 before the
+    alive frame is equally likely); with ``side_weight`` != 1 a frame that only a side or rear camera sees
+    the target in (`side_view_frames`) is drawn ``side_weight`` times as often as another alive frame.
+    Frames before the episode start are masked and zero, dropped views (view 0 always kept) zero, and the
+    labels those of the kept views (`polar_cot.label_of_kept_views`, the target counted seen in
+    ``min_pixels``). Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask, view_mask, label,
+    instruction, waypoints [B, M, 3] and camera [B, 4]; with ``own`` also tim_token int32 and
+    tim_confidence float32 [B, k + 1], the learner's recorded reasoning (``<invalid>`` and 0 before the
     episode).
     """
-    ep, t, view_mask = _draw(buffer, key, batch, view_dropout)
+    weights = None
+    if side_weight != 1.0:
+        side = side_view_frames(buffer, invalid_id, min_pixels)
+        weights = jnp.where(side, side_weight, 1.0) * buffer.alive
+    ep, t, view_mask = _draw(buffer, key, batch, view_dropout, weights)
     tt = t[:, None] + jnp.arange(-history, 1)[None]
     frame_mask = tt >= 0
     tc = jnp.maximum(tt, 0)

@@ -186,8 +186,9 @@ def online_batch(cfg: RunConfig, buffer: Buffer, key) -> dict:
     m, t, own = cfg.model, cfg.train, cfg.dagger.tim_own_tokens
     min_px = agent.env_config(cfg).label_pixels
     track = sample_batch(
-        buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, min_px, own
-    )
+        buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, min_px, own,
+        t.side_view_weight,
+    )  # fmt: skip
     if t.own_token_prob > 0:
         k_own = jax.random.fold_in(key, 1)
         track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))
@@ -283,6 +284,11 @@ def fit_online(
         raise ValueError(
             "dagger.tim_own_tokens: places the memory with the learner's Polar-CoT tokens; the model needs "
             f"model.use_tim and model.use_cot, got {cfg.model.use_tim} and {cfg.model.use_cot}"
+        )
+    if cfg.train.side_view_weight != 1.0 and cfg.model.num_views == 1:
+        raise ValueError(
+            "train.side_view_weight: weights the frames only a side or rear camera sees the target in; a "
+            f"model of model.num_views=1 has no such camera (got {cfg.train.side_view_weight})"
         )
     workdir = Path(workdir)
     round_dir = workdir / "rounds"

@@ -129,6 +129,11 @@ def fit(
             "train.own_token_prob: only online training (train.dagger.fit_online) draws the samples that act "
             f"on their own token; got {cfg.train.own_token_prob} for a recorded dataset"
         )
+    if cfg.train.side_view_weight != 1.0:
+        raise ValueError(
+            "train.side_view_weight: only online training (train.dagger.fit_online) weights its draws; got "
+            f"{cfg.train.side_view_weight} for a recorded dataset (1.0 draws every frame alike)"
+        )
     if cfg.dagger.tim_own_tokens:
         raise ValueError(
             "dagger.tim_own_tokens: only online training (train.dagger.fit_online) records the learner's own "
