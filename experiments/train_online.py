@@ -103,9 +103,7 @@ def steptime(cfg, variants: list[list[str]], out_dir: Path, repeats: int = 3, st
 
     rows = []
     for sets in variants:
-        c = cfg
-        for item in sets:
-            c = override(c, item)
+        c = functools.reduce(override, sets, cfg)
         state = init_train_state(c)
         batch = jax.device_put(random_batch(c, np.random.default_rng(0), c.train.batch_size, qa=0))
         fn = jax.jit(step_fn(c), donate_argnums=0)
@@ -140,9 +138,7 @@ def collect_memory(cfg, base: list[str], variants: list[list[str]], out_dir: Pat
 
     rows = []
     for sets in variants:
-        c = cfg
-        for item in sets:
-            c = override(c, item)
+        c = functools.reduce(override, sets, cfg)
         w, t = c.dagger.worlds, c.data.steps
         reset_keys, act_keys = dagger.round_keys(c, 0)
         scalar = jax.ShapeDtypeStruct((), np.float32)
