@@ -54,9 +54,16 @@ ROWS = {
     # full_own with four cameras: the paper's 4-view claim (DT SR above one view's), paired on this bank;
     # its rounds collected in two halves (the same episodes), so a round fits one H100 80GB beside the ring
     "full_own_4v": ("dagger.tim_own_tokens=true", "model.num_views=4", "dagger.collect_chunks=2"),
+    # full_own_4v drawing the frames only a side or rear camera sees the target in 3x as often
+    "full_own_4v_side": (
+        "dagger.tim_own_tokens=true",
+        "model.num_views=4",
+        "dagger.collect_chunks=2",
+        "train.side_view_weight=3",
+    ),
 }
 # the rows the report also pairs with full_own: those of the same training memory, or of none
-OWN_PAIRS = ("no_tim", "no_cot_no_tim", "tim16_own", "full_own_4v")
+OWN_PAIRS = ("no_tim", "no_cot_no_tim", "tim16_own", "full_own_4v", "full_own_4v_side")
 SPLITS = common.SPLITS
 RECORDS = ("success", "tracking_rate", "collision")
 
@@ -189,7 +196,7 @@ def ordering_lines(rows: dict) -> list[str]:
     """The report's plain statement of whether the DT rows show the paper's ordering (``ORDER``), each
     step a paired SR difference: above 0 (its interval excludes 0), unresolved, or reversed; the first
     step again with ``full_own`` (the memory trained as it runs) in place of full; and the paper's 4-view
-    claim, ``full_own_4v`` above ``full_own``."""
+    claim, ``full_own_4v`` (and ``full_own_4v_side``) above ``full_own``."""
 
     def step(a, b):
         d = paired_difference(rows[f"DT/{a}"]["success"], rows[f"DT/{b}"]["success"])
@@ -202,9 +209,9 @@ def ordering_lines(rows: dict) -> list[str]:
         out += ["", head, "", *(step(a, b) for a, b in itertools.pairwise(have))]
         if "DT/full_own" in rows and "DT/no_tim" in rows:
             out.append(step("full_own", "no_tim"))
-    if "DT/full_own" in rows and "DT/full_own_4v" in rows:
-        out += ["", "The paper's 4 views > 1 view on DT SR (its main table), the same episodes:", "",
-                step("full_own_4v", "full_own")]  # fmt: skip
+    views = [step(n, "full_own") for n in ("full_own_4v", "full_own_4v_side") if f"DT/{n}" in rows]
+    if "DT/full_own" in rows and views:
+        out += ["", "The paper's 4 views > 1 view on DT SR (its main table), the same episodes:", "", *views]
     return out
 
 
@@ -280,7 +287,7 @@ def report(args) -> str:
         if missing:
             lines += ["", f"Not trained and evaluated yet: {', '.join(missing)}."]
         # the paper's ablations of full; the 4-view row pairs with full_own (OWN_PAIRS)
-        lines += difference_table(rows, "full", [n for n in ROWS if n not in ("full", "full_own_4v")])
+        lines += difference_table(rows, "full", [n for n in ROWS if n != "full" and "4v" not in n])
         lines += difference_table(rows, "full_own", list(OWN_PAIRS))
         lines += [*ordering_lines(rows), ""]
     lines += card_lines([r for r in tables if not r.get("tag")])  # a tagged file is another training run
