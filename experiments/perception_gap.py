@@ -8,9 +8,11 @@ policy acting on the true token (`agent.sim_policy(reasoning=agent.true_token)`)
 true token with Gaussian errors of known size added to its angle and distance (drawn afresh each step and
 re-encoded), which maps the size of a token error to the success rate it costs; and the policy's own token
 only where the target is in view (true elsewhere), then only where it is unseen, which splits the gap
-between the two kinds of step; and the policy told another person's description (human 1's, a distractor:
-distinct from the target on STT, a look-alike on DT), which shows how much of its tracking rests on the
-description rather than on whom it starts behind; and, for a model with TIM, the policy with its TIM kept
+between the two kinds of step; and the policy's own token with its distance, its bearing or both (the
+sector) replaced by the label's where both name a sector, which splits the in-view error into its parts
+and leaves, in the last, only the choice between a sector and ``<invalid>``; and the policy told another
+person's description (human 1's, a distractor: distinct from the target on STT, a look-alike on DT), which
+shows how much of its tracking rests on the description rather than on whom it starts behind; and, for a model with TIM, the policy with its TIM kept
 empty (every confidence handed to the next TIM step set to 0, so the memory never adopts a candidate and
 stays masked) and with its TIM fed the true tokens (the label and confidence 1, or 0 for ``<invalid>``, the
 TIM input training gives it, `tim.teacher_forced`) while it acts on its own, which tells what the memory
@@ -76,6 +78,34 @@ def own_token_where(cfg, label_valid: bool):
         label = state.info["label"]
         own_here = (label != cfg.polar.invalid_id) == label_valid
         return lambda own: jnp.where(own_here, own, label)
+
+    return reasoning
+
+
+CORRECTED = {"distance": "its distance", "angle": "its bearing", "sector": "its sector"}
+
+
+def own_token_corrected(cfg, part: str):
+    """`agent.sim_policy`'s ``reasoning``: the model's own token with one part of it replaced by the
+    label's where both name a sector (``part``: "distance", "angle" or both, "sector"), its own token
+    everywhere else (privileged). What is left of the own token's error is the other part and, with
+    "sector", only its choice between a sector and ``<invalid>``."""
+    if part not in CORRECTED:
+        raise ValueError(f"part: expected one of {sorted(CORRECTED)}, got {part!r}")
+
+    def reasoning(state, key):
+        del key
+        label = state.info["label"]
+        t_angle, t_dist, t_valid = polar_cot.decode(cfg.polar, label)
+
+        def corrected(own):
+            o_angle, o_dist, o_valid = polar_cot.decode(cfg.polar, own)
+            angle = o_angle if part == "distance" else t_angle
+            dist = o_dist if part == "angle" else t_dist
+            both = o_valid & t_valid
+            return jnp.where(both, polar_cot.encode(cfg.polar, angle, dist, True), own)
+
+        return corrected
 
     return reasoning
 
@@ -251,6 +281,11 @@ def main(argv=None) -> int:
                          reasoning=own_token_where(cfg.model, True)),
         agent.sim_policy(params, cfg.model, "own token where the target is unseen, else true",
                          reasoning=own_token_where(cfg.model, False)),
+        *(
+            agent.sim_policy(params, cfg.model, f"own token, {what} true where both name a sector",
+                             reasoning=own_token_corrected(cfg.model, part))
+            for part, what in CORRECTED.items()
+        ),
         *(tim_fed(own, cfg.model.polar, how) for how in ("empty", "true") if cfg.model.use_tim),
     ]  # fmt: skip
     rows, errors = {}, None

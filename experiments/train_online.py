@@ -145,7 +145,7 @@ def collect_memory(cfg, base: list[str], variants: list[list[str]], out_dir: Pat
         args = (model_lib.abstract_params(c.model), reset_keys, act_keys, scalar, scalar,
                 jax.ShapeDtypeStruct((w, t, 3), np.float32), jax.ShapeDtypeStruct((), np.bool_))  # fmt: skip
         t0 = time.perf_counter()
-        mem = dagger._collector(c).lower(*args).compile().memory_analysis()
+        mem = dagger.collector(c).lower(*args).compile().memory_analysis()
         compile_s = time.perf_counter() - t0
         buf = jax.eval_shape(lambda c=c: buffer_lib.init_buffer(c))
         buffer_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(buf))

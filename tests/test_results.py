@@ -292,3 +292,33 @@ def test_token_errors_by_view_split_the_labelled_steps_by_the_front_camera(monke
     assert got["other views only"] == pytest.approx(
         {"steps": 3, "said_invalid": 1 / 3, "exact_sector": 1 / 3, "angle_over_24deg": 0.5}
     )
+
+
+def test_own_token_corrected_replaces_only_its_part_where_both_name_a_sector(monkeypatch):
+    """perception_gap's split of the in-view error: "distance" keeps the own bearing and takes the label's
+    distance, "angle" the reverse, "sector" the label's whole sector; wherever the own token or the label
+    is <invalid>, the own token stands."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import jax.numpy as jnp
+    import perception_gap as pg
+
+    from trackvla_jax import polar_cot
+    from trackvla_jax.configs import get_config
+
+    cfg = get_config("tiny").model
+    polar, inv = cfg.polar, cfg.polar.invalid_id
+    with pytest.raises(ValueError, match="part: expected one of"):
+        pg.own_token_corrected(cfg, "both")
+    label = polar_cot.encode(polar, 0.5, 1.6)
+    own = polar_cot.encode(polar, -1.0, 3.9)
+    la, ld, _ = polar_cot.decode(polar, label)
+    oa, od, _ = polar_cot.decode(polar, own)
+    state = types.SimpleNamespace(info={"label": label})
+    want = {"distance": polar_cot.encode(polar, oa, ld), "angle": polar_cot.encode(polar, la, od),
+            "sector": label}  # fmt: skip
+    for part, token in want.items():
+        fix = pg.own_token_corrected(cfg, part)
+        assert int(fix(state, None)(own)) == int(token) not in (int(own), inv)
+        assert int(fix(state, None)(jnp.int32(inv))) == inv  # said <invalid>: kept
+        unseen = types.SimpleNamespace(info={"label": jnp.int32(inv)})
+        assert int(fix(unseen, None)(own)) == int(own)  # the label is <invalid>: the own token kept

@@ -43,7 +43,7 @@ from trackvla_jax.train import qa
 from trackvla_jax.train.buffer import Buffer, init_buffer, insert, sample_batch, sample_qa_batch
 from trackvla_jax.train.record import human_pixels
 
-__all__ = ["collect", "fit_online", "online_batch", "online_step", "round_keys"]
+__all__ = ["collect", "collector", "fit_online", "online_batch", "online_step", "round_keys"]
 
 log = logging.getLogger(__name__)
 ROUND_FILE = "round-{:05d}.npz"
@@ -89,9 +89,10 @@ def _in_chunks(play, chunks: int, xs):
 
 
 @functools.lru_cache(maxsize=8)
-def _collector(cfg: RunConfig):
+def collector(cfg: RunConfig):
     """jit((params, reset keys, act keys, beta, noise, actions, replay) -> (Buffer rows, executed commands,
-    episode records)): one program for collecting (``replay`` False) and re-simulating a round."""
+    episode records)): one program for collecting (``replay`` False) and re-simulating a round; `collect`
+    calls it (its ``.lower(...).compile().memory_analysis()`` is a round's device memory)."""
     env_cfg = agent.env_config(cfg)
     env = make_env(env_cfg)
     expert = policies.expert(env_cfg.robot)
@@ -170,7 +171,7 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None, reasoning=No
         params = jax.tree.map(lambda a: jnp.zeros(a.shape, a.dtype), model_lib.abstract_params(cfg.model))
     # committed to one device, as a run's are: collecting and replaying share one compiled program
     params = jax.device_put(params, jax.local_devices()[0])
-    rows, actions, episodes = _collector(cfg)(
+    rows, actions, episodes = collector(cfg)(
         params, reset_keys, act_keys, beta, noise, actions, jnp.asarray(replay)
     )
     if replay and reasoning is not None:  # checked above, before the replay runs
