@@ -3,22 +3,24 @@
     python experiments/perception_gap.py --workdir checkpoints/scratch64 --episodes 32 --out results
 
 Rows on one bank of episodes drawn from ``common.DEV_KEY`` (not ``common.EVAL_KEY``, so what this says may
-steer the recipe without touching the evaluation episodes): the policy on its own Polar-CoT token; the
-policy acting on the true token (`agent.sim_policy(reasoning=agent.true_token)`); and the policy acting on the
-true token with Gaussian errors of known size added to its angle and distance (drawn afresh each step and
-re-encoded), which maps the size of a token error to the success rate it costs; and the policy's own token
-only where the target is in view (true elsewhere), then only where it is unseen, which splits the gap
-between the two kinds of step; and the policy's own token with its distance, its bearing or both (the
-sector) replaced by the label's where both name a sector, which splits the in-view error into its parts
-and leaves, in the last, only the choice between a sector and ``<invalid>``; and the policy told another
-person's description (human 1's, a distractor: distinct from the target on STT, a look-alike on DT), which
-shows how much of its tracking rests on the description rather than on whom it starts behind; and, for a model with TIM, the policy with its TIM kept
-empty (every confidence handed to the next TIM step set to 0, so the memory never adopts a candidate and
-stays masked) and with its TIM fed the true tokens (the label and confidence 1, or 0 for ``<invalid>``, the
-TIM input training gives it, `tim.teacher_forced`) while it acts on its own, which tells what the memory
-does at run time from what the policy's own tokens do to the memory. ``--token-errors`` also
-measures the policy's own tokens against the labels along its own trajectories: how often it says
-``<invalid>`` wrongly or misses it, and the angle / distance error quantiles when both are valid.
+steer the recipe without touching the evaluation episodes), each a policy acting on:
+- its own Polar-CoT token (the reference of every paired difference);
+- the true token (`agent.sim_policy(reasoning=agent.true_token)`), and the true token with Gaussian errors
+  of known size on its angle and distance (drawn afresh each step, re-encoded): what an error costs;
+- its own token only where the target is in view (true elsewhere), then only where it is unseen;
+- its own token with one part of its error taken away (`own_token_corrected`): its distance, its bearing
+  or its whole sector replaced by the label's where both name a sector, or the label where only one of
+  the two says ``<invalid>``;
+- its own token, told another person's description (human 1's: distinct from the target on STT, a
+  look-alike on DT): how much of its tracking rests on the description rather than on whom it starts
+  behind;
+- for a model with TIM, its TIM kept empty (every confidence handed to the next TIM step set to 0, so the
+  memory stays masked) or fed the true tokens (label, confidence 1 / 0 for ``<invalid>``, as
+  `tim.teacher_forced` in training) while it acts on its own: what the memory does at run time.
+
+``--token-errors`` also measures the policy's own tokens against the labels along its own trajectories:
+how often it says ``<invalid>`` wrongly or misses it, and the angle / distance error quantiles when both
+are valid.
 
 Writes ``perception_gap_[<tag>_]<card>.json`` and logs each row as it ends.
 """
@@ -82,14 +84,20 @@ def own_token_where(cfg, label_valid: bool):
     return reasoning
 
 
-CORRECTED = {"distance": "its distance", "angle": "its bearing", "sector": "its sector"}
+CORRECTED = {  # part -> the row's name
+    "distance": "own token, its distance true where both name a sector",
+    "angle": "own token, its bearing true where both name a sector",
+    "sector": "own token, its sector true where both name a sector",
+    "validity": "own token, the label where one says <invalid> and the other not",
+}
 
 
 def own_token_corrected(cfg, part: str):
-    """`agent.sim_policy`'s ``reasoning``: the model's own token with one part of it replaced by the
-    label's where both name a sector (``part``: "distance", "angle" or both, "sector"), its own token
-    everywhere else (privileged). What is left of the own token's error is the other part and, with
-    "sector", only its choice between a sector and ``<invalid>``."""
+    """`agent.sim_policy`'s ``reasoning``: the model's own token with one part of its error taken away
+    (privileged). ``part`` "distance", "angle" or both ("sector"): that part of the label's sector where
+    both name one, the own token elsewhere, so what is left is the other part and the choice between a
+    sector and ``<invalid>``; "validity": the label where only one of the two is ``<invalid>``, so what is
+    left is the sector error where both name one."""
     if part not in CORRECTED:
         raise ValueError(f"part: expected one of {sorted(CORRECTED)}, got {part!r}")
 
@@ -100,6 +108,8 @@ def own_token_corrected(cfg, part: str):
 
         def corrected(own):
             o_angle, o_dist, o_valid = polar_cot.decode(cfg.polar, own)
+            if part == "validity":
+                return jnp.where(o_valid != t_valid, label, own)
             angle = o_angle if part == "distance" else t_angle
             dist = o_dist if part == "angle" else t_dist
             both = o_valid & t_valid
@@ -282,9 +292,8 @@ def main(argv=None) -> int:
         agent.sim_policy(params, cfg.model, "own token where the target is unseen, else true",
                          reasoning=own_token_where(cfg.model, False)),
         *(
-            agent.sim_policy(params, cfg.model, f"own token, {what} true where both name a sector",
-                             reasoning=own_token_corrected(cfg.model, part))
-            for part, what in CORRECTED.items()
+            agent.sim_policy(params, cfg.model, name, reasoning=own_token_corrected(cfg.model, part))
+            for part, name in CORRECTED.items()
         ),
         *(tim_fed(own, cfg.model.polar, how) for how in ("empty", "true") if cfg.model.use_tim),
     ]  # fmt: skip

@@ -295,9 +295,10 @@ def test_token_errors_by_view_split_the_labelled_steps_by_the_front_camera(monke
 
 
 def test_own_token_corrected_replaces_only_its_part_where_both_name_a_sector(monkeypatch):
-    """perception_gap's split of the in-view error: "distance" keeps the own bearing and takes the label's
-    distance, "angle" the reverse, "sector" the label's whole sector; wherever the own token or the label
-    is <invalid>, the own token stands."""
+    """perception_gap's split of the token error: "distance" keeps the own bearing and takes the label's
+    distance, "angle" the reverse, "sector" the label's whole sector, and wherever the own token or the
+    label is <invalid> the own token stands; "validity" takes the label only where one of the two is
+    <invalid> and the other not."""
     monkeypatch.syspath_prepend(str(ROOT / "experiments"))
     import jax.numpy as jnp
     import perception_gap as pg
@@ -322,3 +323,8 @@ def test_own_token_corrected_replaces_only_its_part_where_both_name_a_sector(mon
         assert int(fix(state, None)(jnp.int32(inv))) == inv  # said <invalid>: kept
         unseen = types.SimpleNamespace(info={"label": jnp.int32(inv)})
         assert int(fix(unseen, None)(own)) == int(own)  # the label is <invalid>: the own token kept
+    fix = pg.own_token_corrected(cfg, "validity")
+    assert int(fix(state, None)(own)) == int(own)  # both name a sector: the own one stands
+    assert int(fix(state, None)(jnp.int32(inv))) == int(label)  # said <invalid> in view: the label
+    assert int(fix(unseen, None)(own)) == inv  # named a sector for an unseen target: <invalid>
+    assert int(fix(unseen, None)(jnp.int32(inv))) == inv
