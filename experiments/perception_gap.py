@@ -174,12 +174,19 @@ def token_errors(env, policy, bank, polar) -> dict:
     front_px = env.cfg.label_pixels
 
     def record(tr):  # next_carry.prev_token: the token predicted from tr.state's views
+        s = tr.state
+        pose, humans = s.info["robot_pose"], s.sim.humans
+        d = humans.xy[1:] - pose[:2]  # the other people, robot frame
+        ids = jnp.arange(2, humans.xy.shape[0] + 1, dtype=s.info["seg"].dtype)  # human h is body h + 1
+        px = jnp.sum(s.info["seg"][..., None] == ids, axis=(0, 1, 2))
         return {
             "token": tr.next_carry.prev_token,
-            "label": tr.state.info["label"],
-            "live": ~tr.state.done,
-            "dist": tr.state.info["target_rel"][1],
-            "front": tr.state.info["target_pixels"][..., 0] >= front_px,
+            "label": s.info["label"],
+            "live": ~s.done,
+            "dist": s.info["target_rel"][1],
+            "front": s.info["target_pixels"][..., 0] >= front_px,
+            "others_bearing": polar_cot.wrap_angle(jnp.arctan2(d[:, 1], d[:, 0]) - pose[2]),
+            "others_seen": humans.active[1:] & (px >= front_px),
         }
 
     recs = common.first_episodes(env, policy, bank, record)
@@ -213,7 +220,20 @@ def token_errors(env, policy, bank, polar) -> dict:
         "distance_over_1.2m": float((np.abs(dist) > 1.2).mean()) if dist.size else None,
         "by_true_distance": _by_distance(recs["dist"], live & lv, pv, pd - ld),
         "by_view": _by_view(recs["front"], live & lv, pv, recs["token"] == recs["label"], ang_all),
+        "angle_over_24deg_at_another_person": _at_another_person(
+            pa, recs["others_bearing"], recs["others_seen"], both & (np.abs(ang_all) > 24)
+        ),
     }
+
+
+def _at_another_person(own_angle, others_angle, others_seen, wrong, within_deg: float = 12.0) -> dict:
+    """Over the ``wrong`` steps (a bearing missed by more than 24 degrees): how many, and the share where
+    the own bearing lies within ``within_deg`` of another person the cameras show (``others_seen``
+    [..., H - 1], bearings ``others_angle`` in rad), i.e. the model points at someone else."""
+    off = np.rad2deg(np.abs(np.angle(np.exp(1j * (own_angle[..., None] - others_angle)))))
+    at = np.any(others_seen & (off <= within_deg), axis=-1)
+    n = int(wrong.sum())
+    return {"steps": n, "share": float(at[wrong].mean()) if n else None, "within_deg": within_deg}
 
 
 def _by_distance(true_dist, labelled, said_valid, dist_err, edges=common.DIST_BANDS) -> dict:

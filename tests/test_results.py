@@ -328,3 +328,18 @@ def test_own_token_corrected_replaces_only_its_part_where_both_name_a_sector(mon
     assert int(fix(state, None)(jnp.int32(inv))) == int(label)  # said <invalid> in view: the label
     assert int(fix(unseen, None)(own)) == inv  # named a sector for an unseen target: <invalid>
     assert int(fix(unseen, None)(jnp.int32(inv))) == inv
+
+
+def test_a_wrong_bearing_counts_as_another_person_only_near_one_the_cameras_show(monkeypatch):
+    """perception_gap's look at the large bearing misses: a miss counts where the own bearing lies within
+    12 degrees of another person who is seen, not of one who is not, and only the wrong steps count."""
+    monkeypatch.syspath_prepend(str(ROOT / "experiments"))
+    import perception_gap as pg
+
+    own = np.deg2rad(np.array([100.0, -170.0, 40.0, 0.0]))
+    others = np.deg2rad(np.array([[95.0, 0.0], [175.0, 0.0], [45.0, 0.0], [0.0, 0.0]]))  # 2 other slots
+    seen = np.array([[1, 0], [1, 0], [0, 1], [1, 1]], bool)  # step 2: the one at 45 deg is not seen
+    wrong = np.array([1, 1, 1, 0], bool)  # step 3 at a seen person, but its bearing was right
+    got = pg._at_another_person(own, others, seen, wrong)
+    assert got == {"steps": 3, "share": pytest.approx(1 / 3), "within_deg": 12.0}  # -170 is 15 from 175
+    assert pg._at_another_person(own, others, seen, np.zeros(4, bool))["share"] is None
