@@ -221,19 +221,29 @@ def token_errors(env, policy, bank, polar) -> dict:
         "by_true_distance": _by_distance(recs["dist"], live & lv, pv, pd - ld),
         "by_view": _by_view(recs["front"], live & lv, pv, recs["token"] == recs["label"], ang_all),
         "angle_over_24deg_at_another_person": _at_another_person(
-            pa, recs["others_bearing"], recs["others_seen"], both & (np.abs(ang_all) > 24)
+            pa, la, recs["others_bearing"], recs["others_seen"], both & (np.abs(ang_all) > 24)
         ),
     }
 
 
-def _at_another_person(own_angle, others_angle, others_seen, wrong, within_deg: float = 12.0) -> dict:
-    """Over the ``wrong`` steps (a bearing missed by more than 24 degrees): how many, and the share where
-    the own bearing lies within ``within_deg`` of another person the cameras show (``others_seen``
-    [..., H - 1], bearings ``others_angle`` in rad), i.e. the model points at someone else."""
-    off = np.rad2deg(np.abs(np.angle(np.exp(1j * (own_angle[..., None] - others_angle)))))
-    at = np.any(others_seen & (off <= within_deg), axis=-1)
+def _at_another_person(
+    own_angle, label_angle, others_angle, others_seen, wrong, within_deg: float = 12.0
+) -> dict:
+    """Over the ``wrong`` steps (a bearing missed by more than 24 degrees): how many; the share where the
+    own bearing lies within ``within_deg`` of another person the cameras show (``others_seen`` [..., H - 1],
+    bearings ``others_angle`` in rad), i.e. the model points at someone else; the share where any other
+    person is shown at all; and, as chance, the share within ``within_deg`` of that person's bearing
+    mirrored about the target's (``label_angle``): the same geometry, no person there."""
+
+    def near(bearings):
+        off = np.rad2deg(np.abs(np.angle(np.exp(1j * (own_angle[..., None] - bearings)))))
+        return np.any(others_seen & (off <= within_deg), axis=-1)
+
     n = int(wrong.sum())
-    return {"steps": n, "share": float(at[wrong].mean()) if n else None, "within_deg": within_deg}
+    share = lambda x: float(x[wrong].mean()) if n else None
+    mirrored = 2.0 * label_angle[..., None] - others_angle
+    return {"steps": n, "share": share(near(others_angle)), "another_seen": share(others_seen.any(-1)),
+            "share_mirrored": share(near(mirrored)), "within_deg": within_deg}  # fmt: skip
 
 
 def _by_distance(true_dist, labelled, said_valid, dist_err, edges=common.DIST_BANDS) -> dict:

@@ -340,6 +340,9 @@ def test_a_wrong_bearing_counts_as_another_person_only_near_one_the_cameras_show
     others = np.deg2rad(np.array([[95.0, 0.0], [175.0, 0.0], [45.0, 0.0], [0.0, 0.0]]))  # 2 other slots
     seen = np.array([[1, 0], [1, 0], [0, 1], [1, 1]], bool)  # step 2: the one at 45 deg is not seen
     wrong = np.array([1, 1, 1, 0], bool)  # step 3 at a seen person, but its bearing was right
-    got = pg._at_another_person(own, others, seen, wrong)
-    assert got == {"steps": 3, "share": pytest.approx(1 / 3), "within_deg": 12.0}  # -170 is 15 from 175
-    assert pg._at_another_person(own, others, seen, np.zeros(4, bool))["share"] is None
+    # the seen others mirrored about the target: step 0 at 25 deg, step 1 at -170 (2 x 2.5 - 175), step 2 80
+    label = np.deg2rad(np.array([60.0, 2.5, 40.0, 0.0]))
+    got = pg._at_another_person(own, label, others, seen, wrong)
+    assert got == {"steps": 3, "share": pytest.approx(1 / 3), "another_seen": 1.0,
+                   "share_mirrored": pytest.approx(1 / 3), "within_deg": 12.0}  # fmt: skip
+    assert pg._at_another_person(own, label, others, seen, np.zeros(4, bool))["share"] is None
