@@ -186,6 +186,8 @@ class TrainConfig:
     reason_sigma_dist: float = 0.0
     own_token_prob: float = 0.0  # online: share of samples acting on their own token (model.forward)
     side_view_weight: float = 1.0  # online: how much likelier a frame only a side camera sees the target in
+    near_weight: float = 1.0  # online: how much likelier a frame labelled nearer than near_dist (m)
+    near_dist: float = 1.2
     beta_text: float = 0.5
     view_dropout: float = 0.5
     seed: int = 0
@@ -211,6 +213,8 @@ class TrainConfig:
             "view_dropout": (0.0, 1.0, True, True),
             "own_token_prob": (0.0, 1.0, True, True),
             "side_view_weight": (0.0, math.inf, False, False),
+            "near_weight": (0.0, math.inf, False, False),
+            "near_dist": (0.0, math.inf, False, False),
         }
         if not isinstance(self.init_from, str):
             raise ValueError(f"train.init_from: expected a path (str, '' for none), got {self.init_from!r}")

@@ -6,9 +6,13 @@ import numpy as np
 import pytest
 
 from trackvla_jax.configs import TrainConfig, get_config
+from trackvla_jax.polar_cot import PolarCoTConfig
 from trackvla_jax.sim import humans as hu
 from trackvla_jax.tokenizer import COLOR_NAMES, PAD_ID, VOCAB
 from trackvla_jax.train import buffer, qa
+
+POLAR = PolarCoTConfig(num_angle_bins=37, num_dist_bins=27)  # <invalid> is 999, as the buffers below use
+assert POLAR.invalid_id == 999
 
 
 def _buffer(lengths, t=6, views=2, size=4, humans=3, pixels=None):
@@ -164,9 +168,11 @@ def test_side_view_weight_draws_frames_only_a_side_camera_sees_more_often():
     np.testing.assert_array_equal(np.argwhere(side), [[0, 1], [2, 2]])  # (0, 5) is past the episode's end
     assert not buffer.side_view_frames(buf.replace(label=jnp.full((3, 6), 999)), 999, 5).any()
     for weight, share in ((1.0, 2 / 8), (4.0, 8 / 14), (0.25, 0.5 / 6.5)):
+        w = buffer.frame_weights(buf, POLAR, 5, side_weight=weight)
+        assert (w is None) == (weight == 1.0)
         b = buffer.sample_batch(
             buf, jax.random.PRNGKey(3), 4000, history=1, view_dropout=0.0, invalid_id=999, min_pixels=5,
-            side_weight=weight,
+            weights=w,
         )  # fmt: skip
         ep = np.asarray(b["instruction"][:, 0])
         t = np.asarray(b["frames"][:, -1, 0, 0, 0, 0]) - 16 * ep
@@ -182,8 +188,50 @@ def test_side_view_weight_draws_frames_only_a_side_camera_sees_more_often():
 
     cfg = get_config("tiny", ["train.side_view_weight=4.0", "train.view_dropout=0.0", "train.batch_size=64"])
     got = dagger.online_batch(cfg, buf, jax.random.PRNGKey(5))["track"]
+    px = agent.env_config(cfg).label_pixels
     want = buffer.sample_batch(
-        buf, jax.random.PRNGKey(5), 64, cfg.model.history, 0.0, cfg.model.polar.invalid_id,
-        agent.env_config(cfg).label_pixels, side_weight=4.0,
+        buf, jax.random.PRNGKey(5), 64, cfg.model.history, 0.0, cfg.model.polar.invalid_id, px,
+        weights=buffer.frame_weights(buf, cfg.model.polar, px, side_weight=4.0),
+    )  # fmt: skip
+    jax.tree.map(np.testing.assert_array_equal, got, want)
+
+
+def test_near_weight_draws_frames_labelled_near_more_often_and_multiplies_the_side_weight():
+    pixels = np.full((3, 6, 2), 100, np.int32)
+    pixels[0, 1] = pixels[2, 2] = (2, 100)  # only the side camera sees the target
+    buf = _buffer([5, 0, 3], pixels=jnp.asarray(pixels))
+    # label e * 6 + t: distance bin label % 27, centred at 0.6 + (bin + 0.5) * 4.4 / 27 m: bins 0-3 < 1.2 m
+    near = np.asarray(buffer.near_frames(buf, POLAR, 1.2))
+    np.testing.assert_array_equal(np.argwhere(near), [[0, 0], [0, 1], [0, 2], [0, 3]])
+    assert not buffer.near_frames(buf, POLAR, 0.6).any()
+    assert not buffer.near_frames(buf.replace(label=jnp.full((3, 6), 999)), POLAR, 5.0).any()
+    w = np.asarray(buffer.frame_weights(buf, POLAR, 5, side_weight=2.0, near_weight=3.0))
+    want = np.zeros((3, 6), np.float32)
+    want[0, :5], want[2, :3] = 1.0, 1.0
+    want[0, :4] *= 3.0
+    want[0, 1] *= 2.0
+    want[2, 2] *= 2.0
+    np.testing.assert_array_equal(w, want)
+    b = buffer.sample_batch(
+        buf, jax.random.PRNGKey(4), 4000, history=1, view_dropout=0.0, invalid_id=999, min_pixels=5,
+        weights=buffer.frame_weights(buf, POLAR, 5, near_weight=3.0),
+    )  # fmt: skip
+    ep = np.asarray(b["instruction"][:, 0])
+    t = np.asarray(b["frames"][:, -1, 0, 0, 0, 0]) - 16 * ep
+    assert abs(near[ep, t].mean() - 12 / 16) < 0.035  # 4 near frames x 3 against 4 others x 1
+    with pytest.raises(ValueError, match=r"train\.near_weight"):
+        TrainConfig(near_weight=-1.0)
+    with pytest.raises(ValueError, match=r"train\.near_dist"):
+        TrainConfig(near_dist=0.0)
+    # online training reads both options
+    from trackvla_jax import agent
+    from trackvla_jax.train import dagger
+
+    cfg = get_config("tiny", ["train.near_weight=3.0", "train.near_dist=1.5", "train.batch_size=32"])
+    got = dagger.online_batch(cfg, buf, jax.random.PRNGKey(6))["track"]
+    px = agent.env_config(cfg).label_pixels
+    want = buffer.sample_batch(
+        buf, jax.random.PRNGKey(6), 32, cfg.model.history, cfg.train.view_dropout, cfg.model.polar.invalid_id,
+        px, weights=buffer.frame_weights(buf, cfg.model.polar, px, near_weight=3.0, near_dist=1.5),
     )  # fmt: skip
     jax.tree.map(np.testing.assert_array_equal, got, want)

@@ -110,9 +110,10 @@ def test_dataset_shape_mismatch_is_refused(tmp_path):
     online_only = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, own_token_prob=0.5))
     with pytest.raises(ValueError, match=r"train\.own_token_prob: only online"):
         fit(online_only, small, tmp_path / "run2", progress=False)
-    weighted = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, side_view_weight=2.0))
-    with pytest.raises(ValueError, match=r"train\.side_view_weight: only online"):
-        fit(weighted, small, tmp_path / "run3", progress=False)
+    for name in ("side_view_weight", "near_weight"):
+        weighted = dataclasses.replace(CFG, train=dataclasses.replace(CFG.train, **{name: 2.0}))
+        with pytest.raises(ValueError, match=rf"train\.{name}: only online"):
+            fit(weighted, small, tmp_path / "run3", progress=False)
 
 
 class _PoisonedAfter:

@@ -16,9 +16,13 @@ from flax import struct
 
 from trackvla_jax import agent, polar_cot
 from trackvla_jax.configs import RunConfig
+from trackvla_jax.polar_cot import PolarCoTConfig
 from trackvla_jax.train import qa as qa_lib
 
-__all__ = ["Buffer", "init_buffer", "insert", "sample_batch", "sample_qa_batch", "side_view_frames"]
+__all__ = [
+    "Buffer", "frame_weights", "init_buffer", "insert", "near_frames", "sample_batch", "sample_qa_batch",
+    "side_view_frames",
+]  # fmt: skip
 
 
 @struct.dataclass
@@ -117,15 +121,40 @@ def side_view_frames(buffer: Buffer, invalid_id: int, min_pixels: float) -> jax.
     return buffer.alive & (buffer.label != invalid_id) & front
 
 
+def near_frames(buffer: Buffer, polar: PolarCoTConfig, near_dist: float) -> jax.Array:
+    """bool [E, T]: alive frames whose label names a sector nearer than ``near_dist`` metres (the centre of
+    its distance bin): the range the expert backs away from, so its data seldom holds it."""
+    _, dist, valid = polar_cot.decode(polar, buffer.label)
+    return buffer.alive & valid & (dist < near_dist)
+
+
+def frame_weights(
+    buffer: Buffer, polar: PolarCoTConfig, min_pixels: float, side_weight: float = 1.0,
+    near_weight: float = 1.0, near_dist: float = 1.2,
+) -> jax.Array | None:  # fmt: skip
+    """float [E, T] draw weights for `sample_batch`, or None where both weights are 1 (every alive frame
+    alike): an alive frame weighs 1, times ``side_weight`` if only a side or rear camera sees the target
+    in it (`side_view_frames`), times ``near_weight`` if it is labelled nearer than ``near_dist``
+    (`near_frames`); 0 where not alive."""
+    if side_weight == 1.0 and near_weight == 1.0:
+        return None
+    w = buffer.alive.astype(jnp.float32)
+    if side_weight != 1.0:
+        w = w * jnp.where(side_view_frames(buffer, polar.invalid_id, min_pixels), side_weight, 1.0)
+    if near_weight != 1.0:
+        w = w * jnp.where(near_frames(buffer, polar, near_dist), near_weight, 1.0)
+    return w
+
+
 def sample_batch(
     buffer: Buffer, key, batch: int, history: int, view_dropout: float, invalid_id: int, min_pixels: float,
-    own: bool = False, side_weight: float = 1.0,
+    own: bool = False, weights: jax.Array | None = None,
 ) -> dict:  # fmt: skip
     """A tracking batch drawn on the device (the layout of `train.data.Dataset.tracking_batch`).
 
     Episodes are drawn in proportion to their alive frames and the frame uniformly among them (so every
-    alive frame is equally likely); with ``side_weight`` != 1 a frame that only a side or rear camera sees
-    the target in (`side_view_frames`) is drawn ``side_weight`` times as often as another alive frame.
+    alive frame is equally likely); with ``weights`` float [E, T] (`frame_weights`; 0 where not alive)
+    each frame in proportion to its weight instead.
     Frames before the episode start are masked and zero, dropped views (view 0 always kept) zero, and the
     labels those of the kept views (`polar_cot.label_of_kept_views`, the target counted seen in
     ``min_pixels``). Returns frames uint8 [B, k + 1, N, H, W, 3], frame_mask, view_mask, label,
@@ -133,10 +162,6 @@ def sample_batch(
     tim_confidence float32 [B, k + 1], the learner's recorded reasoning (``<invalid>`` and 0 before the
     episode).
     """
-    weights = None
-    if side_weight != 1.0:
-        side = side_view_frames(buffer, invalid_id, min_pixels)
-        weights = jnp.where(side, side_weight, 1.0) * buffer.alive
     ep, t, view_mask = _draw(buffer, key, batch, view_dropout, weights)
     tt = t[:, None] + jnp.arange(-history, 1)[None]
     frame_mask = tt >= 0

@@ -40,7 +40,14 @@ from trackvla_jax.sim import metrics, policies
 from trackvla_jax.sim.env import make_env
 from trackvla_jax.sim.rollout import plan_waypoints, rollout
 from trackvla_jax.train import qa
-from trackvla_jax.train.buffer import Buffer, init_buffer, insert, sample_batch, sample_qa_batch
+from trackvla_jax.train.buffer import (
+    Buffer,
+    frame_weights,
+    init_buffer,
+    insert,
+    sample_batch,
+    sample_qa_batch,
+)
 from trackvla_jax.train.record import human_pixels
 
 __all__ = ["collect", "collector", "fit_online", "online_batch", "online_step", "round_keys"]
@@ -182,14 +189,15 @@ def collect(cfg: RunConfig, params, round_index: int, actions=None, reasoning=No
 
 def online_batch(cfg: RunConfig, buffer: Buffer, key) -> dict:
     """One training batch drawn from ``buffer`` on the device, as `online_step` trains on it: {"track":
-    `sample_batch`, with ``own_token`` [B] where ``train.own_token_prob`` > 0, and "qa": `sample_qa_batch`
+    `sample_batch` (weighted by `frame_weights` with ``train.side_view_weight``, ``near_weight`` and
+    ``near_dist``), with ``own_token`` [B] where ``train.own_token_prob`` > 0, and "qa": `sample_qa_batch`
     where ``train.qa_batch_size`` > 0}. Traceable (jit it, or call it inside jitted code)."""
     m, t, own = cfg.model, cfg.train, cfg.dagger.tim_own_tokens
     min_px = agent.env_config(cfg).label_pixels
+    weights = frame_weights(buffer, m.polar, min_px, t.side_view_weight, t.near_weight, t.near_dist)
     track = sample_batch(
-        buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, min_px, own,
-        t.side_view_weight,
-    )  # fmt: skip
+        buffer, key, t.batch_size, m.history, t.view_dropout, m.polar.invalid_id, min_px, own, weights
+    )
     if t.own_token_prob > 0:
         k_own = jax.random.fold_in(key, 1)
         track["own_token"] = jax.random.bernoulli(k_own, t.own_token_prob, (t.batch_size,))

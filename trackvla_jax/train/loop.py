@@ -129,11 +129,12 @@ def fit(
             "train.own_token_prob: only online training (train.dagger.fit_online) draws the samples that act "
             f"on their own token; got {cfg.train.own_token_prob} for a recorded dataset"
         )
-    if cfg.train.side_view_weight != 1.0:
-        raise ValueError(
-            "train.side_view_weight: only online training (train.dagger.fit_online) weights its draws; got "
-            f"{cfg.train.side_view_weight} for a recorded dataset (1.0 draws every frame alike)"
-        )
+    for name in ("side_view_weight", "near_weight"):
+        if getattr(cfg.train, name) != 1.0:
+            raise ValueError(
+                f"train.{name}: only online training (train.dagger.fit_online) weights its draws; got "
+                f"{getattr(cfg.train, name)} for a recorded dataset (1.0 draws every frame alike)"
+            )
     if cfg.dagger.tim_own_tokens:
         raise ValueError(
             "dagger.tim_own_tokens: only online training (train.dagger.fit_online) records the learner's own "
