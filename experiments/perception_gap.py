@@ -10,7 +10,7 @@ steer the recipe without touching the evaluation episodes), each a policy acting
 - its own token only where the target is in view (true elsewhere), then only where it is unseen;
 - its own token with one part of its error taken away (`own_token_corrected`): its distance, its bearing
   or its whole sector replaced by the label's where both name a sector, or the label where only one of
-  the two says ``<invalid>``;
+  the two says ``<invalid>``, or only where it says ``<invalid>`` of a target in view;
 - its own token, told another person's description (human 1's: distinct from the target on STT, a
   look-alike on DT): how much of its tracking rests on the description rather than on whom it starts
   behind;
@@ -89,6 +89,7 @@ CORRECTED = {  # part -> the row's name
     "angle": "own token, its bearing true where both name a sector",
     "sector": "own token, its sector true where both name a sector",
     "validity": "own token, the label where one says <invalid> and the other not",
+    "missed": "own token, the label where it says <invalid> and the label names a sector",
 }
 
 
@@ -97,7 +98,8 @@ def own_token_corrected(cfg, part: str):
     (privileged). ``part`` "distance", "angle" or both ("sector"): that part of the label's sector where
     both name one, the own token elsewhere, so what is left is the other part and the choice between a
     sector and ``<invalid>``; "validity": the label where only one of the two is ``<invalid>``, so what is
-    left is the sector error where both name one."""
+    left is the sector error where both name one; "missed": the label only where the own token is
+    ``<invalid>`` and the label a sector (the target in view, called unseen)."""
     if part not in CORRECTED:
         raise ValueError(f"part: expected one of {sorted(CORRECTED)}, got {part!r}")
 
@@ -108,8 +110,9 @@ def own_token_corrected(cfg, part: str):
 
         def corrected(own):
             o_angle, o_dist, o_valid = polar_cot.decode(cfg.polar, own)
-            if part == "validity":
-                return jnp.where(o_valid != t_valid, label, own)
+            if part in ("validity", "missed"):
+                fix = (o_valid != t_valid) if part == "validity" else (t_valid & ~o_valid)
+                return jnp.where(fix, label, own)
             angle = o_angle if part == "distance" else t_angle
             dist = o_dist if part == "angle" else t_dist
             both = o_valid & t_valid

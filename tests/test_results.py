@@ -328,6 +328,10 @@ def test_own_token_corrected_replaces_only_its_part_where_both_name_a_sector(mon
     assert int(fix(state, None)(jnp.int32(inv))) == int(label)  # said <invalid> in view: the label
     assert int(fix(unseen, None)(own)) == inv  # named a sector for an unseen target: <invalid>
     assert int(fix(unseen, None)(jnp.int32(inv))) == inv
+    fix = pg.own_token_corrected(cfg, "missed")
+    assert int(fix(state, None)(jnp.int32(inv))) == int(label)  # said <invalid> in view: the label
+    assert int(fix(state, None)(own)) == int(own)
+    assert int(fix(unseen, None)(own)) == int(own)  # a sector for an unseen target stays
 
 
 def test_a_wrong_bearing_counts_as_another_person_only_near_one_the_cameras_show(monkeypatch):
