@@ -52,6 +52,7 @@ from trackvla_jax.sim import evaluate, metrics
 from trackvla_jax.sim.env import EnvConfig, make_env
 from trackvla_jax.sim.instructions import instruction_ids
 from trackvla_jax.train.loop import load_policy_params
+from trackvla_jax.train.record import human_pixels
 
 log = logging.getLogger("perception_gap")
 NOISE = ((6.0, 0.3), (12.0, 0.6), (24.0, 1.2))  # (angle sd in degrees, distance sd in m)
@@ -110,9 +111,10 @@ def own_token_corrected(cfg, part: str):
 
         def corrected(own):
             o_angle, o_dist, o_valid = polar_cot.decode(cfg.polar, own)
-            if part in ("validity", "missed"):
-                fix = (o_valid != t_valid) if part == "validity" else (t_valid & ~o_valid)
-                return jnp.where(fix, label, own)
+            if part == "validity":
+                return jnp.where(o_valid != t_valid, label, own)
+            if part == "missed":
+                return jnp.where(t_valid & ~o_valid, label, own)
             angle = o_angle if part == "distance" else t_angle
             dist = o_dist if part == "angle" else t_dist
             both = o_valid & t_valid
@@ -180,8 +182,8 @@ def token_errors(env, policy, bank, polar) -> dict:
         s = tr.state
         pose, humans = s.info["robot_pose"], s.sim.humans
         d = humans.xy[1:] - pose[:2]  # the other people, robot frame
-        ids = jnp.arange(2, humans.xy.shape[0] + 1, dtype=s.info["seg"].dtype)  # human h is body h + 1
-        px = jnp.sum(s.info["seg"][..., None] == ids, axis=(0, 1, 2))
+        seg = s.info["seg"]
+        px = human_pixels(seg, humans.xy.shape[0], seg.shape[-1])[0].sum(0)[1:]  # all views, slots 1..
         return {
             "token": tr.next_carry.prev_token,
             "label": s.info["label"],
@@ -197,7 +199,7 @@ def token_errors(env, policy, bank, polar) -> dict:
     pa, pd, pv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["token"])))
     la, ld, lv = (np.asarray(x) for x in polar_cot.decode(polar, jnp.asarray(recs["label"])))
     both = live & pv & lv
-    ang_all = np.rad2deg(np.angle(np.exp(1j * (pa - la))))
+    ang_all = _angle_deg(pa - la)
     ang = ang_all[both]
     dist = (pd - ld)[both]
     q = lambda x: {f"p{k}": float(np.percentile(np.abs(x), k)) for k in (50, 75, 90, 99)} if x.size else {}
@@ -229,6 +231,11 @@ def token_errors(env, policy, bank, polar) -> dict:
     }
 
 
+def _angle_deg(radians):
+    """Angle differences in radians -> degrees wrapped to (-180, 180]."""
+    return np.rad2deg(np.angle(np.exp(1j * radians)))
+
+
 def _at_another_person(
     own_angle, label_angle, others_angle, others_seen, wrong, within_deg: float = 12.0
 ) -> dict:
@@ -239,7 +246,7 @@ def _at_another_person(
     mirrored about the target's (``label_angle``): the same geometry, no person there."""
 
     def near(bearings):
-        off = np.rad2deg(np.abs(np.angle(np.exp(1j * (own_angle[..., None] - bearings)))))
+        off = np.abs(_angle_deg(own_angle[..., None] - bearings))
         return np.any(others_seen & (off <= within_deg), axis=-1)
 
     n = int(wrong.sum())
